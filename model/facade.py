@@ -1,0 +1,356 @@
+"""The facade ``LightingModel`` (SPEC §6): the one object the service, CLI, evaluation and bench use.
+
+It composes the estimator and the frozen decoders as in SPEC §1 and computes only what a call asks for:
+``encode`` runs the backbone once per image; ``global_lighting`` runs the code and sun heads; the visibility map
+and the hourglass local features are computed lazily and cached on the :class:`ImageFeatures`; the sun decoder
+runs only for images with a sun; every pixel of a call goes through the renderer as one batch.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+from model import __version__
+from model.checkpoint import file_sha256, load_checkpoint, save_checkpoint
+from model.config import UrbanLightConfig, config_from_dict, config_to_dict, get_config
+from model.errors import CheckpointError, InputError, check_shape
+from model.lighting.compose import compose_local, pad_dome
+from model.lighting.frame import dir_to_elaz
+from model.lighting.panorama import DOME_H, solid_angle
+from model.lighting.sun import NO_SUN, cos_mask, refine_sun, sun_mask, top_k_cells
+from model.lighting.tonemap import inverse_tonemap
+from model.nets import build_networks
+
+__all__ = ["LightingModel", "ImageFeatures", "GlobalLighting", "LocalLighting", "DomeParts", "DEFAULT_WEIGHTS",
+           "ESTIMATOR_PARTS", "DECODER_PARTS", "ENCODER_PARTS"]
+
+DEFAULT_WEIGHTS = Path(__file__).parent / "weights" / "urbanlight-small.pt"
+ENCODER_PARTS = ("sky_encoder", "sun_encoder", "local_encoder")
+DECODER_PARTS = ("sky_decoder", "sun_decoder", "silhouette_decoder", "appearance_renderer")
+ESTIMATOR_PARTS = ("backbone", "visibility_head", "sky_code_head", "sun_code_head", "sun_position_head",
+                   "local_feature", "local_code_head")
+VIS_PATCH = 7
+"""Side of the M_vis patch around a pixel that decides lit / shadowed / uncertain."""
+VIS_LIT, VIS_SHADOW = 0.75, 0.25
+"""A pixel is lit when its whole patch is >= VIS_LIT, shadowed when it is all <= VIS_SHADOW."""
+NO_SUN_THRESHOLD = 0.5
+"""An image has no sun when the no-sun class has at least this probability."""
+
+
+@dataclass
+class ImageFeatures:
+    """Per-image features; lazily extended (visibility map, local features) and reusable across calls."""
+
+    image: Tensor
+    """(B, 3, 240, 320) in [0, 1]."""
+    F_global: Tensor
+    """(B, C, 30, 40)."""
+    F_local: Tensor | None = None
+    M_vis: Tensor | None = None
+    global_: "GlobalLighting | None" = None
+
+
+@dataclass
+class GlobalLighting:
+    """Global lighting of each image: codes and the sun distribution."""
+
+    z_sky: Tensor  # (B, 16)
+    z_sun: Tensor  # (B, 45)
+    sun_probs: Tensor  # (B, 257)
+    no_sun_prob: Tensor  # (B,)
+    has_sun: Tensor  # (B,) bool
+    sun_dir: Tensor  # (B, 3) unit, toward the sun (meaningful where has_sun)
+    sun_el: Tensor  # (B,) radians
+    sun_az: Tensor  # (B,) radians
+
+    def top_k(self, k: int = 3) -> list[list[tuple[float, float, float]]]:
+        """Per image, the k most probable sun cells as (el_rad, az_rad, probability)."""
+        el, az, p = top_k_cells(self.sun_probs, k)
+        return [list(zip(el[b].tolist(), az[b].tolist(), p[b].tolist())) for b in range(el.shape[0])]
+
+
+@dataclass
+class LocalLighting:
+    """Per-pixel local lighting: content codes and sun visibility."""
+
+    xy_net: Tensor  # (B, N, 2)
+    z_local: Tensor  # (B, N, 64)
+    sun_visibility: Tensor  # (B, N) in [0, 1]
+    visibility_class: list[list[str]] = field(default_factory=list)  # (B, N) of "lit" | "shadowed" | "uncertain"
+
+    @property
+    def sun_on(self) -> Tensor:
+        """(B, N) bool: whether the direct sun stays in the pixel's panorama (not confidently shadowed)."""
+        return torch.tensor([[c != "shadowed" for c in row] for row in self.visibility_class], dtype=torch.bool)
+
+
+@dataclass
+class DomeParts:
+    """A decoded sky dome and its parts (linear HDR)."""
+
+    P_sky: Tensor  # (B, 3, 32, 128)
+    P_sun: Tensor  # (B, 3, 32, 128), zeros without sun
+    M_sun: Tensor  # (B, 1, 32, 128)
+    P_global: Tensor  # (B, 3, 32, 128)
+
+
+def _finite(x: Tensor, name: str) -> Tensor:
+    if not torch.isfinite(x).all():
+        raise InputError(f"{name}: contains NaN or infinite values")
+    return x
+
+
+class LightingModel(nn.Module):
+    """SOLD-Net-style disentangled lighting estimator with its frozen decoders (SPEC §1, §6)."""
+
+    def __init__(self, cfg: UrbanLightConfig, meta: dict | None = None, sha256: str | None = None):
+        super().__init__()
+        self.cfg = cfg
+        nets = build_networks(cfg)
+        for name in ENCODER_PARTS + DECODER_PARTS:
+            self.add_module(name, nets[name])
+        self.estimator = nets["estimator"]
+        self.meta = dict(meta or {})
+        self.sha256 = sha256
+        self.eval()
+        for p in self.parameters():
+            p.requires_grad_(False)
+
+    # ---------------------------------------------------------------- construction and files
+    @classmethod
+    def build(cls, preset: str = "tiny", seed: int = 0, **overrides) -> LightingModel:
+        """A model of a preset with random weights (tests, speed references)."""
+        torch.manual_seed(seed)
+        m = cls(get_config(preset, **overrides), meta={"random_weights": True, "seed": seed})
+        return m
+
+    @classmethod
+    def load(cls, path: str | Path | None = None, device: str = "cpu") -> LightingModel:
+        """Load a checkpoint (None = the shipped default weights); a wrong or corrupt file raises CheckpointError."""
+        path = Path(path) if path is not None else DEFAULT_WEIGHTS
+        if path is None or not path.is_file():
+            raise CheckpointError(f"{path}: no such checkpoint file (train one with `python -m model.train`, "
+                                  "or use LightingModel.build(preset) for random weights)")
+        ck = load_checkpoint(path)
+        try:
+            cfg = config_from_dict(ck["config"])
+        except Exception as e:
+            raise CheckpointError(f"{path}: bad config ({type(e).__name__}: {e})") from None
+        m = cls(cfg, meta=ck["meta"], sha256=file_sha256(path))
+        m.load_state_dicts(ck["state_dicts"], source=str(path))
+        return m.to(device)
+
+    def state_dicts(self) -> dict[str, dict]:
+        """One state dict per network, by the names of ``python -m model info``."""
+        out = {n: getattr(self, n).state_dict() for n in ENCODER_PARTS + DECODER_PARTS}
+        out.update({n: getattr(self.estimator, n).state_dict() for n in ESTIMATOR_PARTS})
+        return out
+
+    def load_state_dicts(self, sds: dict[str, dict], source: str = "checkpoint", strict_parts: bool = False) -> None:
+        """Load per-network state dicts; parts absent from ``sds`` keep their weights unless ``strict_parts``."""
+        for name in ENCODER_PARTS + DECODER_PARTS + ESTIMATOR_PARTS:
+            mod = getattr(self, name) if name in ENCODER_PARTS + DECODER_PARTS else getattr(self.estimator, name)
+            if name not in sds:
+                if strict_parts:
+                    raise CheckpointError(f"{source}: no weights for network {name!r}")
+                continue
+            try:
+                mod.load_state_dict(sds[name], strict=True)
+            except RuntimeError as e:
+                msg = str(e).splitlines()
+                raise CheckpointError(f"{source}: weights of {name!r} do not match the config "
+                                      f"(preset {self.cfg.name!r}): {' '.join(msg[:3])}") from None
+
+    def save(self, path: str | Path, meta: dict | None = None) -> None:
+        """Write the SPEC §6 checkpoint (config, every network's weights, meta)."""
+        m = dict(self.meta)
+        m.update(meta or {})
+        m.setdefault("version", __version__)
+        save_checkpoint(path, config_to_dict(self.cfg), self.state_dicts(), m)
+
+    @property
+    def preset(self) -> str:
+        return self.cfg.name
+
+    @property
+    def identity(self) -> dict:
+        return {"name": self.meta.get("name", f"urbanlight-{self.cfg.name}"), "preset": self.cfg.name,
+                "version": self.meta.get("version", __version__), "sha256": self.sha256,
+                "random_weights": bool(self.meta.get("random_weights", False))}
+
+    @property
+    def card(self) -> dict:
+        return {**self.identity, "meta": self.meta, "config": config_to_dict(self.cfg)}
+
+    @property
+    def device(self) -> torch.device:
+        return next(self.parameters()).device
+
+    # ---------------------------------------------------------------- estimation
+    @torch.no_grad()
+    def encode(self, image: Tensor) -> ImageFeatures:
+        """Run the backbone once per image. image: (B, 3, 240, 320) or (3, 240, 320), values in [0, 1]."""
+        if image.dim() == 3:
+            image = image[None]
+        check_shape(image, ["B", 3, 240, 320], "image")
+        image = _finite(image.to(self.device, torch.float32), "image").clamp(0.0, 1.0)
+        return ImageFeatures(image=image, F_global=self.estimator.forward_features(image))
+
+    @torch.no_grad()
+    def global_lighting(self, f: ImageFeatures) -> GlobalLighting:
+        """Codes, sun distribution and sun direction (cached on ``f``)."""
+        if f.global_ is None:
+            z_sky, z_sun, logits = self.estimator.global_codes(f.F_global)
+            probs = torch.softmax(logits.float(), dim=1)
+            d, _ = refine_sun(probs)
+            el, az = dir_to_elaz(d)
+            no_sun = probs[:, NO_SUN]
+            f.global_ = GlobalLighting(z_sky=z_sky.float(), z_sun=z_sun.float(), sun_probs=probs, no_sun_prob=no_sun,
+                                       has_sun=no_sun < NO_SUN_THRESHOLD, sun_dir=d, sun_el=el, sun_az=az)
+        return f.global_
+
+    @torch.no_grad()
+    def visibility(self, f: ImageFeatures) -> Tensor:
+        """Sun visibility map M_vis (B, 1, 240, 320), 1 = lit (cached on ``f``)."""
+        if f.M_vis is None:
+            f.M_vis = self.estimator.visibility(f.F_global).float()
+        return f.M_vis
+
+    @torch.no_grad()
+    def local_lighting(self, f: ImageFeatures, xy_net: Tensor) -> LocalLighting:
+        """Local codes and sun visibility at pixels xy_net (B, N, 2) or (N, 2) of the 320x240 grid."""
+        B = f.F_global.shape[0]
+        if xy_net.dim() == 2:
+            xy_net = xy_net[None].expand(B, -1, -1)
+        check_shape(xy_net, [B, "N", 2], "xy_net")
+        xy_net = _finite(xy_net.to(self.device, torch.float32), "xy_net")
+        N = xy_net.shape[1]
+        g = self.global_lighting(f)
+        if N == 0:
+            z = torch.zeros(B, 0, 64, device=self.device)
+            return LocalLighting(xy_net, z, torch.zeros(B, 0, device=self.device), [[] for _ in range(B)])
+        if f.F_local is None:
+            f.F_local = self.estimator.local_features(f.F_global)
+        z_local = self.estimator.local_codes(f.F_local, xy_net).float()
+        vis, cls = self._pixel_visibility(f, xy_net, g)
+        return LocalLighting(xy_net=xy_net, z_local=z_local, sun_visibility=vis, visibility_class=cls)
+
+    def _pixel_visibility(self, f: ImageFeatures, xy_net: Tensor, g: GlobalLighting):
+        M = self.visibility(f)[:, 0]  # (B, 240, 320)
+        B, N = xy_net.shape[:2]
+        H, W = M.shape[-2:]
+        half = VIS_PATCH // 2
+        cx = torch.round(xy_net[..., 0]).long().clamp(half, W - 1 - half)
+        cy = torch.round(xy_net[..., 1]).long().clamp(half, H - 1 - half)
+        off = torch.arange(-half, half + 1, device=M.device)
+        rows = (cy[..., None, None] + off[:, None]).expand(B, N, VIS_PATCH, VIS_PATCH)
+        cols = (cx[..., None, None] + off[None, :]).expand(B, N, VIS_PATCH, VIS_PATCH)
+        bidx = torch.arange(B, device=M.device).view(B, 1, 1, 1).expand_as(rows)
+        patch = M[bidx, rows, cols].flatten(2)  # (B, N, 49)
+        p_sun = (1.0 - g.no_sun_prob)[:, None]
+        vis = (patch.mean(-1) * p_sun).clamp(0, 1)
+        lit = (patch.min(-1).values >= VIS_LIT) & g.has_sun[:, None]
+        shadow = (patch.max(-1).values <= VIS_SHADOW) | ~g.has_sun[:, None]
+        cls = [["lit" if lit[b, n] else "shadowed" if shadow[b, n] else "uncertain" for n in range(N)]
+               for b in range(B)]
+        return vis, cls
+
+    # ---------------------------------------------------------------- decoding (edits use these directly)
+    def _check_codes(self, z_sky: Tensor, z_sun: Tensor) -> tuple[Tensor, Tensor]:
+        check_shape(z_sky, ["B", 16], "sky_code")
+        check_shape(z_sun, [z_sky.shape[0], 45], "sun_code")
+        return (_finite(z_sky.to(self.device, torch.float32), "sky_code"),
+                _finite(z_sun.to(self.device, torch.float32), "sun_code"))
+
+    @torch.no_grad()
+    def decode_dome(self, z_sky: Tensor, z_sun: Tensor, sun_dir: Tensor | None, has_sun: Tensor | None = None) -> DomeParts:
+        """Sky dome from codes and a sun position: P_global = P_sky (1 - M_sun) + P_sun (SPEC §1).
+
+        Args:
+            z_sky: (B, 16).  z_sun: (B, 45).  sun_dir: (B, 3) toward the sun, or None for no sun.
+            has_sun: (B,) bool; None = every image with a given sun_dir has one. The sun decoder runs only for those.
+        """
+        z_sky, z_sun = self._check_codes(z_sky, z_sun)
+        B = z_sky.shape[0]
+        P_sky = inverse_tonemap(self.sky_decoder(z_sky).float())
+        P_sun = torch.zeros_like(P_sky)
+        M_sun = torch.zeros(B, 1, DOME_H, 128, device=self.device)
+        if sun_dir is not None:
+            check_shape(sun_dir, [B, 3], "sun_dir")
+            sun_dir = _finite(sun_dir.to(self.device, torch.float32), "sun_dir")
+            has = torch.ones(B, dtype=torch.bool, device=self.device) if has_sun is None else has_sun.to(self.device)
+            has = has & (sun_dir[:, 2] > -1e-6)
+            idx = has.nonzero().flatten()
+            if idx.numel():
+                M = sun_mask(sun_dir[idx])
+                M_sun[idx] = M
+                P_sun[idx] = inverse_tonemap(self.sun_decoder(z_sun[idx], M).float())
+        return DomeParts(P_sky=P_sky, P_sun=P_sun, M_sun=M_sun, P_global=P_sky * (1.0 - M_sun) + P_sun)
+
+    @torch.no_grad()
+    def render_local(self, z_local: Tensor, z_sky: Tensor, z_sun: Tensor, sun_dir: Tensor | None,
+                     has_sun: Tensor | None = None, sun_on: Tensor | None = None,
+                     dome: DomeParts | None = None) -> tuple[Tensor, Tensor]:
+        """Local panoramas from codes: pad(P_global)(1 - M_sil) + P_app M_sil (SPEC §1).
+
+        Args:
+            z_local: (N, 64).  z_sky: (N, 16).  z_sun: (N, 45).  sun_dir: (N, 3) or None.
+            has_sun: (N,) bool, whether the scene has a sun (M_cos and the decoded sun).
+            sun_on: (N,) bool, False drops the direct sun from that pixel's panorama (confidently shadowed).
+            dome: the decoded dome per pixel if already computed.
+
+        Returns:
+            (P_local (N, 3, 64, 128) linear HDR, M_sil (N, 1, 64, 128)).
+        """
+        check_shape(z_local, ["N", 64], "local_code")
+        N = z_local.shape[0]
+        z_local = _finite(z_local.to(self.device, torch.float32), "local_code")
+        z_sky, z_sun = self._check_codes(z_sky, z_sun)
+        check_shape(z_sky, [N, 16], "sky_code")
+        if dome is None:
+            dome = self.decode_dome(z_sky, z_sun, sun_dir, has_sun)
+        has = dome.M_sun.flatten(1).amax(1) > 0
+        if sun_dir is None:
+            sun_dir = torch.zeros(N, 3, device=self.device)
+        M_cos = cos_mask(sun_dir.to(self.device, torch.float32), present=has)
+        P_app = inverse_tonemap(self.appearance_renderer(z_local, z_sky, z_sun, M_cos).float())
+        M_sil = self.silhouette_decoder(z_local).float()
+        on = torch.ones(N, dtype=torch.bool, device=self.device) if sun_on is None else sun_on.to(self.device)
+        upper = dome.P_sky * (1.0 - dome.M_sun) + dome.P_sun * on.view(N, 1, 1, 1)
+        return compose_local(pad_dome(upper), P_app, M_sil), M_sil
+
+    @torch.no_grad()
+    def sun_light(self, z_sun: Tensor, sun_dir: Tensor, has_sun: Tensor | None = None,
+                  dome: DomeParts | None = None) -> Tensor:
+        """Irradiance (B, 3) of the decoded sun: sum over M_sun of max(P_sun - P_sky, 0) * Omega."""
+        if dome is None:
+            raise InputError("sun_light needs the decoded dome (call decode_dome first)")
+        om = solid_angle(DOME_H, device=self.device)
+        E = ((dome.P_sun - dome.P_sky).clamp_min(0.0) * dome.M_sun * om).sum(dim=(-2, -1))
+        if has_sun is not None:
+            E = E * has_sun.to(E.dtype)[:, None].to(E.device)
+        return E
+
+    # ---------------------------------------------------------------- convenience
+    @torch.no_grad()
+    def estimate(self, image: Tensor, xy_net: Tensor | None = None) -> dict:
+        """Everything for one batch: global lighting, dome, and (if pixels are given) local panoramas."""
+        f = self.encode(image)
+        g = self.global_lighting(f)
+        dome = self.decode_dome(g.z_sky, g.z_sun, g.sun_dir, g.has_sun)
+        out = {"features": f, "global": g, "dome": dome}
+        if xy_net is not None:
+            loc = self.local_lighting(f, xy_net)
+            B, N = loc.z_local.shape[:2]
+            rep = lambda t: t.repeat_interleave(N, dim=0)  # noqa: E731
+            dome_px = DomeParts(*(rep(t) for t in (dome.P_sky, dome.P_sun, dome.M_sun, dome.P_global)))
+            P, M_sil = self.render_local(loc.z_local.reshape(B * N, 64), rep(g.z_sky), rep(g.z_sun), rep(g.sun_dir),
+                                         rep(g.has_sun), loc.sun_on.reshape(B * N).to(self.device), dome=dome_px)
+            out.update(local=loc, P_local=P.reshape(B, N, 3, 64, 128), M_sil=M_sil.reshape(B, N, 1, 64, 128))
+        return out

@@ -1,0 +1,168 @@
+"""Sun position on the 8x32 grid (+ no-sun class), the fine mask M_sun, M_cos and the sun splat (SPEC §2.3)."""
+
+from __future__ import annotations
+
+import math
+
+import torch
+from torch import Tensor
+
+from model.lighting.frame import dir_to_elaz, elaz_to_dir
+from model.lighting.panorama import DOME_H, PANO_H, PANO_W, dir_to_pixel, pano_directions, solid_angle
+
+__all__ = ["SUN_ROWS", "SUN_COLS", "N_CELLS", "NO_SUN", "N_CLASSES", "cell_to_elaz", "elaz_to_cell",
+           "sun_class", "sun_mask", "cos_mask", "refine_sun", "top_k_cells", "splat_sun"]
+
+SUN_ROWS = 8
+"""Elevation bands of the coarse grid (band 0 at the zenith), 11.25 degrees each."""
+SUN_COLS = 32
+"""Azimuth bands of the coarse grid, 11.25 degrees each, band 0 starting at az = -180 deg."""
+N_CELLS = SUN_ROWS * SUN_COLS
+NO_SUN = N_CELLS
+"""Class index of 'no sun' (overcast, sun hidden or below the horizon)."""
+N_CLASSES = N_CELLS + 1
+_CELL = math.pi / 16  # 11.25 degrees
+
+
+def cell_to_elaz(idx: Tensor) -> tuple[Tensor, Tensor]:
+    """Centre (el, az) in radians of coarse cells given by class index 32*i + j (0..255).
+
+    Example:
+        >>> el, az = cell_to_elaz(torch.tensor([0, 255]))
+        >>> [round(math.degrees(v), 3) for v in (*el.tolist(), *az.tolist())]
+        [84.375, 5.625, -174.375, 174.375]
+    """
+    idx = torch.as_tensor(idx)
+    i = torch.div(idx, SUN_COLS, rounding_mode="floor")
+    j = idx - i * SUN_COLS
+    el = math.pi / 2 - (i.to(torch.float64) + 0.5) * _CELL
+    az = (j.to(torch.float64) + 0.5) * _CELL - math.pi
+    return el.float(), az.float()
+
+
+def elaz_to_cell(el: Tensor, az: Tensor) -> Tensor:
+    """Class index 32*i + j of the coarse cell containing (el, az) radians; el < 0 is clipped to band 7.
+
+    Azimuth wraps (any value is accepted).
+    """
+    el, az = torch.broadcast_tensors(torch.as_tensor(el, dtype=torch.float64), torch.as_tensor(az, dtype=torch.float64))
+    i = torch.floor((math.pi / 2 - el) / _CELL).long().clamp(0, SUN_ROWS - 1)
+    j = torch.floor((az + math.pi) / _CELL).long().remainder(SUN_COLS)
+    return i * SUN_COLS + j
+
+
+def sun_class(sun_dir: Tensor | None, sunny: Tensor | None = None) -> Tensor:
+    """257-way class label: cell of the sun direction, or NO_SUN where not sunny.
+
+    Args:
+        sun_dir: (B, 3) directions toward the sun.
+        sunny: (B,) bool; None = all sunny. Directions below the horizon count as no sun.
+    """
+    el, az = dir_to_elaz(sun_dir)
+    cls = elaz_to_cell(el, az)
+    ok = el > 0
+    if sunny is not None:
+        ok = ok & sunny.bool()
+    return torch.where(ok, cls, torch.full_like(cls, NO_SUN))
+
+
+def sun_mask(sun_dir: Tensor, present: Tensor | None = None, height: int = DOME_H) -> Tensor:
+    """Fine mask M_sun: an 8x8 patch of ones centred on the sun's dome pixel.
+
+    Convention:
+        rows [fy-4, fy+4) clipped to the grid, columns [fx-4, fx+4) wrapping in azimuth; all zeros where
+        ``present`` is False. ``height`` 32 gives the dome mask, 64 the same patch in a local-grid mask.
+
+    Args:
+        sun_dir: (B, 3) directions toward the sun.
+        present: (B,) bool, None = all present.
+
+    Returns:
+        (B, 1, height, 128) float mask.
+    """
+    B = sun_dir.shape[0]
+    fy, fx = dir_to_pixel(sun_dir, DOME_H)
+    rows = torch.arange(height, device=sun_dir.device)
+    cols = torch.arange(PANO_W, device=sun_dir.device)
+    dr = rows[None, :] - fy[:, None]  # (B, H)
+    dc = (cols[None, :] - fx[:, None] + PANO_W // 2).remainder(PANO_W) - PANO_W // 2  # signed, wrapped
+    mr = (dr >= -4) & (dr < 4)
+    mc = (dc >= -4) & (dc < 4)
+    m = (mr[:, :, None] & mc[:, None, :]).to(sun_dir.dtype if sun_dir.is_floating_point() else torch.float32)
+    if present is not None:
+        m = m * present.to(m.dtype).view(B, 1, 1)
+    return m[:, None]
+
+
+def cos_mask(sun_dir: Tensor, present: Tensor | None = None) -> Tensor:
+    """Cosine mask M_cos = clip(-d . s, 0, 1) on the 64x128 grid (zeros where ``present`` is False).
+
+    Returns:
+        (B, 1, 64, 128).
+    """
+    s = sun_dir / torch.linalg.vector_norm(sun_dir, dim=-1, keepdim=True).clamp_min(1e-12)
+    d = pano_directions(PANO_H, device=sun_dir.device, dtype=s.dtype)  # (64, 128, 3)
+    m = (-(d[None] * s[:, None, None, :]).sum(-1)).clamp(0.0, 1.0)
+    if present is not None:
+        m = m * present.to(m.dtype).view(-1, 1, 1)
+    return m[:, None]
+
+
+def refine_sun(probs: Tensor) -> tuple[Tensor, Tensor]:
+    """Sub-cell sun direction from a 257-way distribution.
+
+    The probability-weighted mean of the cell-centre directions of the argmax cell and its 8 neighbours
+    (azimuth wraps; elevation neighbours outside the grid are dropped), normalised. The no-sun class is
+    ignored here (the caller decides whether there is a sun).
+
+    Args:
+        probs: (B, 257) or (B, 256) probabilities (or non-negative weights).
+
+    Returns:
+        (direction (B, 3) unit, argmax cell index (B,)).
+    """
+    p = probs[:, :N_CELLS].reshape(-1, SUN_ROWS, SUN_COLS).to(torch.float32)
+    k = p.flatten(1).argmax(1)
+    i0, j0 = torch.div(k, SUN_COLS, rounding_mode="floor"), k % SUN_COLS
+    di = torch.tensor([-1, -1, -1, 0, 0, 0, 1, 1, 1], device=p.device)
+    dj = torch.tensor([-1, 0, 1, -1, 0, 1, -1, 0, 1], device=p.device)
+    ii = i0[:, None] + di[None]
+    jj = (j0[:, None] + dj[None]).remainder(SUN_COLS)
+    valid = (ii >= 0) & (ii < SUN_ROWS)
+    iic = ii.clamp(0, SUN_ROWS - 1)
+    w = p[torch.arange(p.shape[0], device=p.device)[:, None], iic, jj] * valid
+    w = torch.where(w.sum(1, keepdim=True) > 0, w, (di[None] == 0) & (dj[None] == 0)).to(torch.float32)
+    el, az = cell_to_elaz(iic * SUN_COLS + jj)
+    d = (elaz_to_dir(el, az) * w[..., None]).sum(1)
+    d = d / torch.linalg.vector_norm(d, dim=-1, keepdim=True).clamp_min(1e-12)
+    return d, k
+
+
+def top_k_cells(probs: Tensor, k: int = 3) -> tuple[Tensor, Tensor, Tensor]:
+    """The k most probable sun cells: (el (B,k), az (B,k) cell centres in radians, probability (B,k))."""
+    p, idx = probs[:, :N_CELLS].topk(k, dim=1)
+    el, az = cell_to_elaz(idx)
+    return el, az, p
+
+
+def splat_sun(pano: Tensor, sun_dir: Tensor, irradiance: Tensor) -> Tensor:
+    """Add the sun's energy E_sun / Omega_pixel to the pixel containing the sun (SPEC §2.5).
+
+    Args:
+        pano: (B, 3, H, 128) linear HDR, H = 64 or 32 (not modified in place).
+        sun_dir: (B, 3) directions toward the sun.
+        irradiance: (B, 3) sun irradiance (normal incidence) times its visibility; zeros add nothing.
+
+    Returns:
+        (B, 3, H, 128).
+    """
+    H = pano.shape[-2]
+    row, col = dir_to_pixel(sun_dir, H)
+    el, _ = dir_to_elaz(sun_dir)
+    om = solid_angle(H, device=pano.device, dtype=pano.dtype)[row, col]  # (B,)
+    add = irradiance.to(pano.dtype) / om[:, None]
+    add = torch.where((el[:, None] > -math.pi / 2) & ((H == PANO_H) | (el[:, None] >= 0)), add, torch.zeros_like(add))
+    out = pano.clone()
+    b = torch.arange(pano.shape[0], device=pano.device)
+    out[b, :, row, col] += add
+    return out
