@@ -1,0 +1,218 @@
+"""``python -m model.train``: the three-stage pipeline, resumable, one run directory under $URBANLIGHT_HOME/runs.
+
+    python -m model.train stage1 --run small-v1 --preset small --domes DIR [--data DIR] [--steps N]
+    python -m model.train stage2 --run small-v1 --data DIR
+    python -m model.train stage3 --run small-v1 --data DIR
+    python -m model.train all    --run small-v1 --preset small --domes DIR --data DIR
+    python -m model.train export --run small-v1 --out model/weights/urbanlight-small.pt
+
+Each stage starts from the run's ``model.pt`` (a SPEC §6 checkpoint that accumulates the stages' networks and,
+in ``meta.stages``, their steps, wall time and samples/s) and resumes from its ``{stage}.state.pt``.
+``--dry-run`` runs 2 steps on whatever data is given (or on random tensors) to check a single pass.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from model.facade import LightingModel
+from model.nets import build_info_encoders
+from model.runtime import cpu_info
+from model.train import stages as S
+from model.train.config import stage_config, to_dict
+from model.train.data import DomeSource, pack
+from model.train.loop import dist_setup, is_main, train_loop
+from model.train.paths import runs_dir
+
+__all__ = ["main"]
+
+
+def _overrides(args) -> dict:
+    o = {}
+    for k in ("steps", "batch", "lr", "precision", "ckpt_minutes", "seed"):
+        v = getattr(args, k, None)
+        if v is not None:
+            o[k] = v
+    if args.dry_run:
+        o.update(steps=2, batch=min(o.get("batch", 4), 4), log_every=1)
+    for kv in args.set or []:
+        k, _, v = kv.partition("=")
+        o[k] = json.loads(v)
+    return o
+
+
+def _load_run_model(run: Path, preset: str | None, seed: int) -> LightingModel:
+    path = run / "model.pt"
+    if path.exists():
+        m = LightingModel.load(path)
+        if preset and m.preset != preset:
+            raise SystemExit(f"{path} holds preset {m.preset!r}, not {preset!r}; use another --run")
+        return m
+    if not preset:
+        raise SystemExit(f"{path} does not exist: start with stage1 and --preset")
+    m = LightingModel.build(preset, seed=seed)
+    m.meta = {"name": f"urbanlight-{preset}", "preset": preset, "stages": {}}
+    return m
+
+
+def _save_run_model(m: LightingModel, run: Path, stage: str, summary: dict, extra: dict) -> None:
+    if not is_main():
+        return
+    m.meta.setdefault("stages", {})[stage] = {**summary, **extra}
+    m.meta["random_weights"] = False
+    m.meta["machine"] = cpu_info()["model"]
+    m.save(run / "model.pt")
+
+
+def _stage_done(m: LightingModel, stage: str, steps: int) -> bool:
+    st = m.meta.get("stages", {}).get(stage, {})
+    return bool(st.get("done")) and st.get("steps", 0) >= steps
+
+
+def _data_seeds(data) -> dict:
+    return {"dir": str(data.root), "n": len(data), "first": data.names[0], "last": data.names[-1]}
+
+
+def cmd_stage1(args, m: LightingModel, run: Path) -> None:
+    cfg = stage_config("stage1", **_overrides(args))
+    packed = pack(Path(args.data)) if args.data else None
+    domes = DomeSource(Path(args.domes) if args.domes else None, packed)
+    info = build_info_encoders(m.cfg)
+    mod = S.Stage1(m, info, cfg)
+    for p in mod.parameters():
+        p.requires_grad_(True)
+    main_params = [p for n, p in mod.named_parameters() if not n.startswith(("sky_info", "sun_info"))]
+    info_params = [p for n, p in mod.named_parameters() if n.startswith(("sky_info", "sun_info"))]
+    groups = [{"params": main_params}, {"params": info_params, "lr": cfg.lr * cfg.info_lr_mult}]
+
+    def batch_fn(g):
+        idx = torch.randint(len(domes), (cfg.batch,), generator=g).numpy()
+        return S.stage1_batch(domes.batch(idx), cfg, g)
+
+    extra = {"config": to_dict(cfg), "domes": len(domes), "dome_dir": args.domes}
+    summary = train_loop("stage1", mod, groups, batch_fn, cfg, run, args.device,
+                         on_checkpoint=lambda step, s: _save_run_model(m, run, "stage1", s, extra))
+    _save_run_model(m, run, "stage1", summary, {**extra, "done": True})
+
+
+def _codes(m: LightingModel, run: Path, data, stage: str) -> dict:
+    """Code labels for ``data``, cached per (stage weights, dataset)."""
+    key = f"{data.names[0]}-{data.names[-1]}-{len(data)}"
+    path = run / f"codes_{key}.pt"
+    stamp = json.dumps(m.meta.get("stages", {}).get(stage, {}).get("steps"))
+    if path.exists():
+        c = torch.load(path, weights_only=True)
+        if c.get("stamp") == stamp and (stage == "stage1" or "z_local" in c):
+            return c
+    sky_clip = m.meta.get("stages", {}).get("stage1", {}).get("config", {}).get("sky_clip", 1.0)
+    c = S.extract_global_codes(m, data, sky_clip=sky_clip)
+    if "stage2" in m.meta.get("stages", {}):
+        local_clip = m.meta["stages"]["stage2"].get("config", {}).get("local_clip", 4.0)
+        c["z_local"] = S.extract_local_codes(m, data, local_clip=local_clip)
+    c["stamp"] = stamp
+    if is_main():
+        torch.save(c, path)
+    return c
+
+
+def cmd_stage2(args, m: LightingModel, run: Path) -> None:
+    if "stage1" not in m.meta.get("stages", {}):
+        raise SystemExit("stage2 needs the stage-1 networks: run stage1 first")
+    cfg = stage_config("stage2", **_overrides(args))
+    data = pack(Path(args.data))
+    groups = data.pair_groups()
+    if not groups:
+        raise SystemExit(f"{args.data}: no scene rendered under two lightings (pairs needed for stage 2)")
+    sky_clip = m.meta["stages"]["stage1"].get("config", {}).get("sky_clip", 1.0)
+    mod = S.Stage2(m, cfg, sky_clip=sky_clip)
+    for p in mod.parameters():
+        p.requires_grad_(True)
+    extra = {"config": to_dict(cfg), "data": _data_seeds(data), "pairs": len(groups)}
+    summary = train_loop("stage2", mod, [{"params": list(mod.parameters())}],
+                         lambda g: S.stage2_batch(data, groups, cfg, g), cfg, run, args.device,
+                         on_checkpoint=lambda step, s: _save_run_model(m, run, "stage2", s, extra))
+    _save_run_model(m, run, "stage2", summary, {**extra, "done": True})
+
+
+def cmd_stage3(args, m: LightingModel, run: Path) -> None:
+    if "stage2" not in m.meta.get("stages", {}):
+        raise SystemExit("stage3 needs the stage-1 and stage-2 networks: run stage1 and stage2 first")
+    cfg = stage_config("stage3", **_overrides(args))
+    data = pack(Path(args.data))
+    codes = _codes(m, run, data, "stage2")
+    st = m.meta["stages"]
+    mod = S.Stage3(m, cfg, sky_clip=st["stage1"].get("config", {}).get("sky_clip", 1.0),
+                   local_clip=st["stage2"].get("config", {}).get("local_clip", 4.0))
+    for p in mod.parameters():
+        p.requires_grad_(True)
+    extra = {"config": to_dict(cfg), "data": _data_seeds(data)}
+    summary = train_loop("stage3", mod, [{"params": list(mod.parameters())}],
+                         lambda g: S.stage3_batch(data, codes, cfg, g), cfg, run, args.device,
+                         on_checkpoint=lambda step, s: _save_run_model(m, run, "stage3", s, extra))
+    _save_run_model(m, run, "stage3", summary, {**extra, "done": True})
+
+
+def cmd_export(args, run: Path) -> None:
+    m = LightingModel.load(run / "model.pt")
+    out = Path(args.out)
+    m.meta["exported_at"] = time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())
+    m.save(out)
+    card = {"name": out.stem, "preset": m.preset, "stages": m.meta.get("stages", {}),
+            "machine": m.meta.get("machine"), "params": sum(p.numel() for p in m.parameters())}
+    if args.metrics:
+        card["heldout_metrics"] = json.loads(Path(args.metrics).read_text())
+    out.with_suffix(".json").write_text(json.dumps(card, indent=2) + "\n")
+    print(f"wrote {out} ({out.stat().st_size / 1e6:.1f} MB) and {out.with_suffix('.json')}")
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m model.train", description=__doc__,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    sub = ap.add_subparsers(dest="cmd", required=True)
+    for name in ("stage1", "stage2", "stage3", "all", "export"):
+        p = sub.add_parser(name)
+        p.add_argument("--run", required=True, help="run name under $URBANLIGHT_HOME/runs (or a path)")
+        if name == "export":
+            p.add_argument("--out", required=True)
+            p.add_argument("--metrics", help="held-out metrics JSON (python -m model.eval) for the model card")
+            continue
+        p.add_argument("--preset", help="model preset (needed when the run is new)")
+        p.add_argument("--data", help="scene dataset directory (sample layout of SPEC §3)")
+        p.add_argument("--domes", help="directory of sky-dome npz shards (stage 1)")
+        p.add_argument("--steps", type=int)
+        p.add_argument("--batch", type=int)
+        p.add_argument("--lr", type=float)
+        p.add_argument("--seed", type=int)
+        p.add_argument("--precision", choices=["auto", "fp32", "bf16"])
+        p.add_argument("--ckpt-minutes", type=float, dest="ckpt_minutes")
+        p.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
+        p.add_argument("--threads", type=int, help="torch threads (default: all cores)")
+        p.add_argument("--set", action="append", help="stage setting KEY=JSON_VALUE, e.g. --set w_pos=2.0")
+        p.add_argument("--dry-run", action="store_true", help="2 steps, to check a single pass")
+    args = ap.parse_args(argv)
+    run = Path(args.run) if ("/" in args.run) else runs_dir(args.run)
+    if args.cmd == "export":
+        cmd_export(args, run)
+        return 0
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    dist_setup(args.device)
+    m = _load_run_model(run, args.preset, args.seed or 0)
+    todo = ["stage1", "stage2", "stage3"] if args.cmd == "all" else [args.cmd]
+    for stage in todo:
+        if args.cmd == "all" and _stage_done(m, stage, stage_config(stage, **_overrides(args)).steps):
+            continue
+        {"stage1": cmd_stage1, "stage2": cmd_stage2, "stage3": cmd_stage3}[stage](argparse.Namespace(**{**vars(args), "cmd": stage}), m, run)
+        m = LightingModel.load(run / "model.pt") if (run / "model.pt").exists() else m
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,113 @@
+"""Training-stage configs: steps, optimiser and loss coefficients (defaults: reference notes §4, re-derived
+for SPEC §2.5's units where they depended on the original's x4 scale and [0, 2000] clamp)."""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, fields, replace
+
+__all__ = ["Stage1Config", "Stage2Config", "Stage3Config", "STAGE_CONFIGS", "stage_config"]
+
+
+@dataclass(frozen=True)
+class _Common:
+    steps: int = 20000
+    """Optimiser steps of the stage."""
+    batch: int = 16
+    """Samples per step (per process under torchrun)."""
+    lr: float = 2e-4
+    """Adam learning rate; cosine-decayed to lr_final_frac * lr over the steps."""
+    lr_final_frac: float = 0.05
+    weight_decay: float = 0.0
+    ckpt_minutes: float = 5.0
+    """Write a resumable training checkpoint at least this often."""
+    log_every: int = 10
+    seed: int = 0
+    precision: str = "auto"
+    """"fp32", "bf16" (autocast) or "auto" (bf16 only where the CPU has AMX or on CUDA; see model.runtime)."""
+
+
+@dataclass(frozen=True)
+class Stage1Config(_Common):
+    """Global autoencoder on sky domes (reference notes §4.1)."""
+
+    lr: float = 2e-4
+    info_lr_mult: float = 5.0
+    """The info encoders E'_sky, E'_sun train at lr x 5 (original)."""
+    distort_p: float = 0.5
+    sky_clip: float = 1.0
+    """E_sky sees and D_sky reconstructs min(H, sky_clip): the sky with the sun clipped off (original: 1)."""
+    w_sky: float = 10.0
+    """L1 in log space between D_sky and the clipped sky, outside the sun mask."""
+    w_sun: float = 10.0
+    """L1 in log space between D_sun and the dome inside the sun mask."""
+    w_hdr: float = 10.0
+    """L1 in log space of the composite dome (replaces the original's linear L1, dominated by the sun pixel)."""
+    w_energy: float = 1.0
+    """|log(1+E_pred) - log(1+E_true)| of the sun's integrated energy (sunny domes): the sun's brightness."""
+    w_sun_out: float = 1.0
+    """L2 of D_sun outside the sun mask (the paper's L_sun)."""
+    w_info: float = 0.1
+    """L2 code consistency through the info encoders (each of sky and sun)."""
+
+
+@dataclass(frozen=True)
+class Stage2Config(_Common):
+    """Local autoencoder on probe pairs (reference notes §4.2)."""
+
+    steps: int = 8000
+    batch: int = 16
+    """Probes per step: batch/2 pairs (same scene and pixel, two lightings)."""
+    lr: float = 2e-4
+    rotate_p: float = 0.6
+    """Probability of a random azimuth roll of the batch (paper 0.6, original command 0.8)."""
+    distort_p: float = 0.5
+    local_clip: float = 4.0
+    """Local content (silhouette pixels) is clipped to this before the log map, for the encoder and the target."""
+    w_app: float = 1.0
+    w_app_l2: float = 1.0
+    w_sil: float = 0.05
+    w_sil_l2: float = 0.05
+    w_id: float = 0.1
+    w_cross: float = 0.5
+    w_cross_l2: float = 0.5
+
+
+@dataclass(frozen=True)
+class Stage3Config(_Common):
+    """The estimator on photos, code labels and panoramas (reference notes §4.3)."""
+
+    steps: int = 30000
+    batch: int = 8
+    lr: float = 4e-4
+    w_vis: float = 2.0
+    w_pos: float = 1.0
+    """Softmax cross-entropy over 257 classes (256 cells + no sun)."""
+    w_sky_code: float = 1.0
+    w_sun_code: float = 2.0
+    w_local_code: float = 1.0
+    w_pano_sky: float = 0.5
+    w_pano_sun: float = 0.5
+    w_pano_app: float = 2.0
+    w_pano_sil: float = 0.5
+    pano_probes: int = 2
+    """Probes per image that go through the frozen renderer for L_pano (all probes get L_code)."""
+    predicted_codes_p: float = 0.5
+    """Fraction of the batch whose renderer input uses the predicted global codes and sun (exposure bias)."""
+    photo_aug_p: float = 0.8
+    """Probability of a camera-pipeline perturbation of the input photo (tone curve, WB, noise, JPEG-like blur)."""
+
+
+STAGE_CONFIGS = {"stage1": Stage1Config, "stage2": Stage2Config, "stage3": Stage3Config}
+
+
+def stage_config(stage: str, **overrides) -> _Common:
+    cls = STAGE_CONFIGS[stage]
+    names = {f.name for f in fields(cls)}
+    bad = sorted(set(overrides) - names)
+    if bad:
+        raise ValueError(f"{stage}: unknown settings {bad}; valid: {sorted(names)}")
+    return replace(cls(), **overrides)
+
+
+def to_dict(cfg) -> dict:
+    return asdict(cfg)

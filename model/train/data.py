@@ -1,0 +1,194 @@
+"""Training data: the sample layout of SPEC §3 packed into memory-mapped arrays, and dome shards for stage 1.
+
+A dataset directory holds one sub-directory per sample (``image.png``, ``sky.exr``, ``local_{i}.exr``,
+``local_{i}_mask.png``, ``visibility.png``, ``meta.json``). :func:`pack` converts the finished samples into a
+cache of flat arrays (float16 HDR clipped to H_MAX, uint8 images and masks) so that a training step reads
+memory, not files; it is rebuilt when the set of finished samples changes.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+from PIL import Image
+
+from model.exr import read_exr
+from model.lighting.frame import elaz_to_dir
+from model.lighting.tonemap import H_MAX
+
+__all__ = ["list_samples", "read_meta", "PackedDataset", "pack", "DomeSource", "N_PROBES"]
+
+N_PROBES = 4
+"""Probes per sample used in training (the generator writes at least 4)."""
+F16_MAX = min(H_MAX, 65000.0)
+
+
+def read_meta(d: Path) -> dict:
+    return json.loads((Path(d) / "meta.json").read_text())
+
+
+def list_samples(root: Path) -> list[Path]:
+    """Finished sample directories (those with a meta.json), sorted by name."""
+    root = Path(root)
+    if not root.is_dir():
+        return []
+    return sorted(p.parent for p in root.glob("*/meta.json"))
+
+
+def sun_dir_from_meta(meta: dict) -> np.ndarray:
+    s = meta.get("sun")
+    if not meta.get("sunny") or not s:
+        return np.array([0.0, 0.0, 1.0], dtype=np.float32)
+    d = elaz_to_dir(torch.tensor(math.radians(s["elevation_deg"])), torch.tensor(math.radians(s["azimuth_deg"])))
+    return d.numpy().astype(np.float32)
+
+
+def _f16(x: np.ndarray) -> np.ndarray:
+    return np.clip(np.nan_to_num(x, nan=0.0), 0.0, F16_MAX).astype(np.float16)
+
+
+@dataclass
+class PackedDataset:
+    """Memory-mapped arrays of a packed dataset (channels last as stored; see :meth:`batch`)."""
+
+    root: Path
+    names: list[str]
+    image: np.ndarray  # (N, 240, 320, 3) uint8
+    sky: np.ndarray  # (N, 32, 128, 3) float16
+    local: np.ndarray  # (N, P, 64, 128, 3) float16
+    mask: np.ndarray  # (N, P, 64, 128) uint8 (0/1)
+    vis: np.ndarray  # (N, 240, 320) uint8 (0/1)
+    pixels: np.ndarray  # (N, P, 2) int
+    pixel_vis: np.ndarray  # (N, P) bool
+    sun_dir: np.ndarray  # (N, 3)
+    sunny: np.ndarray  # (N,) bool
+    scene_id: np.ndarray  # (N,) int64
+    exposure: np.ndarray  # (N,)
+
+    def __len__(self) -> int:
+        return len(self.names)
+
+    def pair_groups(self) -> list[list[int]]:
+        """Indices of samples sharing a scene (the same pixels under different lightings), groups of size >= 2."""
+        groups: dict[int, list[int]] = {}
+        for i, s in enumerate(self.scene_id.tolist()):
+            groups.setdefault(int(s), []).append(i)
+        return [g for g in groups.values() if len(g) >= 2]
+
+    def batch(self, idx, device="cpu") -> dict[str, torch.Tensor]:
+        """Tensors for sample indices ``idx`` (channels first, float32)."""
+        idx = np.asarray(idx)
+        order = np.argsort(idx)
+        inv = np.argsort(order)
+        sidx = idx[order]  # memmaps prefer sorted access
+
+        def take(a, dtype=torch.float32):
+            return torch.from_numpy(np.ascontiguousarray(a[sidx][inv])).to(device=device, dtype=dtype)
+
+        out = {
+            "image": take(self.image).permute(0, 3, 1, 2) / 255.0,
+            "sky": take(self.sky).permute(0, 3, 1, 2),
+            "local": take(self.local).permute(0, 1, 4, 2, 3),
+            "mask": take(self.mask)[:, :, None],
+            "vis": take(self.vis)[:, None],
+            "pixels": take(self.pixels),
+            "pixel_vis": take(self.pixel_vis),
+            "sun_dir": take(self.sun_dir),
+            "sunny": take(self.sunny, torch.bool),
+            "index": torch.from_numpy(idx.astype(np.int64)),
+        }
+        return out
+
+
+def _pack_key(names: list[str]) -> str:
+    return hashlib.sha256("\n".join(names).encode()).hexdigest()[:16]
+
+
+def pack(root: Path, cache: Path | None = None, limit: int | None = None, progress: bool = True) -> PackedDataset:
+    """Pack the finished samples of ``root`` into ``cache`` (default ``root/.packed``) and memory-map them."""
+    root = Path(root)
+    dirs = list_samples(root)
+    if limit:
+        dirs = dirs[:limit]
+    if not dirs:
+        raise FileNotFoundError(f"{root}: no finished samples (no */meta.json)")
+    names = [d.name for d in dirs]
+    cache = Path(cache or root / ".packed") / _pack_key(names)
+    done = cache / "done.json"
+    N, P = len(dirs), N_PROBES
+    shapes = {"image": ((N, 240, 320, 3), np.uint8), "sky": ((N, 32, 128, 3), np.float16),
+              "local": ((N, P, 64, 128, 3), np.float16), "mask": ((N, P, 64, 128), np.uint8),
+              "vis": ((N, 240, 320), np.uint8)}
+    if not done.exists():
+        cache.mkdir(parents=True, exist_ok=True)
+        arrs = {k: np.lib.format.open_memmap(cache / f"{k}.npy", mode="w+", dtype=dt, shape=sh)
+                for k, (sh, dt) in shapes.items()}
+        small = {"pixels": np.zeros((N, P, 2), np.int64), "pixel_vis": np.zeros((N, P), bool),
+                 "sun_dir": np.zeros((N, 3), np.float32), "sunny": np.zeros(N, bool),
+                 "scene_id": np.zeros(N, np.int64), "exposure": np.zeros(N, np.float32)}
+        it = dirs
+        if progress:
+            from tqdm import tqdm
+
+            it = tqdm(dirs, desc=f"pack {root.name}", unit="sample")
+        for i, d in enumerate(it):
+            m = read_meta(d)
+            arrs["image"][i] = np.asarray(Image.open(d / "image.png").convert("RGB"))
+            arrs["sky"][i] = _f16(read_exr(d / "sky.exr"))
+            for j in range(P):
+                arrs["local"][i, j] = _f16(read_exr(d / f"local_{j}.exr"))
+                mp = d / f"local_{j}_mask.png"
+                arrs["mask"][i, j] = (np.asarray(Image.open(mp).convert("L")) > 127) if mp.exists() else 0
+            vp = d / "visibility.png"
+            arrs["vis"][i] = (np.asarray(Image.open(vp).convert("L")) > 127) if vp.exists() else 0
+            small["pixels"][i] = np.asarray(m["pixels"][:P], dtype=np.int64)
+            small["pixel_vis"][i] = np.asarray(m.get("pixel_sun_visible", [False] * P)[:P], dtype=bool)
+            small["sun_dir"][i] = sun_dir_from_meta(m)
+            small["sunny"][i] = bool(m.get("sunny"))
+            small["scene_id"][i] = int(m.get("scene_id", i))
+            small["exposure"][i] = float(m.get("exposure_k", 1.0))
+        for a in arrs.values():
+            a.flush()
+        np.savez(cache / "small.npz", **small)
+        done.write_text(json.dumps({"root": str(root), "names": names}))
+    small = np.load(cache / "small.npz")
+    mm = {k: np.load(cache / f"{k}.npy", mmap_mode="r") for k in shapes}
+    return PackedDataset(root=root, names=names, **mm, **{k: small[k] for k in small.files})
+
+
+class DomeSource:
+    """Sky domes for stage 1: npz shards written by ``python -m model.synth domes`` (``dome`` (N,3,32,128),
+    ``sun_dir`` (N,3), ``sunny`` (N,)), optionally mixed with the sky domes of scene samples."""
+
+    def __init__(self, shard_dir: Path | None = None, packed: PackedDataset | None = None):
+        domes, dirs, sunny = [], [], []
+        if shard_dir is not None and Path(shard_dir).is_dir():
+            for f in sorted(Path(shard_dir).glob("*.npz")):
+                z = np.load(f)
+                domes.append(_f16(z["dome"]))
+                dirs.append(z["sun_dir"].astype(np.float32))
+                sunny.append(z["sunny"].astype(bool))
+        if packed is not None:
+            domes.append(np.ascontiguousarray(packed.sky).transpose(0, 3, 1, 2))
+            dirs.append(packed.sun_dir)
+            sunny.append(packed.sunny)
+        if not domes:
+            raise FileNotFoundError(f"no sky domes: no *.npz shards in {shard_dir} and no packed scene data")
+        self.dome = np.concatenate(domes)
+        self.sun_dir = np.concatenate(dirs)
+        self.sunny = np.concatenate(sunny)
+
+    def __len__(self) -> int:
+        return len(self.dome)
+
+    def batch(self, idx, device="cpu") -> dict[str, torch.Tensor]:
+        idx = np.asarray(idx)
+        return {"dome": torch.from_numpy(self.dome[idx].astype(np.float32)).to(device),
+                "sun_dir": torch.from_numpy(self.sun_dir[idx]).to(device),
+                "sunny": torch.from_numpy(self.sunny[idx]).to(device)}

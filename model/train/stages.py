@@ -1,0 +1,219 @@
+"""The three training stages (paper §7.2) as loss modules, plus code extraction between them.
+
+Each stage is an ``nn.Module`` whose ``forward(batch)`` returns a dict of weighted loss terms with the sum under
+"total" (so ``torch.nn.parallel.DistributedDataParallel`` can wrap it); the loop lives in ``model.train.loop``.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import torch
+from torch import Tensor, nn
+
+from model.facade import LightingModel
+from model.lighting.panorama import PANO_W, roll_azimuth
+from model.lighting.sun import cos_mask, sun_class, sun_mask
+from model.lighting.tonemap import inverse_tonemap, tonemap
+from model.train.augment import camera_shift, maybe_distort, rotate_dir_z
+from model.train.config import Stage1Config, Stage2Config, Stage3Config
+from model.train.data import PackedDataset
+from model.train.losses import code_l2, log_energy_loss, masked_l1, masked_l2, sun_energy, sun_position_ce
+
+__all__ = ["Stage1", "Stage2", "Stage3", "extract_global_codes", "extract_local_codes", "clip_local"]
+
+
+def clip_local(L: Tensor, S: Tensor, clip: float) -> Tensor:
+    """Local panorama with its local-content pixels (S = 1) clipped to ``clip``; visible sky keeps full HDR."""
+    return L * (1 - S) + L.clamp_max(clip) * S
+
+
+class Stage1(nn.Module):
+    """Global autoencoder: E_sky, E_sun, D_sky, D_sun and the info encoders E'_sky, E'_sun."""
+
+    def __init__(self, m: LightingModel, info: dict[str, nn.Module], cfg: Stage1Config):
+        super().__init__()
+        self.cfg = cfg
+        self.sky_encoder, self.sun_encoder = m.sky_encoder, m.sun_encoder
+        self.sky_decoder, self.sun_decoder = m.sky_decoder, m.sun_decoder
+        self.sky_info, self.sun_info = info["sky_info_encoder"], info["sun_info_encoder"]
+
+    def forward(self, H: Tensor, sun_dir: Tensor, sunny: Tensor) -> dict[str, Tensor]:
+        c = self.cfg
+        M = sun_mask(sun_dir, present=sunny)
+        T = tonemap(H)
+        T_sky = tonemap(H.clamp_max(c.sky_clip))
+        z_sky, z_sun = self.sky_encoder(T_sky), self.sun_encoder(T)
+        s, u = self.sky_decoder(z_sky), self.sun_decoder(z_sun, M)
+        P_sky, P_sun = inverse_tonemap(s), inverse_tonemap(u)
+        H_hat = P_sky * (1 - M) + P_sun
+        w = sunny.float()
+        E_true = sun_energy(H, M, background=None)
+        E_pred = sun_energy(P_sun, M)
+        losses = {
+            "sky": c.w_sky * masked_l1(s, T_sky, 1 - M),
+            "sun": c.w_sun * masked_l1(u, T, M),
+            "hdr": c.w_hdr * masked_l1(tonemap(H_hat), T),
+            "energy": c.w_energy * log_energy_loss(E_pred, E_true, w),
+            "sun_out": c.w_sun_out * masked_l2(u, torch.zeros_like(u), 1 - M),
+            "info_sky": c.w_info * ((z_sky - self.sky_info(s.detach().clamp_min(0))) ** 2).mean(),
+            "info_sun": c.w_info * ((z_sun - self.sun_info(u.detach().clamp_min(0))) ** 2).mean(),
+        }
+        losses["total"] = sum(losses.values())
+        return losses
+
+
+def stage1_batch(batch: dict, cfg: Stage1Config, g: torch.Generator) -> tuple[Tensor, Tensor, Tensor]:
+    H = batch["dome"].clamp_min(0)
+    (H,) = maybe_distort([H], cfg.distort_p, g)
+    return H, batch["sun_dir"], batch["sunny"]
+
+
+class Stage2(nn.Module):
+    """Local autoencoder: E_local, D_sil, R_app, with frozen E_sky, E_sun."""
+
+    def __init__(self, m: LightingModel, cfg: Stage2Config, sky_clip: float = 1.0):
+        super().__init__()
+        self.cfg, self.sky_clip = cfg, sky_clip
+        self.local_encoder, self.silhouette_decoder, self.appearance_renderer = (
+            m.local_encoder, m.silhouette_decoder, m.appearance_renderer)
+        self._frozen = [m.sky_encoder, m.sun_encoder]  # a list: not registered as submodules (not trained, not synced)
+
+    def forward(self, G: Tensor, L: Tensor, S: Tensor, sun_dir: Tensor, sunny: Tensor) -> dict[str, Tensor]:
+        """G (B,3,32,128), L (B,3,64,128), S (B,1,64,128), sun_dir (B,3), sunny (B,); items 2i, 2i+1 are a pair."""
+        c = self.cfg
+        with torch.no_grad():
+            z_sky = self._frozen[0](tonemap(G.clamp_max(self.sky_clip)))
+            z_sun = self._frozen[1](tonemap(G))
+        M_cos = cos_mask(sun_dir, present=sunny)
+        T_L = tonemap(clip_local(L, S, c.local_clip))
+        z_l = self.local_encoder(T_L)
+        A = self.appearance_renderer(z_l, z_sky, z_sun, M_cos)
+        S_hat = self.silhouette_decoder(z_l)
+        z_swap = z_l.view(-1, 2, z_l.shape[-1]).flip(1).reshape_as(z_l)
+        A_x = self.appearance_renderer(z_swap, z_sky, z_sun, M_cos)
+        losses = {
+            "app": c.w_app * masked_l1(A, T_L, S) + c.w_app_l2 * masked_l2(A, T_L, S),
+            "sil": c.w_sil * masked_l1(S_hat, S) + c.w_sil_l2 * masked_l2(S_hat, S),
+            "id": c.w_id * ((z_l[0::2] - z_l[1::2]) ** 2).mean(),
+            "cross": c.w_cross * masked_l1(A_x, T_L, S) + c.w_cross_l2 * masked_l2(A_x, T_L, S),
+        }
+        losses["total"] = sum(losses.values())
+        return losses
+
+
+def stage2_batch(data: PackedDataset, groups: list[list[int]], cfg: Stage2Config, g: torch.Generator):
+    """batch/2 pairs: two lightings of the same scene, the same probe; rotation and distortion applied."""
+    n_pairs = max(1, cfg.batch // 2)
+    gi = torch.randint(len(groups), (n_pairs,), generator=g).tolist()
+    idx, probes = [], []
+    for k in gi:
+        grp = groups[k]
+        perm = torch.randperm(len(grp), generator=g)[:2].tolist()
+        j = int(torch.randint(data.local.shape[1], (1,), generator=g))
+        idx += [grp[perm[0]], grp[perm[1]]]
+        probes += [j, j]
+    b = data.batch(idx)
+    ar = torch.arange(len(idx))
+    G, L, S = b["sky"], b["local"][ar, probes], b["mask"][ar, probes]
+    sun_dir, sunny = b["sun_dir"], b["sunny"]
+    if torch.rand((), generator=g).item() < cfg.rotate_p:
+        k = int(torch.randint(-63, 64, (1,), generator=g))
+        G, L, S = roll_azimuth(G, k), roll_azimuth(L, k), roll_azimuth(S, k)
+        sun_dir = rotate_dir_z(sun_dir, k * 2 * math.pi / PANO_W)
+    G, L = maybe_distort([G, L], cfg.distort_p, g)
+    return G, L, S, sun_dir, sunny
+
+
+class Stage3(nn.Module):
+    """The estimator: backbone and heads, trained on code labels and through the frozen decoders."""
+
+    def __init__(self, m: LightingModel, cfg: Stage3Config, sky_clip: float = 1.0, local_clip: float = 4.0):
+        super().__init__()
+        self.cfg, self.sky_clip, self.local_clip = cfg, sky_clip, local_clip
+        self.estimator = m.estimator
+        self._frozen = {"sky": m.sky_decoder, "sun": m.sun_decoder, "app": m.appearance_renderer,
+                        "sil": m.silhouette_decoder}
+
+    def forward(self, b: dict[str, Tensor], g_pred_mask: Tensor) -> dict[str, Tensor]:
+        c, est, fz = self.cfg, self.estimator, self._frozen
+        image, sunny, sun_dir = b["image"], b["sunny"], b["sun_dir"]
+        B, P = b["pixels"].shape[:2]
+        F_global = est.forward_features(image)
+        M_vis = est.visibility(F_global)
+        z_sky, z_sun, logits = est.global_codes(F_global)
+        z_local = est.local_codes(est.local_features(F_global), b["pixels"].float())
+        target_cls = sun_class(sun_dir, sunny)
+        w = sunny.float()
+        losses = {
+            "vis": c.w_vis * ((M_vis.float() - b["vis"]) ** 2).mean(),
+            "pos": c.w_pos * sun_position_ce(logits, target_cls),
+            "sky_code": c.w_sky_code * code_l2(z_sky, b["z_sky"]),
+            "sun_code": c.w_sun_code * code_l2(z_sun, b["z_sun"], w),
+            "local_code": c.w_local_code * code_l2(z_local, b["z_local"]),
+        }
+        # L_pano through the frozen decoders (gradients reach the codes, not the decoders)
+        G = b["sky"]
+        M = sun_mask(sun_dir, present=sunny)
+        losses["pano_sky"] = c.w_pano_sky * masked_l1(fz["sky"](z_sky), tonemap(G.clamp_max(self.sky_clip)))
+        losses["pano_sun"] = c.w_pano_sun * masked_l1(fz["sun"](z_sun, M), tonemap(G), M)
+        n = min(c.pano_probes, P)
+        zl = z_local[:, :n].reshape(B * n, -1)
+        rep = lambda t: t.repeat_interleave(n, dim=0)  # noqa: E731
+        # exposure bias: part of the batch renders with its own predicted global codes and predicted sun
+        use_pred = rep(g_pred_mask.to(image.device))
+        with torch.no_grad():
+            probs = torch.softmax(logits.float(), 1)
+            from model.lighting.sun import refine_sun
+
+            d_pred, _ = refine_sun(probs)
+            has_pred = probs[:, -1] < 0.5
+        zs = torch.where(use_pred[:, None], rep(z_sky), rep(b["z_sky"]))
+        zu = torch.where(use_pred[:, None], rep(z_sun), rep(b["z_sun"]))
+        Mc = torch.where(use_pred[:, None, None, None], cos_mask(rep(d_pred), rep(has_pred)),
+                         cos_mask(rep(sun_dir), rep(sunny)))
+        L = b["local"][:, :n].reshape(B * n, 3, 64, 128)
+        S = b["mask"][:, :n].reshape(B * n, 1, 64, 128)
+        T_L = tonemap(clip_local(L, S, self.local_clip))
+        losses["pano_app"] = c.w_pano_app * masked_l1(fz["app"](zl, zs, zu, Mc), T_L, S)
+        losses["pano_sil"] = c.w_pano_sil * ((fz["sil"](zl) - S) ** 2).mean()
+        losses["total"] = sum(losses.values())
+        return losses
+
+
+def stage3_batch(data: PackedDataset, codes: dict[str, Tensor], cfg: Stage3Config, g: torch.Generator):
+    idx = torch.randint(len(data), (cfg.batch,), generator=g).numpy()
+    b = data.batch(idx)
+    if cfg.photo_aug_p > 0:
+        flip = torch.rand(len(idx), generator=g) < cfg.photo_aug_p
+        if flip.any():
+            b["image"][flip] = camera_shift(b["image"][flip], g)
+    ii = torch.from_numpy(idx)
+    b["z_sky"], b["z_sun"], b["z_local"] = codes["z_sky"][ii], codes["z_sun"][ii], codes["z_local"][ii]
+    g_pred_mask = torch.rand(len(idx), generator=g) < cfg.predicted_codes_p
+    return b, g_pred_mask
+
+
+@torch.no_grad()
+def extract_global_codes(m: LightingModel, data: PackedDataset, sky_clip: float = 1.0, batch: int = 64) -> dict:
+    """z_sky, z_sun of every sample's ground-truth dome (no augmentation)."""
+    zs, zu = [], []
+    for i in range(0, len(data), batch):
+        G = data.batch(np.arange(i, min(len(data), i + batch)))["sky"]
+        zs.append(m.sky_encoder(tonemap(G.clamp_max(sky_clip))))
+        zu.append(m.sun_encoder(tonemap(G)))
+    return {"z_sky": torch.cat(zs), "z_sun": torch.cat(zu), "names": list(data.names)}
+
+
+@torch.no_grad()
+def extract_local_codes(m: LightingModel, data: PackedDataset, local_clip: float = 4.0, batch: int = 16) -> Tensor:
+    """z_local (N, P, 64) of every probe of every sample."""
+    out = []
+    for i in range(0, len(data), batch):
+        b = data.batch(np.arange(i, min(len(data), i + batch)))
+        L, S = b["local"], b["mask"]
+        n, P = L.shape[:2]
+        z = m.local_encoder(tonemap(clip_local(L.flatten(0, 1), S.flatten(0, 1), local_clip)))
+        out.append(z.view(n, P, -1))
+    return torch.cat(out)
