@@ -178,7 +178,8 @@ def main(argv: list[str] | None = None) -> int:
     sub = ap.add_subparsers(dest="cmd", required=True)
     for name in ("stage1", "stage2", "stage3", "all", "export"):
         p = sub.add_parser(name)
-        p.add_argument("--run", required=True, help="run name under $URBANLIGHT_HOME/runs (or a path)")
+        p.add_argument("--run", "--name", dest="run", required=True,
+                       help="run name under $URBANLIGHT_HOME/runs, or a path (--name: the same, for torchrun)")
         if name == "export":
             p.add_argument("--out", required=True)
             p.add_argument("--metrics", help="held-out metrics JSON (python -m model.eval) for the model card")

@@ -148,7 +148,7 @@ def train_loop(stage: str, module: nn.Module, param_groups: list[dict], batch_fn
         elapsed += time.time() - t0
         if bar is not None:
             bar.update(1)
-            bar.set_postfix(loss=f"{float(total):.4f}")
+            bar.set_postfix(loss=f"{total.item():.4f}")
         if step % cfg.log_every == 0 or step == cfg.steps:
             last = {f"loss/{k}": round(float(v), 6) for k, v in losses.items()}
             if is_main():
