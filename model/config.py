@@ -1,0 +1,312 @@
+"""Network configuration: one frozen dataclass per network group, named presets, the width rule.
+
+The paper's channel lists (reference notes §2) are written once, in ``model/nets``; a width multiplier
+scales every channel count there through :func:`scale_channels` (SPEC §6). Code sizes, image and
+panorama sizes and the sun grid are the module constants below and never scale.
+
+Example:
+    >>> cfg = get_config("tiny")
+    >>> cfg.estimator.width, cfg.estimator.channels(512)
+    (0.125, 64)
+    >>> config_from_dict(config_to_dict(cfg)) == cfg
+    True
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass, field
+from typing import Any
+
+__all__ = [
+    "BACKBONES",
+    "DOME_H",
+    "DOME_W",
+    "F_GLOBAL_H",
+    "F_GLOBAL_W",
+    "F_LOCAL_H",
+    "F_LOCAL_W",
+    "IMAGE_H",
+    "IMAGE_W",
+    "LOCAL_HEADS",
+    "NO_SUN",
+    "N_SUN_CELLS",
+    "N_SUN_CLASSES",
+    "PANO_H",
+    "PANO_W",
+    "PATCH_SIZE",
+    "PATCH_WINDOWS",
+    "PRESETS",
+    "SUN_COLS",
+    "SUN_ROWS",
+    "Z_LOCAL",
+    "Z_SKY",
+    "Z_SUN",
+    "EstimatorNetConfig",
+    "GlobalAEConfig",
+    "LocalAEConfig",
+    "UrbanLightConfig",
+    "config_from_dict",
+    "config_to_dict",
+    "get_config",
+    "make_divisible",
+    "scale_channels",
+]
+
+# --- constants that never scale (SPEC §1, §2) ------------------------------------------------------
+Z_SKY = 16
+"""Size of the sky code z_sky."""
+Z_SUN = 45
+"""Size of the sun code z_sun."""
+Z_LOCAL = 64
+"""Size of the local content code z_local."""
+IMAGE_H, IMAGE_W = 240, 320
+"""Network input grid (rows, columns) of the photo."""
+DOME_H, DOME_W = 32, 128
+"""Sky dome: rows 0..31 of the local panorama grid."""
+PANO_H, PANO_W = 64, 128
+"""Local panorama, full sphere, equirectangular."""
+SUN_ROWS, SUN_COLS = 8, 32
+"""Coarse sun grid over the dome; cell (i, j) is class 32*i + j."""
+N_SUN_CELLS = SUN_ROWS * SUN_COLS
+"""256 sun cells."""
+NO_SUN = N_SUN_CELLS
+"""Class index of "no sun" (overcast or sun below the horizon)."""
+N_SUN_CLASSES = N_SUN_CELLS + 1
+"""257 outputs of the sun-position head (our extension; the original has 256)."""
+F_GLOBAL_H, F_GLOBAL_W = IMAGE_H // 8, IMAGE_W // 8
+"""F_global grid, 30x40 (stride 8)."""
+F_LOCAL_H, F_LOCAL_W = IMAGE_H // 4, IMAGE_W // 4
+"""F_local grid, 60x80 (stride 4)."""
+PATCH_SIZE = 3
+"""Side of the pixel-aligned F_local patch fed to the local-code MLP."""
+
+BACKBONES = ("sold",)
+"""Implemented estimator backbones. "effnet_lite0" is planned, not implemented."""
+LOCAL_HEADS = ("code",)
+"""Implemented local heads. "sh" (Ours_SH, supplement §7.5) is planned, not implemented."""
+PATCH_WINDOWS = ("centred", "legacy")
+"""Row window of the 3x3 patch: "centred" = rows [R-1, R+2) (ours), "legacy" = rows [R-3, R) (original)."""
+
+
+def make_divisible(v: float, divisor: int = 8, min_value: int | None = None, round_limit: float = 0.9) -> int:
+    """Round ``v`` to the nearest multiple of ``divisor``, at least ``min_value``, never down by more than 10%.
+
+    Same rule as timm's ``layers/helpers.make_divisible``.
+
+    Example:
+        >>> [make_divisible(v) for v in (1, 8, 12, 20, 36, 100)]
+        [8, 8, 16, 24, 40, 104]
+    """
+    min_value = divisor if min_value is None else min_value
+    new_v = max(min_value, int(v + divisor / 2) // divisor * divisor)
+    if new_v < round_limit * v:
+        new_v += divisor
+    return int(new_v)
+
+
+def scale_channels(c: int, width: float) -> int:
+    """Channel count of the paper's ``c`` at ``width``: ``make_divisible(c * width, 8)`` (SPEC §6).
+
+    Example:
+        >>> scale_channels(512, 1.0), scale_channels(512, 0.125), scale_channels(16, 0.125)
+        (512, 64, 8)
+    """
+    return make_divisible(c * width, 8)
+
+
+def _check_width(owner: str, width: Any) -> float:
+    if isinstance(width, bool) or not isinstance(width, (int, float)) or not math.isfinite(width) or width <= 0:
+        raise ValueError(f"{owner}.width must be a finite number > 0, got {width!r}")
+    return float(width)
+
+
+def _check_int(owner: str, name: str, value: Any, minimum: int) -> None:
+    if isinstance(value, bool) or not isinstance(value, int) or value < minimum:
+        raise ValueError(f"{owner}.{name} must be an int >= {minimum}, got {value!r}")
+
+
+def _check_choice(owner: str, name: str, value: Any, choices: tuple[str, ...], planned: tuple[str, ...] = ()) -> None:
+    if value not in choices:
+        hint = f" ({', '.join(map(repr, planned))} planned, not implemented)" if planned else ""
+        raise ValueError(f"{owner}.{name} must be one of {choices}{hint}, got {value!r}")
+
+
+@dataclass(frozen=True)
+class GlobalAEConfig:
+    """E_sky, E_sun, D_sky, D_sun and the stage-1 info encoders E'_sky, E'_sun (SPEC §1, group 1)."""
+
+    width: float = 1.0
+    """Multiplier on the paper's channel lists; channels = make_divisible(c * width, 8)."""
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "width", _check_width("GlobalAEConfig", self.width))
+
+    def channels(self, c: int) -> int:
+        """Scaled channel count of the paper's ``c``."""
+        return scale_channels(c, self.width)
+
+
+@dataclass(frozen=True)
+class LocalAEConfig:
+    """E_local, D_sil, R_app (SPEC §1, group 2)."""
+
+    width: float = 1.0
+    """Multiplier on the paper's channel lists; channels = make_divisible(c * width, 8)."""
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "width", _check_width("LocalAEConfig", self.width))
+
+    def channels(self, c: int) -> int:
+        """Scaled channel count of the paper's ``c``."""
+        return scale_channels(c, self.width)
+
+
+@dataclass(frozen=True)
+class EstimatorNetConfig:
+    """The spatially-varying estimator: backbone and heads (SPEC §1, group 3)."""
+
+    width: float = 1.0
+    """Multiplier on the paper's channel lists; channels = make_divisible(c * width, 8)."""
+    n_res_backbone: int = 1
+    """Res. I blocks at the end of the backbone (the released code: 1; paper Table 8: 2)."""
+    n_res_vis: int = 1
+    """Res. I blocks at the start of the M_vis head (the released code: 1; paper Table 8: 2)."""
+    hourglass_stacks: int = 2
+    """Stacked hourglasses in the local feature extractor (the original: 2)."""
+    backbone: str = "sold"
+    """Image backbone producing F_global: "sold" (the original's). "effnet_lite0" is planned."""
+    local_head: str = "code"
+    """Per-pixel head: "code" = MLP to z_local for D_sil/R_app. "sh" (Ours_SH) is planned."""
+    patch_window: str = "centred"
+    """Rows of the 3x3 F_local patch: "centred" on the pixel's cell (ours) or "legacy" = [R-3, R) (original)."""
+
+    def __post_init__(self) -> None:
+        owner = "EstimatorNetConfig"
+        object.__setattr__(self, "width", _check_width(owner, self.width))
+        _check_int(owner, "n_res_backbone", self.n_res_backbone, 0)
+        _check_int(owner, "n_res_vis", self.n_res_vis, 0)
+        _check_int(owner, "hourglass_stacks", self.hourglass_stacks, 1)
+        _check_choice(owner, "backbone", self.backbone, BACKBONES, ("effnet_lite0",))
+        _check_choice(owner, "local_head", self.local_head, LOCAL_HEADS, ("sh",))
+        _check_choice(owner, "patch_window", self.patch_window, PATCH_WINDOWS)
+
+    def channels(self, c: int) -> int:
+        """Scaled channel count of the paper's ``c``."""
+        return scale_channels(c, self.width)
+
+
+_GROUPS: dict[str, type] = {"global_ae": GlobalAEConfig, "local_ae": LocalAEConfig, "estimator": EstimatorNetConfig}
+
+
+@dataclass(frozen=True)
+class UrbanLightConfig:
+    """All networks of one model: the three groups of SPEC §1."""
+
+    name: str
+    """Preset name this config was made from (``PRESETS`` key), or a custom label."""
+    global_ae: GlobalAEConfig = field(default_factory=GlobalAEConfig)
+    """Group 1: global lighting autoencoder."""
+    local_ae: LocalAEConfig = field(default_factory=LocalAEConfig)
+    """Group 2: local content autoencoder."""
+    estimator: EstimatorNetConfig = field(default_factory=EstimatorNetConfig)
+    """Group 3: the estimator."""
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.name, str) or not self.name:
+            raise ValueError(f"UrbanLightConfig.name must be a non-empty str, got {self.name!r}")
+        for key, cls in _GROUPS.items():
+            if not isinstance(getattr(self, key), cls):
+                raise TypeError(f"UrbanLightConfig.{key} must be a {cls.__name__}, got {getattr(self, key)!r}")
+
+
+def _preset(name: str, width: float) -> UrbanLightConfig:
+    return UrbanLightConfig(
+        name=name,
+        global_ae=GlobalAEConfig(width=width),
+        local_ae=LocalAEConfig(width=width),
+        estimator=EstimatorNetConfig(width=width),
+    )
+
+
+PRESETS: dict[str, UrbanLightConfig] = {
+    n: _preset(n, w) for n, w in {"paper": 1.0, "base": 0.5, "small": 0.25, "tiny": 0.125}.items()
+}
+"""Named presets. ``paper`` = the published widths (speed reference only, SPEC §5)."""
+
+
+def _replace_group(key: str, group: Any, value: Any) -> Any:
+    cls = _GROUPS[key]
+    if isinstance(value, cls):
+        return value
+    if not isinstance(value, dict):
+        raise TypeError(f"override {key!r} must be a {cls.__name__} or a dict of its fields, got {value!r}")
+    valid = [f.name for f in dataclasses.fields(cls)]
+    unknown = sorted(set(value) - set(valid))
+    if unknown:
+        raise ValueError(f"unknown {cls.__name__} field(s) {unknown}; valid fields: {valid}")
+    return dataclasses.replace(group, **value)
+
+
+def get_config(name: str, /, **overrides: Any) -> UrbanLightConfig:
+    """The preset ``name``, with top-level fields replaced by ``overrides``.
+
+    A group override may be a config instance or a dict of the fields to change; ``name=`` relabels.
+
+    Raises:
+        ValueError: unknown preset (the message names the valid ones), unknown field, invalid value.
+        TypeError: a group override that is neither its config class nor a dict.
+
+    Example:
+        >>> get_config("tiny", estimator={"patch_window": "legacy"}).estimator.patch_window
+        'legacy'
+    """
+    if name not in PRESETS:
+        raise ValueError(f"unknown preset {name!r}; valid presets: {', '.join(PRESETS)}")
+    cfg = PRESETS[name]
+    if not overrides:
+        return cfg
+    valid = [f.name for f in dataclasses.fields(UrbanLightConfig)]
+    unknown = sorted(set(overrides) - set(valid))
+    if unknown:
+        raise ValueError(f"unknown UrbanLightConfig field(s) {unknown}; valid fields: {valid}")
+    resolved = {k: (_replace_group(k, getattr(cfg, k), v) if k in _GROUPS else v) for k, v in overrides.items()}
+    return dataclasses.replace(cfg, **resolved)
+
+
+def config_to_dict(cfg: UrbanLightConfig) -> dict[str, Any]:
+    """Plain nested dict (str, int, float only) of ``cfg``, for checkpoints read with ``weights_only=True``."""
+    if not isinstance(cfg, UrbanLightConfig):
+        raise TypeError(f"expected an UrbanLightConfig, got {type(cfg).__name__}")
+    return dataclasses.asdict(cfg)
+
+
+def config_from_dict(d: dict[str, Any]) -> UrbanLightConfig:
+    """Inverse of :func:`config_to_dict`.
+
+    The four top-level keys are required; fields missing inside a group take their defaults (so a
+    checkpoint written before a field existed still loads). Unknown keys are refused.
+
+    Raises:
+        ValueError: missing or unknown keys, invalid values.
+        TypeError: ``d`` or one of its groups is not a dict.
+    """
+    if not isinstance(d, dict):
+        raise TypeError(f"config must be a dict, got {type(d).__name__}")
+    valid = [f.name for f in dataclasses.fields(UrbanLightConfig)]
+    missing = [k for k in valid if k not in d]
+    unknown = sorted(set(d) - set(valid))
+    if missing or unknown:
+        raise ValueError(f"config keys: missing {missing}, unknown {unknown}; expected {valid}")
+    groups = {}
+    for key, cls in _GROUPS.items():
+        sub = d[key]
+        if not isinstance(sub, dict):
+            raise TypeError(f"config[{key!r}] must be a dict, got {type(sub).__name__}")
+        names = [f.name for f in dataclasses.fields(cls)]
+        extra = sorted(set(sub) - set(names))
+        if extra:
+            raise ValueError(f"config[{key!r}]: unknown {cls.__name__} field(s) {extra}; valid fields: {names}")
+        groups[key] = cls(**sub)
+    return UrbanLightConfig(name=d["name"], **groups)
