@@ -1,0 +1,35 @@
+"""Dependencies of the routers: the engine, the default model and the settings on ``app.state``."""
+
+from __future__ import annotations
+
+from typing import Annotated
+
+from fastapi import Depends, Request
+
+from model import LightingModel
+from service.inference import Engine
+from service.settings import Settings
+
+__all__ = ["get_engine", "get_model", "get_app_settings", "EngineDep", "ModelDep", "SettingsDep"]
+
+
+def get_engine(request: Request) -> Engine:
+    return request.app.state.engine
+
+
+EngineDep = Annotated[Engine, Depends(get_engine)]
+
+
+def get_model(engine: EngineDep) -> LightingModel:
+    """The model of the default quality mode."""
+    return engine.models[engine.default_quality]
+
+
+ModelDep = Annotated[LightingModel, Depends(get_model)]
+
+
+def get_app_settings(request: Request) -> Settings:
+    return request.app.state.settings
+
+
+SettingsDep = Annotated[Settings, Depends(get_app_settings)]

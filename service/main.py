@@ -1,0 +1,141 @@
+"""The FastAPI app: ``create_app(settings)``, the lifespan that loads the models once, and the error mapping.
+
+Errors are JSON ``{"error": kind, "detail": message}`` (schemas.ErrorResponse):
+bad input (undecodable image, pixel out of range, codes of the wrong length, ...) -> 422; body larger than
+``max_body_bytes`` -> 413; unknown route -> 404; an Accept that cannot be met -> 406; all inference slots and queue
+places busy -> 503 with ``Retry-After``. A 500 means a bug, never bad input.
+"""
+
+from __future__ import annotations
+
+import logging
+from contextlib import asynccontextmanager
+
+import anyio.to_thread
+import torch
+from fastapi import FastAPI, Request
+from fastapi.exceptions import RequestValidationError
+from fastapi.responses import JSONResponse
+from starlette.exceptions import HTTPException as StarletteHTTPException
+from starlette.types import ASGIApp, Message, Receive, Scope, Send
+
+from model import __version__
+from model.errors import InputError
+from service.encoding import json_safe
+from service.inference import Engine, Overloaded, load_models
+from service.routers import edits, health, lighting
+from service.schemas import ErrorResponse
+from service.settings import Settings, get_settings
+
+__all__ = ["create_app", "BodyLimitMiddleware"]
+
+log = logging.getLogger("urbanlight.service")
+
+_KINDS = {400: "bad_request", 404: "not_found", 405: "method_not_allowed", 406: "not_acceptable",
+          413: "body_too_large", 415: "unsupported_media_type", 422: "invalid_input", 503: "overloaded"}
+
+
+def _error(status: int, detail, kind: str | None = None, headers: dict | None = None, **extra) -> JSONResponse:
+    body = {"error": kind or _KINDS.get(status, "error"), "detail": detail, **extra}
+    return JSONResponse(json_safe(body), status_code=status, headers=headers)
+
+
+class BodyLimitMiddleware:
+    """413 for request bodies over ``max_bytes``: by Content-Length up front, else while the body streams in."""
+
+    def __init__(self, app: ASGIApp, max_bytes: int):
+        self.app = app
+        self.max_bytes = max_bytes
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        if scope["type"] != "http":
+            await self.app(scope, receive, send)
+            return
+        limit = self.max_bytes
+        for k, v in scope.get("headers", []):
+            if k == b"content-length":
+                try:
+                    n = int(v)
+                except ValueError:
+                    n = -1
+                if n > limit:
+                    await _error(413, f"request body of {n} bytes exceeds the limit of {limit} bytes")(
+                        scope, receive, send)
+                    return
+        seen = 0
+
+        async def limited() -> Message:
+            nonlocal seen
+            msg = await receive()
+            if msg["type"] == "http.request":
+                seen += len(msg.get("body", b""))
+                if seen > limit:
+                    # An HTTPException raised while FastAPI reads the body is passed on to the handlers.
+                    raise StarletteHTTPException(413, f"request body exceeds the limit of {limit} bytes")
+            return msg
+
+        await self.app(scope, limited, send)
+
+
+def _validation_detail(exc: RequestValidationError) -> tuple[str, list[dict]]:
+    errors = []
+    for e in exc.errors():
+        loc = [str(p) for p in e.get("loc", ()) if p not in ("body", "query", "header", "form")]
+        errors.append({"loc": loc, "msg": str(e.get("msg", "")), "type": str(e.get("type", ""))})
+    msg = "; ".join(f"{'.'.join(e['loc']) or 'request'}: {e['msg']}" for e in errors) or "invalid request"
+    return msg, errors
+
+
+def create_app(settings: Settings | None = None) -> FastAPI:
+    """The service app; the models of ``settings`` are loaded once, when the lifespan starts."""
+    settings = settings if settings is not None else get_settings()
+
+    @asynccontextmanager
+    async def lifespan(app: FastAPI):
+        if settings.torch_threads:
+            torch.set_num_threads(settings.torch_threads)
+        app.state.engine = Engine(settings, load_models(settings))
+        # Plain-def routes run in anyio's threadpool; leave room for every admitted request plus cheap routes.
+        limiter = anyio.to_thread.current_default_thread_limiter()
+        limiter.total_tokens = max(limiter.total_tokens, settings.max_concurrency + settings.queue_size + 16)
+        log.info("urbanlight service ready: qualities %s", list(app.state.engine.models))
+        yield
+        app.state.engine = None
+
+    app = FastAPI(
+        title="urbanlight",
+        version=__version__,
+        description="Spatially-varying outdoor lighting from one urban photo (SOLD-Net re-implementation). "
+                    "Frame, units and pixel conventions: see the schemas and SPEC §2.",
+        lifespan=lifespan,
+        responses={413: {"model": ErrorResponse}, 422: {"model": ErrorResponse}, 503: {"model": ErrorResponse}},
+    )
+    app.state.settings = settings
+    app.add_middleware(BodyLimitMiddleware, max_bytes=settings.max_body_bytes)
+
+    @app.exception_handler(InputError)
+    async def _input_error(request: Request, exc: InputError) -> JSONResponse:
+        return _error(422, str(exc), "invalid_input")
+
+    @app.exception_handler(RequestValidationError)
+    async def _validation_error(request: Request, exc: RequestValidationError) -> JSONResponse:
+        msg, errors = _validation_detail(exc)
+        return _error(422, msg, "invalid_request", errors=errors)
+
+    @app.exception_handler(StarletteHTTPException)
+    async def _http_error(request: Request, exc: StarletteHTTPException) -> JSONResponse:
+        return _error(exc.status_code, exc.detail, headers=getattr(exc, "headers", None))
+
+    @app.exception_handler(Overloaded)
+    async def _overloaded(request: Request, exc: Overloaded) -> JSONResponse:
+        return _error(503, str(exc), "overloaded", headers={"Retry-After": str(exc.retry_after_s)})
+
+    @app.exception_handler(Exception)
+    async def _internal(request: Request, exc: Exception) -> JSONResponse:
+        log.exception("unhandled error on %s %s", request.method, request.url.path)
+        return _error(500, "internal error (a bug, not your input); see the server log", "internal")
+
+    app.include_router(lighting.router)
+    app.include_router(edits.router)
+    app.include_router(health.router)
+    return app

@@ -1,0 +1,1 @@
+"""HTTP routers: lighting (estimate), edits (render), health (healthz, model card)."""

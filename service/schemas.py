@@ -1,0 +1,234 @@
+"""Every request and response model of the HTTP API (field names are the contract of issue 5).
+
+Conventions (SPEC §2): lighting frame x = camera right, y = camera forward (horizontal), z = up; azimuth 0 ahead,
++90° to the right, reported in (−180°, 180°]; a sun ``direction`` is the unit vector from the scene toward the sun.
+HDR values are linear radiance relative to the photo's exposure (1.0 = the photo's white point). Pixel positions
+are in the uploaded image's pixel coordinates, integers at pixel centres, valid range ``−0.5 ≤ x ≤ W − 0.5``,
+``−0.5 ≤ y ≤ H − 0.5``. Panoramas are equirectangular OpenEXR (float32 R, G, B, ZIP), base64 in JSON:
+local 128×64 (full sphere), sky dome 128×32 (upper hemisphere), row 0 at the zenith, camera-forward at the centre.
+"""
+
+from __future__ import annotations
+
+import datetime as dt
+from typing import Annotated, Literal
+
+from pydantic import BaseModel, ConfigDict, Field
+
+from model.config import Z_LOCAL, Z_SKY, Z_SUN
+
+__all__ = [
+    "FiniteFloat", "Encoding", "FitMethod", "EstimateOutput", "RenderOutput", "ESTIMATE_OUTPUTS", "ErrorResponse",
+    "ModelIdentity", "FitInfo", "ImageInfo", "SunCandidate", "SunOut", "GlobalOut", "SunLight", "SHOut",
+    "PixelPreviews", "PixelOut", "VisibilityOut", "EstimateResponse", "SunPosition", "RenderRequest",
+    "RenderSun", "RenderResponse", "ModelCardResponse", "Limits", "HealthResponse", "InferenceStatus",
+]
+
+FiniteFloat = Annotated[float, Field(allow_inf_nan=False)]
+"""A float that must be finite (NaN and ±inf are a 422)."""
+Encoding = Literal["exr", "exr-half"]
+"""Panorama encoding in JSON: base64 OpenEXR, float32 ("exr", exact) or float16 clamped to ±65504 ("exr-half")."""
+FitMethod = Literal["resize", "crop", "pad"]
+"""How a non-4:3 image is fitted to 320×240: stretch (default), centre-crop, or letterbox with grey."""
+EstimateOutput = Literal["global", "local", "visibility", "sh", "previews", "sky_dome", "panoramas"]
+RenderOutput = Literal["sky_dome", "panoramas", "sh", "previews", "sun_light"]
+ESTIMATE_OUTPUTS: tuple[str, ...] = ("global", "local", "visibility", "sh", "previews", "sky_dome", "panoramas")
+
+_strict = ConfigDict(extra="forbid")
+
+
+class ErrorResponse(BaseModel):
+    """Body of every 4xx/5xx answer."""
+
+    error: str = Field(description="Short machine-readable kind: invalid_input, invalid_request, body_too_large, "
+                                   "overloaded, not_acceptable, not_found, internal, ...")
+    detail: str | list = Field(description="What is wrong, naming the field or point.")
+    errors: list[dict] | None = Field(None, description="Request validation errors: [{loc, msg, type}, ...].")
+
+
+class ModelIdentity(BaseModel):
+    name: str
+    preset: str
+    version: str
+    sha256: str | None = Field(description="sha256 of the checkpoint file; null for random weights.")
+    random_weights: bool = False
+    quality: str = Field(description="The quality mode that served the request.")
+
+
+class FitInfo(BaseModel):
+    """How the upload was fitted to the 320×240 network grid (SPEC §2.4)."""
+
+    method: FitMethod
+    net_width: int
+    net_height: int
+    scale_x: float
+    scale_y: float
+    offset_x: float
+    offset_y: float
+    formula: str
+
+
+class ImageInfo(BaseModel):
+    width: int
+    height: int
+    sha256: str
+    fit: FitInfo
+    feature_cache: Literal["hit", "miss"] = Field(description="Whether the per-image features came from the cache.")
+
+
+class SunCandidate(BaseModel):
+    azimuth_deg: float
+    elevation_deg: float
+    probability: float
+
+
+class SunOut(BaseModel):
+    azimuth_deg: float = Field(description="Refined below the 11.25° cell size, in (−180, 180].")
+    elevation_deg: float
+    direction: list[float] = Field(description="Unit vector toward the sun, lighting frame (SPEC §2.3).")
+    top_k: list[SunCandidate] = Field(description="Most probable cells of the 8×32 grid (cell centres).")
+
+
+class GlobalOut(BaseModel):
+    sky_code: list[float] = Field(description=f"z_sky, {Z_SKY} floats.")
+    sun_code: list[float] = Field(description=f"z_sun, {Z_SUN} floats.")
+    no_sun_probability: float
+    sun: SunOut | None = Field(description="Null when the model finds no sun (overcast, hidden or set).")
+    sky_dome_exr: str | None = Field(None, description="128×32 sky dome, base64 EXR (output 'sky_dome').")
+    sky_dome_png: str | None = Field(None, description="Tone-mapped dome preview, base64 PNG (output 'previews').")
+
+
+class SunLight(BaseModel):
+    """The sun as an engine-ready directional light (it shines along −direction)."""
+
+    direction: list[float] = Field(description="Unit vector toward the sun, lighting frame.")
+    direction_threejs: list[float] = Field(description="The same direction in three.js's world frame (x, z, −y).")
+    irradiance_rgb: list[float] = Field(description="Irradiance at normal incidence, integrated from the decoded sun.")
+
+
+class SHOut(BaseModel):
+    """Order-2 SH of a panorama's radiance (model/lighting/sh.py)."""
+
+    coefficients: list[list[float]] = Field(
+        description="9×3, row = basis k = l(l+1)+m in our frame, column = RGB; L_k = ∫ L Y_k dω with the "
+                    "orthonormal real basis 0.282095 | 0.488603·(y, z, x) | 1.092548·xy, 1.092548·yz, "
+                    "0.315392·(3z²−1), 1.092548·xz, 0.546274·(x²−y²), no Condon–Shortley phase.")
+    threejs: list[float] = Field(
+        description="27 floats: the same light in three.js's frame (X, Y, Z) = (x, z, −y) and SphericalHarmonics3 "
+                    "convention; pass to SphericalHarmonics3.fromArray / LightProbe as is.")
+
+
+class PixelPreviews(BaseModel):
+    panorama_png: str = Field(description="Tone-mapped local panorama, base64 PNG 128×64.")
+    sphere_png: str = Field(description="White diffuse sphere lit by the panorama, seen by the photo's camera, "
+                                        "base64 RGBA PNG.")
+
+
+class PixelOut(BaseModel):
+    x: float
+    y: float
+    x_net: float = Field(description="Position on the 320×240 network grid.")
+    y_net: float
+    in_view: bool = Field(True, description="False: outside the centre crop (fit=crop); the point was moved to the "
+                                            "crop's nearest border, so its lighting is that of the border point.")
+    sun_visibility: float = Field(description="0..1, 1 = lit by the sun.")
+    visibility_class: Literal["lit", "shadowed", "uncertain"]
+    local_code: list[float] = Field(description=f"z_local, {Z_LOCAL} floats.")
+    panorama_exr: str | None = Field(None, description="128×64 local panorama, base64 EXR (output 'panoramas').")
+    sh: SHOut | None = None
+    previews: PixelPreviews | None = None
+
+
+class VisibilityOut(BaseModel):
+    width: int
+    height: int
+    png: str = Field(description="M_vis on the network grid as 8-bit grey PNG (255 = lit), base64; map to the "
+                                 "upload with image.fit.")
+
+
+class EstimateResponse(BaseModel):
+    model_config = ConfigDict(populate_by_name=True)
+
+    model: ModelIdentity
+    image: ImageInfo
+    global_: GlobalOut | None = Field(None, alias="global")
+    sun_light: SunLight | None = Field(None, description="Null without a sun or without output 'global'.")
+    pixels: list[PixelOut] | None = Field(None, description="Null without output 'local'.")
+    visibility: VisibilityOut | None = None
+    timing_ms: dict[str, float]
+
+
+class SunPosition(BaseModel):
+    model_config = _strict
+
+    azimuth_deg: FiniteFloat = Field(description="Any finite value; wrapped to (−180, 180].")
+    elevation_deg: FiniteFloat = Field(ge=-90.0, le=90.0, description="−90..90; below 0 the sun is set (no sun).")
+
+
+class RenderRequest(BaseModel):
+    """Stateless edit: decode codes under a sun position of your choice."""
+
+    model_config = _strict
+
+    sky_code: list[FiniteFloat] = Field(min_length=Z_SKY, max_length=Z_SKY)
+    sun_code: list[FiniteFloat] = Field(min_length=Z_SUN, max_length=Z_SUN)
+    sun: SunPosition | None = Field(None, description="Null = no sun. Give either 'sun' or 'datetime' (+ place).")
+    datetime: dt.datetime | None = Field(None, description="Timezone-aware ISO 8601; the sun from pvlib.")
+    latitude: FiniteFloat | None = Field(None, ge=-90.0, le=90.0)
+    longitude: FiniteFloat | None = Field(None, ge=-180.0, le=180.0)
+    heading_deg: FiniteFloat | None = Field(None, description="Compass bearing of camera-forward, 0 = N, 90 = E.")
+    local_codes: list[Annotated[list[FiniteFloat], Field(min_length=Z_LOCAL, max_length=Z_LOCAL)]] | None = None
+    sun_visible: list[bool] | None = Field(None, description="Per local code; false drops the direct sun "
+                                                             "(a shadowed point). Default: all true.")
+    outputs: list[RenderOutput] = Field(default_factory=lambda: ["sky_dome", "panoramas", "sun_light"])
+    encoding: Encoding = "exr"
+    quality: str | None = None
+
+
+class RenderSun(BaseModel):
+    azimuth_deg: float
+    elevation_deg: float
+    direction: list[float]
+    above_horizon: bool = Field(description="False: the sun is set and is not drawn.")
+    source: Literal["request", "datetime"]
+
+
+class RenderResponse(BaseModel):
+    model: ModelIdentity
+    sun: RenderSun | None
+    sky_dome_exr: str | None = None
+    panoramas_exr: list[str] | None = None
+    sh: list[SHOut] | None = None
+    sky_dome_png: str | None = None
+    previews: list[PixelPreviews] | None = None
+    sun_light: SunLight | None = None
+    timing_ms: dict[str, float]
+
+
+class Limits(BaseModel):
+    max_body_bytes: int
+    max_image_pixels: int
+    max_pixels_per_request: int
+    max_concurrency: int
+    queue_size: int
+
+
+class ModelCardResponse(BaseModel):
+    model: ModelIdentity
+    qualities: list[str]
+    parameters: int
+    card: dict
+    limits: Limits
+
+
+class InferenceStatus(BaseModel):
+    running: int
+    waiting: int
+    capacity: int
+    cached_images: int
+
+
+class HealthResponse(BaseModel):
+    status: Literal["ok"]
+    models: list[str]
+    inference: InferenceStatus

@@ -1,0 +1,60 @@
+"""Service settings (pydantic-settings): environment variables prefixed ``URBANLIGHT_``.
+
+Example: ``URBANLIGHT_WEIGHTS=/models/urbanlight-small.pt URBANLIGHT_MAX_CONCURRENCY=2 python -m service``.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from pydantic import Field
+from pydantic_settings import BaseSettings, SettingsConfigDict
+
+__all__ = ["Settings", "get_settings"]
+
+
+class Settings(BaseSettings):
+    """Everything the service reads from its environment (``URBANLIGHT_<FIELD>``)."""
+
+    model_config = SettingsConfigDict(env_prefix="URBANLIGHT_", extra="ignore")
+
+    weights: Path | None = None
+    """Checkpoint of the default quality mode; None = the shipped default (``model/weights/``)."""
+    random_weights: bool = False
+    """Serve a model with random weights of ``preset`` instead of a checkpoint (tests, before weights ship)."""
+    preset: str = "tiny"
+    """Preset of the random-weights model."""
+    seed: int = 0
+    """Seed of the random-weights model."""
+    default_quality: str = "standard"
+    """Name of the quality mode served by ``weights`` (or the random model)."""
+    extra_qualities: dict[str, str] = Field(default_factory=dict)
+    """More quality modes: name -> checkpoint path, or ``preset:NAME`` for random weights (JSON in the env)."""
+    device: str = "cpu"
+    """Torch device of the models."""
+    torch_threads: int | None = None
+    """``torch.set_num_threads`` at start-up; None keeps torch's default."""
+
+    max_body_bytes: int = 25 * 1024 * 1024
+    """Largest request body; beyond it a 413."""
+    max_image_pixels: int = 40_000_000
+    """Largest decoded image (width x height); beyond it a 422 (decompression-bomb guard)."""
+    max_pixels_per_request: int = 256
+    """Most pixel positions in one /v1/estimate, or local codes in one /v1/render; beyond it a 422."""
+    max_concurrency: int = 1
+    """Inference calls running at once (each uses torch's intra-op threads)."""
+    queue_size: int = 8
+    """Requests waiting for an inference slot; one more gets a 503 with Retry-After."""
+    queue_timeout_s: float = 30.0
+    """A request that waited this long for a slot gets a 503 instead of waiting on."""
+    retry_after_s: int = 2
+    """Value of the Retry-After header of a 503."""
+    cache_size: int = 32
+    """Per-image features kept (LRU keyed by image sha256, fit method and quality mode); 0 disables."""
+    top_k: int = 3
+    """Default number of sun candidates in ``global.sun.top_k``."""
+
+
+def get_settings() -> Settings:
+    """Settings from the environment."""
+    return Settings()
