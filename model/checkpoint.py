@@ -21,6 +21,8 @@ def save_checkpoint(path: str | os.PathLike, config: dict, state_dicts: dict[str
 
     ``config`` and ``meta`` must hold plain types only (str, int, float, bool, None, lists, dicts).
     """
+    _check_plain(config, "config")
+    _check_plain(meta, "meta")
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     obj = {"format": FORMAT, "format_version": FORMAT_VERSION, "config": config,
@@ -29,6 +31,24 @@ def save_checkpoint(path: str | os.PathLike, config: dict, state_dicts: dict[str
     tmp = path.with_name(path.name + ".tmp")
     torch.save(obj, tmp)
     os.replace(tmp, path)
+
+
+_PLAIN = (str, int, float, bool, type(None), torch.Tensor)
+
+
+def _check_plain(x, where: str) -> None:
+    """Raise TypeError naming the first value that ``torch.load(weights_only=True)`` could not read back."""
+    if isinstance(x, dict):
+        for k, v in x.items():
+            if not isinstance(k, (str, int)):
+                raise TypeError(f"checkpoint {where}: key {k!r} must be a str or int, got {type(k).__name__}")
+            _check_plain(v, f"{where}[{k!r}]")
+    elif isinstance(x, (list, tuple)):
+        for i, v in enumerate(x):
+            _check_plain(v, f"{where}[{i}]")
+    elif not isinstance(x, _PLAIN) or type(x).__module__ == "numpy":
+        raise TypeError(f"checkpoint {where}: {type(x).__module__}.{type(x).__name__} is not a plain type "
+                        "(str, int, float, bool, None, list, dict); convert it (e.g. float(x), x.tolist(), str(x))")
 
 
 def load_checkpoint(path: str | os.PathLike, required: tuple[str, ...] = ()) -> dict:
@@ -52,6 +72,10 @@ def load_checkpoint(path: str | os.PathLike, required: tuple[str, ...] = ()) -> 
     for key in ("config", "state_dicts", "meta"):
         if not isinstance(obj.get(key), dict):
             raise CheckpointError(f"{path}: field {key!r} missing or not a dict")
+    for name, sd in obj["state_dicts"].items():
+        if not isinstance(sd, dict) or not all(isinstance(k, str) and isinstance(t, torch.Tensor)
+                                               for k, t in sd.items()):
+            raise CheckpointError(f"{path}: state_dicts[{name!r}] is not a dict of tensors")
     missing = [n for n in required if n not in obj["state_dicts"]]
     if missing:
         raise CheckpointError(f"{path}: state_dicts lack networks {missing}")

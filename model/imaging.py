@@ -83,7 +83,8 @@ def decode_image(data: bytes, max_pixels: int = MAX_IMAGE_PIXELS) -> Image.Image
         pass
     if im.mode in ("I;16", "I;16B", "I;16L", "I"):
         a = np.asarray(im, dtype=np.float64)
-        a = a / (65535.0 if a.max() > 255 else 255.0)
+        # 16-bit modes always scale by 65535 (a dark 16-bit image must stay dark); only 32-bit "I" is ambiguous
+        a = a / (65535.0 if im.mode.startswith("I;16") or a.max() > 255 else 255.0)
         im = Image.fromarray((np.clip(a, 0, 1) * 255 + 0.5).astype(np.uint8), mode="L")
     if im.mode in ("RGBA", "LA", "PA") or (im.mode == "P" and "transparency" in im.info):
         im = im.convert("RGBA")

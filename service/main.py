@@ -23,7 +23,7 @@ from model import __version__
 from model.errors import InputError
 from service.encoding import json_safe
 from service.inference import Engine, Overloaded, load_models
-from service.routers import edits, health, lighting
+from service.routers import demo, edits, health, lighting
 from service.schemas import ErrorResponse
 from service.settings import Settings, get_settings
 
@@ -138,4 +138,5 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.include_router(lighting.router)
     app.include_router(edits.router)
     app.include_router(health.router)
+    app.include_router(demo.router)
     return app

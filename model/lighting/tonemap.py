@@ -17,22 +17,23 @@ T_MAX = 4.5
 _LOG1P_MU = math.log1p(MU)
 H_MAX = (math.exp(T_MAX * _LOG1P_MU) - 1.0) / MU
 """Radiance at T_MAX (about 2.15e4, in units of the photo's white point)."""
+_H_FINITE = torch.finfo(torch.float32).max / MU
 
 
 def tonemap(H: Tensor, clamp: bool = True) -> Tensor:
     """T = ln(1 + mu H) / ln(1 + mu), the network-space log compression.
 
     Convention:
-        negative inputs are treated as 0; with ``clamp`` (labels for a loss) H is clipped to H_MAX first.
+        negative inputs and NaN are treated as 0; with ``clamp`` (labels for a loss) H is clipped to H_MAX first;
+        without it, values (+inf included) are clipped where mu * H would overflow float32 (T about 31.3).
         Finite and monotone on [0, H_MAX] in float32 and bfloat16 (computed in float32 internally).
 
     Args:
         H: linear HDR, any shape.
     """
-    x = H.float().clamp_min(0.0)
-    if clamp:
-        x = x.clamp_max(H_MAX)
-    x = torch.nan_to_num(x, nan=0.0, posinf=H_MAX)
+    x = torch.nan_to_num(H.float(), nan=0.0).clamp_min(0.0)
+    # unclamped: stop where mu * x would overflow float32 (+inf included), so T stays finite and monotone
+    x = x.clamp_max(H_MAX if clamp else _H_FINITE)
     return (torch.log1p(MU * x) / _LOG1P_MU).to(H.dtype if H.is_floating_point() else torch.float32)
 
 

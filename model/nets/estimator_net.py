@@ -42,6 +42,7 @@ from model.config import (
 )
 from model.errors import check_shape
 from model.nets.blocks import ConvNormAct, UpConvNormAct, res_blocks
+from model.nets.effnet import EffNetLite0Backbone
 from model.nets.hourglass import LocalFeatureExtractor
 
 __all__ = [
@@ -264,15 +265,19 @@ class EstimatorNet(nn.Module):
     ``local_code_head``. All keep PyTorch's default init (notes §1).
     """
 
-    def __init__(self, cfg: EstimatorNetConfig, device=None, dtype=None) -> None:
+    def __init__(self, cfg: EstimatorNetConfig, device=None, dtype=None, pretrained: bool = True) -> None:
+        """``pretrained``: load the ImageNet weights of ``backbone="effnet_lite0"`` (never on the meta device)."""
         super().__init__()
         dd = {"device": device, "dtype": dtype}
         self.cfg = cfg
-        if cfg.backbone != "sold":  # room for "effnet_lite0"; config validation refuses it for now
-            raise NotImplementedError(f"backbone {cfg.backbone!r}")
         if cfg.local_head != "code":  # room for "sh"
             raise NotImplementedError(f"local_head {cfg.local_head!r}")
-        self.backbone = Backbone(cfg, **dd)
+        if cfg.backbone == "sold":
+            self.backbone: nn.Module = Backbone(cfg, **dd)
+        elif cfg.backbone == "effnet_lite0":
+            self.backbone = EffNetLite0Backbone(cfg, pretrained=pretrained, **dd)
+        else:
+            raise NotImplementedError(f"backbone {cfg.backbone!r}")
         c_global = self.backbone.out_channels
         self.visibility_head = VisibilityHead(cfg, c_global, **dd)
         self.sky_code_head = CodeHead(cfg, c_global, Z_SKY, **dd)

@@ -111,7 +111,7 @@ def _codes(m: LightingModel, run: Path, data, stage: str) -> dict:
         c = torch.load(path, weights_only=True)
         if c.get("stamp") == stamp and (stage == "stage1" or "z_local" in c):
             return c
-    sky_clip = m.meta.get("stages", {}).get("stage1", {}).get("config", {}).get("sky_clip", 1.0)
+    sky_clip = m.meta.get("stages", {}).get("stage1", {}).get("config", {}).get("sky_clip", 50.0)
     c = S.extract_global_codes(m, data, sky_clip=sky_clip)
     if "stage2" in m.meta.get("stages", {}):
         local_clip = m.meta["stages"]["stage2"].get("config", {}).get("local_clip", 4.0)
@@ -130,7 +130,7 @@ def cmd_stage2(args, m: LightingModel, run: Path) -> None:
     groups = data.pair_groups()
     if not groups:
         raise SystemExit(f"{args.data}: no scene rendered under two lightings (pairs needed for stage 2)")
-    sky_clip = m.meta["stages"]["stage1"].get("config", {}).get("sky_clip", 1.0)
+    sky_clip = m.meta["stages"]["stage1"].get("config", {}).get("sky_clip", 50.0)
     mod = S.Stage2(m, cfg, sky_clip=sky_clip)
     for p in mod.parameters():
         p.requires_grad_(True)
@@ -148,7 +148,7 @@ def cmd_stage3(args, m: LightingModel, run: Path) -> None:
     data = pack(Path(args.data))
     codes = _codes(m, run, data, "stage2")
     st = m.meta["stages"]
-    mod = S.Stage3(m, cfg, sky_clip=st["stage1"].get("config", {}).get("sky_clip", 1.0),
+    mod = S.Stage3(m, cfg, sky_clip=st["stage1"].get("config", {}).get("sky_clip", 50.0),
                    local_clip=st["stage2"].get("config", {}).get("local_clip", 4.0))
     for p in mod.parameters():
         p.requires_grad_(True)

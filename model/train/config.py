@@ -34,8 +34,10 @@ class Stage1Config(_Common):
     info_lr_mult: float = 5.0
     """The info encoders E'_sky, E'_sun train at lr x 5 (original)."""
     distort_p: float = 0.5
-    sky_clip: float = 1.0
-    """E_sky sees and D_sky reconstructs min(H, sky_clip): the sky with the sun clipped off (original: 1)."""
+    sky_clip: float = 50.0
+    """E_sky sees and D_sky reconstructs min(H, sky_clip): the sky with the sun clipped off. The original's 1.0 was
+    in its x4 units; in ours (1 = the photo's white point) overcast skies are 1-4 and the splatted sun 10^3-10^4,
+    so 50 removes the sun but keeps every sky (measured on 60 held-out domes: 90th pct of the 20th-brightest pixel 13)."""
     w_sky: float = 10.0
     """L1 in log space between D_sky and the clipped sky, outside the sun mask."""
     w_sun: float = 10.0

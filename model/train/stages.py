@@ -73,7 +73,7 @@ def stage1_batch(batch: dict, cfg: Stage1Config, g: torch.Generator) -> tuple[Te
 class Stage2(nn.Module):
     """Local autoencoder: E_local, D_sil, R_app, with frozen E_sky, E_sun."""
 
-    def __init__(self, m: LightingModel, cfg: Stage2Config, sky_clip: float = 1.0):
+    def __init__(self, m: LightingModel, cfg: Stage2Config, sky_clip: float = 50.0):
         super().__init__()
         self.cfg, self.sky_clip = cfg, sky_clip
         self.local_encoder, self.silhouette_decoder, self.appearance_renderer = (
@@ -129,7 +129,7 @@ def stage2_batch(data: PackedDataset, groups: list[list[int]], cfg: Stage2Config
 class Stage3(nn.Module):
     """The estimator: backbone and heads, trained on code labels and through the frozen decoders."""
 
-    def __init__(self, m: LightingModel, cfg: Stage3Config, sky_clip: float = 1.0, local_clip: float = 4.0):
+    def __init__(self, m: LightingModel, cfg: Stage3Config, sky_clip: float = 50.0, local_clip: float = 4.0):
         super().__init__()
         self.cfg, self.sky_clip, self.local_clip = cfg, sky_clip, local_clip
         self.estimator = m.estimator
@@ -156,7 +156,7 @@ class Stage3(nn.Module):
         # L_pano through the frozen decoders (gradients reach the codes, not the decoders)
         G = b["sky"]
         M = sun_mask(sun_dir, present=sunny)
-        losses["pano_sky"] = c.w_pano_sky * masked_l1(fz["sky"](z_sky), tonemap(G.clamp_max(self.sky_clip)))
+        losses["pano_sky"] = c.w_pano_sky * masked_l1(fz["sky"](z_sky), tonemap(G.clamp_max(self.sky_clip)), 1 - M)
         losses["pano_sun"] = c.w_pano_sun * masked_l1(fz["sun"](z_sun, M), tonemap(G), M)
         n = min(c.pano_probes, P)
         zl = z_local[:, :n].reshape(B * n, -1)
@@ -196,7 +196,7 @@ def stage3_batch(data: PackedDataset, codes: dict[str, Tensor], cfg: Stage3Confi
 
 
 @torch.no_grad()
-def extract_global_codes(m: LightingModel, data: PackedDataset, sky_clip: float = 1.0, batch: int = 64) -> dict:
+def extract_global_codes(m: LightingModel, data: PackedDataset, sky_clip: float = 50.0, batch: int = 64) -> dict:
     """z_sky, z_sun of every sample's ground-truth dome (no augmentation)."""
     zs, zu = [], []
     for i in range(0, len(data), batch):
