@@ -137,7 +137,7 @@ class LightingModel(nn.Module):
         if path is None or not path.is_file():
             raise CheckpointError(f"{path}: no such checkpoint file (train one with `python -m model.train`, "
                                   "or use LightingModel.build(preset) for random weights)")
-        ck = load_checkpoint(path)
+        ck = load_checkpoint(path, required=ENCODER_PARTS + DECODER_PARTS + ESTIMATOR_PARTS)
         try:
             cfg = config_from_dict(ck["config"])
         except Exception as e:
@@ -322,7 +322,8 @@ class LightingModel(nn.Module):
         P_app = inverse_tonemap(self.appearance_renderer(z_local, z_sky, z_sun, M_cos).float())
         M_sil = self.silhouette_decoder(z_local).float()
         on = torch.ones(N, dtype=torch.bool, device=self.device) if sun_on is None else sun_on.to(self.device)
-        upper = dome.P_sky * (1.0 - dome.M_sun) + dome.P_sun * on.view(N, 1, 1, 1)
+        # a confidently shadowed point sees the sky without the sun: the sky decoder's dome, with no sun patch cut out
+        upper = torch.where(on.view(N, 1, 1, 1), dome.P_global, dome.P_sky)
         return compose_local(pad_dome(upper), P_app, M_sil), M_sil
 
     @torch.no_grad()

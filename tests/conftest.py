@@ -1,0 +1,48 @@
+"""Shared fixtures: a random `tiny` LightingModel and its saved checkpoint (session-scoped), hypothesis profile.
+
+The networks are imported inside the fixtures, so test modules that need no network (geometry, imaging, files)
+collect and run even while ``model.nets`` is incomplete.
+"""
+
+from __future__ import annotations
+
+import os
+
+import pytest
+import torch
+from hypothesis import HealthCheck, settings
+
+# Shared CPUs: wall-clock deadlines make property tests flaky, so none; a fixed example budget keeps them fast.
+settings.register_profile("urbanlight", deadline=None, max_examples=60,
+                          suppress_health_check=[HealthCheck.too_slow])
+settings.register_profile("thorough", deadline=None, max_examples=1000)
+settings.load_profile(os.environ.get("HYPOTHESIS_PROFILE", "urbanlight"))
+
+TINY_SEED = 1234
+"""Seed of the session's random `tiny` model."""
+
+
+@pytest.fixture(scope="session")
+def tiny_model():
+    """A `tiny` LightingModel with random weights (seed TINY_SEED). Shared: do not modify it."""
+    from model.facade import LightingModel
+
+    return LightingModel.build("tiny", seed=TINY_SEED)
+
+
+@pytest.fixture(scope="session")
+def tiny_checkpoint(tiny_model, tmp_path_factory):
+    """Path of the session model saved as a SPEC §6 checkpoint."""
+    path = tmp_path_factory.mktemp("ckpt") / "tiny.pt"
+    tiny_model.save(path, meta={"name": "urbanlight-tiny-test", "data_seeds": [0, 10], "steps": 0})
+    return path
+
+
+@pytest.fixture(scope="session")
+def tiny_image():
+    """A fixed (2, 3, 240, 320) random photo in [0, 1], with saturated (exactly 1) and black (exactly 0) patches."""
+    g = torch.Generator().manual_seed(7)
+    x = torch.rand(2, 3, 240, 320, generator=g)
+    x[:, :, 10:20, 10:30] = 1.0
+    x[:, :, 200:210, 250:270] = 0.0
+    return x
