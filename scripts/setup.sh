@@ -7,13 +7,17 @@ cd "$(dirname "$0")/.."
 DEV=0; [ "${1:-}" = "--dev" ] && DEV=1
 
 if [ "$DEV" = 1 ] && command -v apt-get >/dev/null; then
-  # libLLVM 19 for Mitsuba's fast llvm_ad_rgb variant (the image's LLVM 15/16 abort Dr.Jit); chromium for the demo test.
-  pkgs="libllvm19"
+  # libLLVM 19 for Mitsuba's fast llvm_ad_rgb variant (the image's LLVM 15/16 abort Dr.Jit); chromium (+ a font)
+  # for the demo page's browser test (tests/demo, driven by Playwright without downloading a browser).
+  pkgs="libllvm19 chromium fonts-dejavu-core"
   missing=""
   for p in $pkgs; do dpkg -s "$p" >/dev/null 2>&1 || missing="$missing $p"; done
   if [ -n "$missing" ]; then
-    (apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq --no-install-recommends $missing) \
-      || echo "warning: could not install$missing; Mitsuba will fall back to scalar_rgb"
+    apt-get update -qq || true
+    for p in $missing; do  # one by one: a package that cannot be had must not block the others
+      DEBIAN_FRONTEND=noninteractive apt-get install -y -qq --no-install-recommends "$p" \
+        || echo "warning: could not install $p (without libllvm19 Mitsuba falls back to scalar_rgb; without chromium the browser test skips)"
+    done
   fi
 fi
 
