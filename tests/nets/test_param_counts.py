@@ -159,7 +159,7 @@ class TestConfig:
         [
             {"depth": 3},
             {"estimator": {"depth": 3}},
-            {"estimator": {"backbone": "effnet_lite0"}},
+            {"estimator": {"backbone": "resnet"}},
             {"estimator": {"local_head": "sh"}},
             {"estimator": {"patch_window": "above"}},
             {"estimator": {"width": 0.0}},
