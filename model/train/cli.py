@@ -48,7 +48,7 @@ def _overrides(args) -> dict:
     return o
 
 
-def _load_run_model(run: Path, preset: str | None, seed: int) -> LightingModel:
+def _load_run_model(run: Path, preset: str | None, seed: int, backbone: str | None = None) -> LightingModel:
     path = run / "model.pt"
     if path.exists():
         m = LightingModel.load(path)
@@ -57,8 +57,9 @@ def _load_run_model(run: Path, preset: str | None, seed: int) -> LightingModel:
         return m
     if not preset:
         raise SystemExit(f"{path} does not exist: start with stage1 and --preset")
-    m = LightingModel.build(preset, seed=seed)
-    m.meta = {"name": f"urbanlight-{preset}", "preset": preset, "stages": {}}
+    over = {"estimator": {"backbone": backbone}} if backbone else {}
+    m = LightingModel.build(preset, seed=seed, **over)
+    m.meta = {"name": f"urbanlight-{preset}", "preset": preset, "backbone": m.cfg.estimator.backbone, "stages": {}}
     return m
 
 
@@ -152,8 +153,11 @@ def cmd_stage3(args, m: LightingModel, run: Path) -> None:
                    local_clip=st["stage2"].get("config", {}).get("local_clip", 4.0))
     for p in mod.parameters():
         p.requires_grad_(True)
-    extra = {"config": to_dict(cfg), "data": _data_seeds(data)}
-    summary = train_loop("stage3", mod, [{"params": list(mod.parameters())}],
+    mod.train()  # a frozen pretrained trunk switches its parameters off again here
+    params = [p for p in mod.parameters() if p.requires_grad]
+    extra = {"config": to_dict(cfg), "data": _data_seeds(data),
+             "trainable_params": sum(p.numel() for p in params)}
+    summary = train_loop("stage3", mod, [{"params": params}],
                          lambda g: S.stage3_batch(data, codes, cfg, g), cfg, run, args.device,
                          on_checkpoint=lambda step, s: _save_run_model(m, run, "stage3", s, extra))
     _save_run_model(m, run, "stage3", summary, {**extra, "done": True})
@@ -185,6 +189,8 @@ def main(argv: list[str] | None = None) -> int:
             p.add_argument("--metrics", help="held-out metrics JSON (python -m model.eval) for the model card")
             continue
         p.add_argument("--preset", help="model preset (needed when the run is new)")
+        p.add_argument("--backbone", choices=["sold", "effnet_lite0"],
+                       help="estimator backbone when the run is new (default: the preset's, sold)")
         p.add_argument("--data", help="scene dataset directory (sample layout of SPEC §3)")
         p.add_argument("--domes", help="directory of sky-dome npz shards (stage 1)")
         p.add_argument("--steps", type=int)
@@ -205,7 +211,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.threads:
         torch.set_num_threads(args.threads)
     dist_setup(args.device)
-    m = _load_run_model(run, args.preset, args.seed or 0)
+    m = _load_run_model(run, args.preset, args.seed or 0, args.backbone)
     todo = ["stage1", "stage2", "stage3"] if args.cmd == "all" else [args.cmd]
     for stage in todo:
         if args.cmd == "all" and _stage_done(m, stage, stage_config(stage, **_overrides(args)).steps):

@@ -1,0 +1,11 @@
+"""Procedural synthetic urban-lighting data (SPEC §3): scenes, skies, Mitsuba 3 renders, datasets.
+
+``city``, ``camera`` and ``sky`` are pure numpy (no mitsuba); ``render`` alone imports mitsuba;
+``cli`` drives ``python -m model.synth``.
+"""
+
+GENERATOR_VERSION = "0.2.0"
+"""Bumped whenever a seed would render differently (0.1.0: held-out set of the first session;
+0.2.0: tree crowns at eye level keep the camera out)."""
+
+__all__ = ["GENERATOR_VERSION"]

@@ -1,0 +1,185 @@
+"""Validate a synthetic dataset (samples or domes) and summarise it: ``python -m model.synth check DIR``."""
+
+from __future__ import annotations
+
+import json
+import math
+from collections import Counter
+from pathlib import Path
+
+import numpy as np
+
+__all__ = ["check_dataset", "check_sample"]
+
+META_KEYS = ("sunny", "sun", "camera", "exposure_k", "pixels", "pixel_sun_visible", "pixel_normal", "scene_id",
+             "lighting_id", "seed")
+
+
+def check_sample(d: Path, read_arrays: bool = True) -> tuple[list[str], dict]:
+    """Errors (strings) and a few statistics of one sample directory."""
+    from PIL import Image
+
+    from model.exr import read_exr
+
+    errs: list[str] = []
+    st: dict = {}
+    mp = d / "meta.json"
+    if not mp.is_file():
+        return [f"{d.name}: no meta.json"], st
+    try:
+        m = json.loads(mp.read_text())
+    except json.JSONDecodeError as e:
+        return [f"{d.name}: meta.json unreadable ({e})"], st
+    for k in META_KEYS:
+        if k not in m:
+            errs.append(f"{d.name}: meta lacks {k}")
+    n = len(m.get("pixels", []))
+    if n < 4:
+        errs.append(f"{d.name}: {n} pixels (< 4)")
+    files = ["image.png", "sky.exr", "visibility.png"] + [f"local_{i}.exr" for i in range(n)] + \
+        [f"local_{i}_mask.png" for i in range(n)]
+    for f in files:
+        if not (d / f).is_file():
+            errs.append(f"{d.name}: missing {f}")
+    st["meta"] = m
+    if m.get("sunny") and not m.get("sun"):
+        errs.append(f"{d.name}: sunny without sun")
+    if not m.get("sunny") and m.get("sun"):
+        errs.append(f"{d.name}: sun given but not sunny")
+    for i, nn in enumerate(m.get("pixel_normal", [])):
+        if abs(np.linalg.norm(nn) - 1) > 1e-3:
+            errs.append(f"{d.name}: pixel_normal[{i}] not unit")
+        if m.get("sunny") and m.get("sun_direction") and m["pixel_sun_visible"][i]:
+            if float(np.dot(nn, m["sun_direction"])) <= 0:
+                errs.append(f"{d.name}: lit pixel {i} faces away from the sun")
+    if not read_arrays or errs:
+        return errs, st
+    iw, ih = m.get("image_size", [320, 240])
+    img = np.asarray(Image.open(d / "image.png"))
+    if img.shape != (ih, iw, 3):
+        errs.append(f"{d.name}: image.png shape {img.shape}")
+    sky = read_exr(d / "sky.exr")
+    if sky.shape != (32, 128, 3):
+        errs.append(f"{d.name}: sky.exr shape {sky.shape}")
+    vis = np.asarray(Image.open(d / "visibility.png"))
+    if vis.shape != (ih, iw) or not set(np.unique(vis)).issubset({0, 255}):
+        errs.append(f"{d.name}: visibility.png shape {vis.shape} or values not 0/255")
+    if not m.get("sunny") and vis.any():
+        errs.append(f"{d.name}: not sunny but visibility has lit pixels")
+    for i, (x, y) in enumerate(m.get("pixels", [])):
+        if not (0 <= x < iw and 0 <= y < ih):
+            errs.append(f"{d.name}: pixel {i} out of range")
+        elif bool(vis[y, x] > 127) != bool(m["pixel_sun_visible"][i]):
+            errs.append(f"{d.name}: pixel_sun_visible[{i}] disagrees with visibility.png")
+    loc = []
+    for i in range(n):
+        a = read_exr(d / f"local_{i}.exr")
+        if a.shape != (64, 128, 3):
+            errs.append(f"{d.name}: local_{i}.exr shape {a.shape}")
+        loc.append(a)
+    arrs = [sky] + loc
+    if any(not np.isfinite(a).all() or (a < 0).any() for a in arrs):
+        errs.append(f"{d.name}: NaN/inf/negative HDR values")
+    if m.get("sunny"):
+        r, c = np.unravel_index(sky.mean(-1).argmax(), sky.shape[:2])
+        el, az = m["sun"]["elevation_deg"], m["sun"]["azimuth_deg"]
+        er = int(min(31, max(0, math.floor((90 - el) / 180 * 64))))
+        ec = int(math.floor((az + 180) / 360 * 128)) % 128
+        if abs(r - er) > 1 or min(abs(c - ec), 128 - abs(c - ec)) > 1:
+            errs.append(f"{d.name}: brightest sky pixel ({r},{c}) is not the sun's ({er},{ec})")
+    st.update(sky_max=float(sky.max()), sky_mean=float(sky.mean()), local_mean=float(np.mean([a.mean() for a in loc])),
+              local_max=float(max(a.max() for a in loc)), img_mean=float(img.mean() / 255),
+              vis_frac=float((vis > 127).mean()))
+    return errs, st
+
+
+def _check_domes(d: Path, target: int | None) -> dict:
+    shards = sorted(d.glob("domes_*.npz"))
+    n, sunny, errs = 0, 0, []
+    els = []
+    mx = 0.0
+    for p in shards:
+        try:
+            z = np.load(p)
+            dome = z["dome"]
+            if dome.shape[1:] != (3, 32, 128):
+                errs.append(f"{p.name}: dome shape {dome.shape}")
+            if not np.isfinite(dome).all():
+                errs.append(f"{p.name}: non-finite values")
+            n += len(dome)
+            sunny += int(z["sunny"].sum())
+            els.extend(np.degrees(np.arcsin(np.clip(z["sun_dir"][z["sunny"], 2], -1, 1))).tolist())
+            mx = max(mx, float(dome.max()))
+        except Exception as e:  # noqa: BLE001 - report any unreadable shard
+            errs.append(f"{p.name}: unreadable ({e})")
+    target = target or 100_000
+    hist = np.histogram(els, bins=9, range=(0, 90))[0].tolist() if els else []
+    text = (f"{d}: {len(shards)} dome shards, {n} domes (target {target}: {100 * n / target:.1f}%, "
+            f"{max(0, target - n)} to go)\n  sunny {sunny}/{n} = {sunny / max(n, 1):.2f}; max value {mx:.3g}\n"
+            f"  sun elevation histogram (0-90 by 10): {hist}\n" + "".join(f"  ERROR {e}\n" for e in errs[:50]))
+    return {"text": text, "errors": errs, "count": n, "target": target, "sunny_fraction": sunny / max(n, 1)}
+
+
+def check_dataset(d: Path, target: int | None = None, read_arrays: bool = True) -> dict:
+    """Validate every sample directory under ``d`` and return {'text', 'errors', ...} statistics."""
+    d = Path(d)
+    man = {}
+    if (d / "manifest.json").is_file():
+        man = json.loads((d / "manifest.json").read_text())
+    if man.get("kind") == "domes" or any(d.glob("domes_*.npz")):
+        return _check_domes(d, target)
+    dirs = sorted(p for p in d.iterdir() if p.is_dir() and not p.name.startswith("."))
+    tmp = [p for p in d.iterdir() if p.name.startswith(".tmp_")]
+    if target is None and man.get("runs"):
+        lights = man.get("config", {}).get("lightings", 1)
+        seeds = set()
+        for r in man["runs"]:
+            seeds.update(range(r["seeds"][0], r["seeds"][1]))
+        target = len(seeds) * lights
+    errs: list[str] = []
+    stats = []
+    for p in dirs:
+        e, st = check_sample(p, read_arrays)
+        errs += e
+        if st.get("meta"):
+            stats.append(st)
+    metas = [s["meta"] for s in stats]
+    n = len(metas)
+    sunny = [m for m in metas if m.get("sunny")]
+    conds = Counter(m.get("condition", "?") for m in metas)
+    els = [m["sun"]["elevation_deg"] for m in sunny if m.get("sun")]
+    hist = np.histogram(els, bins=9, range=(0, 90))[0].tolist() if els else []
+    scenes = Counter(m.get("scene_id") for m in metas)
+    pairs = Counter(scenes.values())
+    lit = [v for m in metas for v in m.get("pixel_sun_visible", [])]
+    surf = Counter(s for m in metas for s in m.get("pixel_surface", []))
+    ks = [m["exposure_k"] for m in metas if "exposure_k" in m]
+
+    def rng(key):
+        v = [s[key] for s in stats if key in s]
+        return f"{min(v):.3g}..{max(v):.3g} (median {np.median(v):.3g})" if v else "-"
+
+    lke = {True: [], False: []}
+    for m in metas:
+        if m.get("horizontal_illuminance_k", 0) > 0:
+            lke[bool(m.get("sunny"))].append(math.log(m["horizontal_illuminance_k"]))
+    fit = {k: (round(float(np.mean(v)), 3), round(float(np.std(v)), 3), len(v)) for k, v in lke.items() if v}
+    times = [m.get("render_seconds_scene") for m in metas if m.get("render_seconds_scene")]
+    tgt = target or n
+    text = [f"{d}: {n} samples from {len(scenes)} scenes (target {tgt}: {100 * n / max(tgt, 1):.1f}%, "
+            f"{max(0, tgt - n)} to go); {len(tmp)} unfinished tmp dirs",
+            f"  lightings per scene: {dict(sorted(pairs.items()))}",
+            f"  sunny {len(sunny)}/{n} = {len(sunny) / max(n, 1):.2f}; conditions {dict(conds)}",
+            f"  sun elevation histogram (0-90 by 10, sunny): {hist}",
+            f"  pixels: {len(lit)} ({sum(lit)} lit = {sum(lit) / max(len(lit), 1):.2f}); surfaces {dict(surf)}",
+            f"  exposure k: {min(ks):.3g}..{max(ks):.3g} (median {np.median(ks):.3g})" if ks else "  exposure k: -",
+            f"  sky.exr max {rng('sky_max')}, mean {rng('sky_mean')}; local mean {rng('local_mean')}, "
+            f"max {rng('local_max')}",
+            f"  image mean {rng('img_mean')}; lit fraction of image {rng('vis_frac')}",
+            f"  ln(k*E_h) (mean, std, n) by sunny, for domes.EXPOSURE_FIT: {fit}",
+            f"  render seconds per scene: median {np.median(times):.2f}" if times else "",
+            f"  errors: {len(errs)}"]
+    text += [f"  ERROR {e}" for e in errs[:50]]
+    return {"text": "\n".join(t for t in text if t), "errors": errs, "count": n, "target": tgt,
+            "sunny_fraction": len(sunny) / max(n, 1), "elevation_hist": hist, "conditions": dict(conds),
+            "exposure_fit": {str(k): v for k, v in fit.items()}}
