@@ -42,6 +42,14 @@ def exr_of(P: Tensor, half: bool = False) -> bytes:
     return exr_bytes(rgb.permute(1, 2, 0).numpy(), half=half)
 
 
+def exr_response(P: Tensor, kind: str, half: bool = False):
+    """The EXR file of one panorama as an HTTP response (``Accept: image/x-exr``); kind: "local" or "sky_dome"."""
+    from fastapi.responses import Response
+
+    return Response(exr_of(P, half=half), media_type=EXR_MEDIA_TYPE,
+                    headers={"Content-Disposition": f'attachment; filename="{kind}.exr"', "X-Urbanlight-Panorama": kind})
+
+
 def wants_exr(accept: str | None) -> bool:
     """Whether an Accept header prefers image/x-exr over JSON (by q value, ties to the one listed first)."""
     if not accept:

@@ -8,12 +8,11 @@ from typing import Annotated
 
 import torch
 from fastapi import APIRouter, Header, HTTPException
-from fastapi.responses import Response
 
 from model.errors import InputError
 from model.lighting.frame import elaz_to_dir
 from service.deps import EngineDep
-from service.encoding import EXR_MEDIA_TYPE, b64, exr_of, finite, floats, wants_exr
+from service.encoding import exr_response, EXR_MEDIA_TYPE, b64, finite, floats, wants_exr
 from service.outputs import exr_b64, identity, previews_out, render_panoramas, sh_outs, sun_light_out, wrap_deg
 from service.previews import panorama_png
 from service.schemas import RenderRequest, RenderResponse, RenderSun
@@ -110,11 +109,7 @@ def render(req: RenderRequest, engine: EngineDep, accept: Annotated[str | None, 
                                        on, dome)
             timing["render"] = _ms(t0)
         if binary:
-            P = P_local[0] if N == 1 else dome.P_global[0]
-            kind = "local" if N == 1 else "sky_dome"
-            return Response(exr_of(P, half=half), media_type=EXR_MEDIA_TYPE,
-                            headers={"Content-Disposition": f'attachment; filename="{kind}.exr"',
-                                     "X-Urbanlight-Panorama": kind})
+            return exr_response(P_local[0] if N == 1 else dome.P_global[0], "local" if N == 1 else "sky_dome", half)
         sun_light = None
         if drawn and "sun_light" in want:
             E = m.sun_light(z_sun, sun_dir, has, dome=dome)

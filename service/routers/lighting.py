@@ -9,11 +9,10 @@ from typing import Annotated
 
 import torch
 from fastapi import APIRouter, File, Form, Header, HTTPException, UploadFile
-from fastapi.responses import Response
 
 from model.errors import InputError
 from service.deps import EngineDep
-from service.encoding import EXR_MEDIA_TYPE, b64, exr_of, finite, floats, wants_exr
+from service.encoding import exr_response, EXR_MEDIA_TYPE, b64, finite, floats, wants_exr
 from service.outputs import exr_b64, identity, in_view, previews_out, render_panoramas, sh_outs, sun_light_out
 from service.previews import mask_png, panorama_png
 from service.schemas import (
@@ -167,11 +166,7 @@ def estimate(
             M_vis = m.visibility(f)[0, 0] if "visibility" in want else None
 
         if binary:
-            P = P_local[0] if N == 1 else dome.P_global[0]
-            kind = "local" if N == 1 else "sky_dome"
-            return Response(exr_of(P, half=half), media_type=EXR_MEDIA_TYPE,
-                            headers={"Content-Disposition": f'attachment; filename="{kind}.exr"',
-                                     "X-Urbanlight-Panorama": kind})
+            return exr_response(P_local[0] if N == 1 else dome.P_global[0], "local" if N == 1 else "sky_dome", half)
 
         glob = None
         sun_light = None
