@@ -8,12 +8,10 @@ runs only for images with a sun; every pixel of a call goes through the renderer
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import torch
-import torch.nn.functional as F
 from torch import Tensor, nn
 
 from model import __version__
