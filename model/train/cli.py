@@ -98,7 +98,8 @@ def cmd_stage1(args, m: LightingModel, run: Path) -> None:
 
     extra = {"config": to_dict(cfg), "domes": len(domes), "dome_dir": args.domes}
     summary = train_loop("stage1", mod, groups, batch_fn, cfg, run, args.device,
-                         on_checkpoint=lambda step, s: _save_run_model(m, run, "stage1", s, extra))
+                         on_checkpoint=lambda step, s: _save_run_model(m, run, "stage1", s, extra),
+                         max_minutes=args.max_minutes)
     _save_run_model(m, run, "stage1", summary, {**extra, "done": True})
 
 
@@ -137,7 +138,8 @@ def cmd_stage2(args, m: LightingModel, run: Path) -> None:
     extra = {"config": to_dict(cfg), "data": _data_seeds(data), "pairs": len(groups)}
     summary = train_loop("stage2", mod, [{"params": list(mod.parameters())}],
                          lambda g: S.stage2_batch(data, groups, cfg, g), cfg, run, args.device,
-                         on_checkpoint=lambda step, s: _save_run_model(m, run, "stage2", s, extra))
+                         on_checkpoint=lambda step, s: _save_run_model(m, run, "stage2", s, extra),
+                         max_minutes=args.max_minutes)
     _save_run_model(m, run, "stage2", summary, {**extra, "done": True})
 
 
@@ -158,7 +160,8 @@ def cmd_stage3(args, m: LightingModel, run: Path) -> None:
              "trainable_params": sum(p.numel() for p in params)}
     summary = train_loop("stage3", mod, [{"params": params}],
                          lambda g: S.stage3_batch(data, codes, cfg, g), cfg, run, args.device,
-                         on_checkpoint=lambda step, s: _save_run_model(m, run, "stage3", s, extra))
+                         on_checkpoint=lambda step, s: _save_run_model(m, run, "stage3", s, extra),
+                         max_minutes=args.max_minutes)
     _save_run_model(m, run, "stage3", summary, {**extra, "done": True})
 
 
@@ -200,6 +203,8 @@ def main(argv: list[str] | None = None) -> int:
         p.add_argument("--ckpt-minutes", type=float, dest="ckpt_minutes")
         p.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
         p.add_argument("--threads", type=int, help="torch threads (default: all cores)")
+        p.add_argument("--max-minutes", type=float, dest="max_minutes",
+                       help="time budget of this invocation: the step count (and lr schedule) is cut to fit it")
         p.add_argument("--set", action="append", help="stage setting KEY=JSON_VALUE, e.g. --set w_pos=2.0")
         p.add_argument("--dry-run", action="store_true", help="2 steps, to check a single pass")
     args = ap.parse_args(argv)

@@ -74,8 +74,11 @@ def plot_losses(jsonl: Path, png: Path) -> None:
 
 def train_loop(stage: str, module: nn.Module, param_groups: list[dict], batch_fn: Callable[[torch.Generator], tuple],
                cfg, run_dir: Path, device: str = "cpu", on_checkpoint: Callable[[int, dict], None] | None = None,
-               progress: bool = True) -> dict:
+               progress: bool = True, max_minutes: float | None = None) -> dict:
     """Train ``module`` (whose forward(*batch) returns a loss dict with "total") for ``cfg.steps`` steps.
+
+    With ``max_minutes``, the step count is cut after 10 timed steps so that this invocation ends within the
+    budget; the learning-rate schedule follows the cut (it still decays to its final value).
 
     Returns a summary {steps, wall_s, samples_per_s, precision, world_size, last losses}.
     """
@@ -85,8 +88,9 @@ def train_loop(stage: str, module: nn.Module, param_groups: list[dict], batch_fn
     precision = choose_precision(cfg.precision, device)
     module.to(device).train()
     opt = torch.optim.Adam(param_groups, lr=cfg.lr, weight_decay=cfg.weight_decay)
+    planned = [cfg.steps]  # mutable: a time budget may shorten the run (and its schedule)
     sched = torch.optim.lr_scheduler.LambdaLR(
-        opt, lambda s: cfg.lr_final_frac + (1 - cfg.lr_final_frac) * 0.5 * (1 + math.cos(math.pi * min(1.0, s / max(1, cfg.steps)))))
+        opt, lambda s: cfg.lr_final_frac + (1 - cfg.lr_final_frac) * 0.5 * (1 + math.cos(math.pi * min(1.0, s / max(1, planned[0])))))
     g = torch.Generator().manual_seed(cfg.seed + 1000 * rank)
     state_path = run_dir / f"{stage}.state.pt"
     log_path = run_dir / f"{stage}.jsonl"
@@ -127,8 +131,9 @@ def train_loop(stage: str, module: nn.Module, param_groups: list[dict], batch_fn
 
         bar = tqdm(total=cfg.steps, initial=step, desc=stage, unit="step", dynamic_ncols=True)
     last: dict = {}
-    t_ckpt = time.time()
-    while step < cfg.steps:
+    t_ckpt = t_start = time.time()
+    start_step = step
+    while step < planned[0]:
         t0 = time.time()
         batch = batch_fn(g)
         batch = tuple(x.to(device) if torch.is_tensor(x) else
@@ -146,10 +151,17 @@ def train_loop(stage: str, module: nn.Module, param_groups: list[dict], batch_fn
         sched.step()
         step += 1
         elapsed += time.time() - t0
+        if max_minutes is not None and step - start_step == 10:
+            per_step = (time.time() - t_start) / 10
+            fit = step + int(max(0.0, max_minutes * 60 - (time.time() - t_start)) / per_step)
+            if fit < planned[0]:
+                planned[0] = max(step, fit)
+                if bar is not None:
+                    bar.total = planned[0]
         if bar is not None:
             bar.update(1)
             bar.set_postfix(loss=f"{total.item():.4f}")
-        if step % cfg.log_every == 0 or step == cfg.steps:
+        if step % cfg.log_every == 0 or step == planned[0]:
             last = {f"loss/{k}": round(float(v), 6) for k, v in losses.items()}
             if is_main():
                 row = {"step": step, "time": round(time.time(), 1), "elapsed_s": round(elapsed, 2),

@@ -107,3 +107,15 @@ def test_torchrun_two_processes(fake, tmp_path):
     assert m.meta["stages"]["stage1"]["world_size"] == 2
     log = [json.loads(x) for x in (run / "stage1.jsonl").read_text().splitlines()]
     assert log[-1]["step"] == 2
+
+
+def test_time_budget_cuts_steps(fake, home):
+    """--max-minutes shortens the run to fit the budget and the schedule still ends at its final learning rate."""
+    assert train_main(["stage1", "--run", "budget", "--preset", "tiny", "--data", str(fake), "--batch", "2",
+                       "--steps", "100000", "--max-minutes", "0.05"]) == 0
+    run = home / "runs" / "budget"
+    log = [json.loads(x) for x in (run / "stage1.jsonl").read_text().splitlines()]
+    m = LightingModel.load(run / "model.pt")
+    steps = m.meta["stages"]["stage1"]["steps"]
+    assert 10 <= steps < 100000 and log[-1]["step"] == steps
+    assert log[-1]["lr"] == pytest.approx(2e-4 * 0.05, rel=1e-6)
