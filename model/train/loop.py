@@ -102,6 +102,9 @@ def train_loop(stage: str, module: nn.Module, param_groups: list[dict], batch_fn
         sched.load_state_dict(st["sched"])
         g.set_state(st["gen"][rank] if isinstance(st["gen"], list) and len(st["gen"]) > rank else st["gen"][0])
         step, elapsed = int(st["step"]), float(st["elapsed"])
+        if is_main() and log_path.exists():  # drop rows logged after the checkpoint we resume from
+            rows = [r for r in log_path.read_text().splitlines() if r.strip() and json.loads(r)["step"] <= step]
+            log_path.write_text("".join(r + "\n" for r in rows))
     ddp = module
     if world > 1:
         ddp = nn.parallel.DistributedDataParallel(module, find_unused_parameters=False)

@@ -66,7 +66,8 @@ class TestStages:
         # resume: 3 steps continue from the 2 done
         assert train_main(["stage1", "--run", "t", "--data", str(fake), "--batch", "2", "--steps", "3"]) == 0
         log = [json.loads(x) for x in (run / "stage1.jsonl").read_text().splitlines()]
-        assert [r["step"] for r in log] == [1, 2, 3] or log[-1]["step"] == 3
+        steps = [r["step"] for r in log]
+        assert steps == sorted(set(steps)) and steps[-1] == 3  # resumed, no step logged twice
         assert (run / "stage1_loss.png").stat().st_size > 1000
         assert train_main(["stage2", *common]) == 0
         assert train_main(["stage3", *common]) == 0
