@@ -170,10 +170,31 @@ def cmd_export(args, run: Path) -> None:
     out = Path(args.out)
     m.meta["exported_at"] = time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())
     m.save(out)
-    card = {"name": out.stem, "preset": m.preset, "stages": m.meta.get("stages", {}),
-            "machine": m.meta.get("machine"), "params": sum(p.numel() for p in m.parameters())}
+    stages = m.meta.get("stages", {})
+    card = {
+        "name": out.stem, "preset": m.preset, "backbone": m.cfg.estimator.backbone,
+        "params": sum(p.numel() for p in m.parameters()), "file_mb": round(out.stat().st_size / 1e6, 2),
+        "paper": "Tang et al., ECCV 2022, SOLD-Net (re-implemented from the paper; no original code or weights)",
+        "licence": "Apache-2.0 (EfficientNet-Lite0 ImageNet weights: Apache-2.0)",
+        "intended_use": "Outdoor urban photos: global sky/sun, sun visibility and local HDR panoramas at pixels, "
+                        "for virtual-object insertion and relighting.",
+        "input": {"image": "3x240x320 sRGB in [0,1] (any upload is fitted, see service)", "pixels": "320x240 grid"},
+        "units": "linear radiance relative to the photo's exposure (1.0 = white point); SPEC §2.5",
+        "frame": "z up, y = camera forward (horizontal), x = camera right; SPEC §2.1",
+        "data_seeds": {stage: st.get("data") or {"domes": st.get("domes"), "dir": st.get("dome_dir")}
+                       for stage, st in stages.items()},
+        "heldout_seeds": "1000000:1000500 (SPEC §4)",
+        "steps": {stage: st.get("steps") for stage, st in stages.items()},
+        "wall_s": {stage: st.get("wall_s") for stage, st in stages.items()},
+        "samples_per_s": {stage: st.get("samples_per_s") for stage, st in stages.items()},
+        "machine": m.meta.get("machine"), "stages": stages,
+    }
     if args.metrics:
-        card["heldout_metrics"] = json.loads(Path(args.metrics).read_text())
+        ev = json.loads(Path(args.metrics).read_text())
+        card["heldout_metrics"] = ev.get("metrics", ev)
+        card["heldout_eval"] = {k: v for k, v in ev.items() if k != "metrics"}
+    if args.notes:
+        card["notes"] = args.notes
     out.with_suffix(".json").write_text(json.dumps(card, indent=2) + "\n")
     print(f"wrote {out} ({out.stat().st_size / 1e6:.1f} MB) and {out.with_suffix('.json')}")
 
@@ -189,6 +210,7 @@ def main(argv: list[str] | None = None) -> int:
         if name == "export":
             p.add_argument("--out", required=True)
             p.add_argument("--metrics", help="held-out metrics JSON (python -m model.eval) for the model card")
+            p.add_argument("--notes", help="free text for the model card (limitations, what to do next)")
             continue
         p.add_argument("--preset", help="model preset (needed when the run is new)")
         p.add_argument("--backbone", choices=["sold", "effnet_lite0"],
