@@ -14,7 +14,7 @@ from torch import Tensor, nn
 
 from model.facade import LightingModel
 from model.lighting.panorama import PANO_W, roll_azimuth
-from model.lighting.sun import cos_mask, sun_class, sun_mask
+from model.lighting.sun import NO_SUN, cos_mask, refine_sun, sun_class, sun_mask
 from model.lighting.tonemap import inverse_tonemap, tonemap
 from model.train.augment import camera_shift, maybe_distort, rotate_dir_z
 from model.train.config import Stage1Config, Stage2Config, Stage3Config
@@ -165,10 +165,8 @@ class Stage3(nn.Module):
         use_pred = rep(g_pred_mask.to(image.device))
         with torch.no_grad():
             probs = torch.softmax(logits.float(), 1)
-            from model.lighting.sun import refine_sun
-
             d_pred, _ = refine_sun(probs)
-            has_pred = probs[:, -1] < 0.5
+            has_pred = probs[:, NO_SUN] < 0.5
         zs = torch.where(use_pred[:, None], rep(z_sky), rep(b["z_sky"]))
         zu = torch.where(use_pred[:, None], rep(z_sun), rep(b["z_sun"]))
         Mc = torch.where(use_pred[:, None, None, None], cos_mask(rep(d_pred), rep(has_pred)),
