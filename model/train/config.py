@@ -84,6 +84,8 @@ class Stage3Config(_Common):
     w_vis: float = 2.0
     w_pos: float = 1.0
     """Softmax cross-entropy over 257 classes (256 cells + no sun)."""
+    sun_sigma_deg: float = 0.0
+    """Soft sun-position target width (model.train.stages.soft_sun_targets); 0 = the paper's one-hot."""
     w_sky_code: float = 1.0
     w_sun_code: float = 2.0
     w_local_code: float = 1.0
@@ -99,7 +101,31 @@ class Stage3Config(_Common):
     """Probability of a camera-pipeline perturbation of the input photo (tone curve, WB, noise, JPEG-like blur)."""
 
 
-STAGE_CONFIGS = {"stage1": Stage1Config, "stage2": Stage2Config, "stage3": Stage3Config}
+@dataclass(frozen=True)
+class Stage3GlobalConfig(_Common):
+    """Stage 3g: the global heads (sky code, sun code, sun position) and the trunk fusion on cached features.
+
+    Runs before the full stage 3 when the backbone is a frozen pretrained trunk (model.train.trunk_cache): the
+    trunk's features of every photo variant (clean / camera-shifted, each also mirrored) are computed once, so a
+    step costs only the fusion and the global heads, and many more epochs fit the same budget.
+    """
+
+    steps: int = 3000
+    batch: int = 32
+    lr: float = 4e-4
+    w_pos: float = 1.0
+    w_sky_code: float = 1.0
+    w_sun_code: float = 2.0
+    w_pano_sky: float = 0.5
+    w_pano_sun: float = 0.5
+    n_shift: int = 2
+    """Camera-shifted variants per photo in the cache (plus the clean one; all also mirrored)."""
+    sun_sigma_deg: float = 6.0
+    """Angular width of the soft sun-position target over the cell centres (0: the paper's one-hot target)."""
+
+
+STAGE_CONFIGS = {"stage1": Stage1Config, "stage2": Stage2Config, "stage3": Stage3Config,
+                 "stage3g": Stage3GlobalConfig}
 
 
 def stage_config(stage: str, **overrides) -> _Common:

@@ -165,7 +165,7 @@ def train_loop(stage: str, module: nn.Module, param_groups: list[dict], batch_fn
             bar.update(1)
             bar.set_postfix(loss=f"{total.item():.4f}")
         if step % cfg.log_every == 0 or step == planned[0]:
-            last = {f"loss/{k}": round(float(v), 6) for k, v in losses.items()}
+            last = {f"loss/{k}": round(float(v.detach()), 6) for k, v in losses.items()}
             if is_main():
                 row = {"step": step, "time": round(time.time(), 1), "elapsed_s": round(elapsed, 2),
                        "lr": sched.get_last_lr()[0], **last,

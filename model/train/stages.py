@@ -14,14 +14,15 @@ from torch import Tensor, nn
 
 from model.facade import LightingModel
 from model.lighting.panorama import PANO_W, roll_azimuth
-from model.lighting.sun import NO_SUN, cos_mask, refine_sun, sun_class, sun_mask
+from model.lighting.frame import elaz_to_dir
+from model.lighting.sun import N_CELLS, NO_SUN, cell_to_elaz, cos_mask, refine_sun, sun_class, sun_mask
 from model.lighting.tonemap import inverse_tonemap, tonemap
 from model.train.augment import camera_shift, maybe_distort, rotate_dir_z
-from model.train.config import Stage1Config, Stage2Config, Stage3Config
+from model.train.config import Stage1Config, Stage2Config, Stage3Config, Stage3GlobalConfig
 from model.train.data import PackedDataset
 from model.train.losses import code_l2, log_energy_loss, masked_l1, masked_l2, sun_energy, sun_position_ce
 
-__all__ = ["Stage1", "Stage2", "Stage3", "extract_global_codes", "extract_local_codes", "clip_local"]
+__all__ = ["Stage1", "Stage2", "Stage3", "Stage3Global", "stage3g_batch", "soft_sun_targets", "extract_global_codes", "extract_local_codes", "clip_local"]
 
 
 def clip_local(L: Tensor, S: Tensor, clip: float) -> Tensor:
@@ -148,7 +149,9 @@ class Stage3(nn.Module):
         w = sunny.float()
         losses = {
             "vis": c.w_vis * ((M_vis.float() - b["vis"]) ** 2).mean(),
-            "pos": c.w_pos * sun_position_ce(logits, target_cls),
+            "pos": c.w_pos * (sun_position_ce(logits, target_cls) if c.sun_sigma_deg <= 0 else
+                              -(soft_sun_targets(sun_dir, sunny, c.sun_sigma_deg)
+                                * torch.log_softmax(logits.float(), 1)).sum(1).mean()),
             "sky_code": c.w_sky_code * code_l2(z_sky, b["z_sky"]),
             "sun_code": c.w_sun_code * code_l2(z_sun, b["z_sun"], w),
             "local_code": c.w_local_code * code_l2(z_local, b["z_local"]),
@@ -191,6 +194,84 @@ def stage3_batch(data: PackedDataset, codes: dict[str, Tensor], cfg: Stage3Confi
     b["z_sky"], b["z_sun"], b["z_local"] = codes["z_sky"][ii], codes["z_sun"][ii], codes["z_local"][ii]
     g_pred_mask = torch.rand(len(idx), generator=g) < cfg.predicted_codes_p
     return b, g_pred_mask
+
+
+def soft_sun_targets(sun_dir: Tensor, sunny: Tensor, sigma_deg: float) -> Tensor:
+    """Target distributions (B, 257) over the sun classes: a von Mises-Fisher-like bump of angular width
+    ``sigma_deg`` around the true sun over the 256 cell centres (one-hot when sigma_deg = 0), one-hot no-sun
+    for sunless samples."""
+    B = sun_dir.shape[0]
+    target = torch.zeros(B, N_CELLS + 1, dtype=torch.float32, device=sun_dir.device)
+    hard = sun_class(sun_dir, sunny)
+    if sigma_deg <= 0:
+        return target.scatter_(1, hard[:, None], 1.0)
+    el, az = cell_to_elaz(torch.arange(N_CELLS, device=sun_dir.device))
+    centres = elaz_to_dir(el, az).to(torch.float32)  # (256, 3)
+    cos = (sun_dir.float() @ centres.T).clamp(-1, 1)
+    w = torch.exp((cos - 1) / math.radians(sigma_deg) ** 2)  # ≈ exp(-θ²/2σ²)
+    w = w / w.sum(1, keepdim=True)
+    target[:, :N_CELLS] = w
+    no = ~sunny.bool()
+    target[no] = 0.0
+    target[no, NO_SUN] = 1.0
+    return target
+
+
+class Stage3Global(nn.Module):
+    """Stage 3g: trunk fusion + global heads on cached trunk features (see model.train.trunk_cache)."""
+
+    def __init__(self, m: LightingModel, cfg: Stage3GlobalConfig, sky_clip: float = 50.0):
+        super().__init__()
+        self.cfg, self.sky_clip = cfg, sky_clip
+        est = m.estimator
+        self.fusion = est.backbone.fusion
+        self.sky_code_head, self.sun_code_head = est.sky_code_head, est.sun_code_head
+        self.sun_position_head = est.sun_position_head
+        self._frozen = {"sky": m.sky_decoder, "sun": m.sun_decoder}
+
+    def forward(self, f8: Tensor, f16: Tensor, f32: Tensor, b: dict[str, Tensor]) -> dict[str, Tensor]:
+        c, fz = self.cfg, self._frozen
+        F_global = self.fusion([f8, f16, f32])
+        z_sky, z_sun, logits = self.sky_code_head(F_global), self.sun_code_head(F_global), self.sun_position_head(F_global)
+        sunny, sun_dir, G = b["sunny"], b["sun_dir"], b["sky"]
+        target = soft_sun_targets(sun_dir, sunny, c.sun_sigma_deg)
+        logp = torch.log_softmax(logits.float(), 1)
+        M = sun_mask(sun_dir, present=sunny)
+        losses = {
+            "pos": c.w_pos * -(target * logp).sum(1).mean(),
+            "sky_code": c.w_sky_code * code_l2(z_sky, b["z_sky"]),
+            "sun_code": c.w_sun_code * code_l2(z_sun, b["z_sun"], sunny.float()),
+            "pano_sky": c.w_pano_sky * masked_l1(fz["sky"](z_sky), tonemap(G.clamp_max(self.sky_clip)), 1 - M),
+            "pano_sun": c.w_pano_sun * masked_l1(fz["sun"](z_sun, M), tonemap(G), M),
+        }
+        with torch.no_grad():  # logged, not optimised: top-1 class accuracy of the batch
+            acc = (logits.argmax(1) == sun_class(sun_dir, sunny)).float().mean()
+        losses["total"] = sum(losses.values())
+        losses["acc_top1"] = acc
+        return losses
+
+
+def stage3g_batch(data: PackedDataset, cache, codes: dict[str, Tensor], cfg: Stage3GlobalConfig,
+                  g: torch.Generator):
+    """Cached features of random (sample, variant) pairs and their global labels (mirrored where the variant is)."""
+    from model.train.trunk_cache import mirror_dir, mirror_dome
+
+    idx = torch.randint(len(data), (cfg.batch,), generator=g).numpy()
+    vidx = torch.randint(len(cache.variants), (cfg.batch,), generator=g).numpy()
+    f8, f16, f32 = cache.take(idx, vidx)
+    flip = torch.tensor([cache.variants[v].flip for v in vidx])
+    ii = torch.from_numpy(idx)
+    sky = torch.from_numpy(np.ascontiguousarray(data.sky[idx])).float().permute(0, 3, 1, 2)
+    sun_dir = torch.from_numpy(np.ascontiguousarray(data.sun_dir[idx])).float()
+    fl = flip[:, None]
+    b = {
+        "sky": torch.where(flip[:, None, None, None], mirror_dome(sky), sky),
+        "sun_dir": torch.where(fl, mirror_dir(sun_dir), sun_dir),
+        "sunny": torch.from_numpy(np.ascontiguousarray(data.sunny[idx])).bool(),
+        "z_sky": torch.where(fl, cache.z_sky_flip[ii], codes["z_sky"][ii]),
+        "z_sun": torch.where(fl, cache.z_sun_flip[ii], codes["z_sun"][ii]),
+    }
+    return f8, f16, f32, b
 
 
 @torch.no_grad()

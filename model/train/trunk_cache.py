@@ -1,0 +1,168 @@
+"""Cached outputs of a frozen pretrained trunk, so the global heads can train many epochs cheaply (stage 3g).
+
+With ``freeze_backbone`` the EfficientNet-Lite0 trunk never changes during stage 3, yet it is most of the cost of
+a forward pass that only the global heads (sky code, sun code, sun position) need. This module runs the trunk
+once per (photo, variant) and stores its three feature maps as float16 in one memory-mapped array under the
+packed dataset's cache directory. A *variant* is the clean photo or a camera-pipeline perturbation of it
+(:func:`model.train.augment.camera_shift` with a per-(sample, variant) seed), each optionally mirrored left-right.
+
+Mirroring is a free, exact augmentation of the global lighting: a photo flipped about its vertical centre line
+sees the world mirrored through the camera's x = 0 plane, so every direction's azimuth changes sign (SPEC §2.1:
+azimuth from +y toward +x). The sky dome's columns are centred at ``(c + 0.5)/128·360° − 180°`` (SPEC §2.2), so
+negating azimuth maps column ``c`` to ``127 − c``: the dome flips along its width. The code labels of a mirrored
+sample are those of the mirrored dome (encoded here with the frozen stage-1 encoders).
+
+The cache is built incrementally (``progress.json`` counts the finished samples) and is keyed by the dataset's
+names, the trunk's weights and the variant list, so a changed dataset or trunk builds a new one.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from model.facade import LightingModel
+from model.lighting.tonemap import tonemap
+from model.nets.effnet import FEATURE_CHANNELS
+from model.train.augment import camera_shift
+from model.train.data import PackedDataset
+
+__all__ = ["Variant", "default_variants", "TrunkCache", "build_trunk_cache", "mirror_dir", "mirror_dome"]
+
+_SIZES = ((30, 40), (15, 20), (8, 10))  # strides 8, 16, 32 of a 240x320 photo (Conv2dSame: ceil)
+
+
+@dataclass(frozen=True)
+class Variant:
+    """One view of a training photo: mirrored or not, camera-shifted (with this seed offset) or clean."""
+
+    flip: bool
+    shift: int | None  # None: clean photo; k: camera_shift with generator seed (sample index, k)
+
+
+def default_variants(n_shift: int = 2) -> list[Variant]:
+    """Clean and ``n_shift`` camera-shifted photos, each also mirrored: 2 * (1 + n_shift) variants."""
+    out = []
+    for flip in (False, True):
+        out.append(Variant(flip, None))
+        out += [Variant(flip, k) for k in range(n_shift)]
+    return out
+
+
+def mirror_dir(d: Tensor) -> Tensor:
+    """Directions (..., 3) mirrored left-right in the camera: x → −x (azimuth → −azimuth)."""
+    return d * torch.tensor([-1.0, 1.0, 1.0], dtype=d.dtype, device=d.device)
+
+
+def mirror_dome(H: Tensor) -> Tensor:
+    """Panoramas (..., H, 128) mirrored in azimuth: column c → 127 − c."""
+    return torch.flip(H, dims=[-1])
+
+
+def _feature_len() -> int:
+    return sum(c * h * w for c, (h, w) in zip(FEATURE_CHANNELS, _SIZES))
+
+
+def _trunk_digest(m: LightingModel) -> str:
+    h = hashlib.sha256()
+    for k, v in sorted(m.estimator.backbone.trunk.state_dict().items()):
+        h.update(k.encode())
+        h.update(v.detach().float().cpu().numpy().tobytes()[:4096])
+    return h.hexdigest()[:12]
+
+
+def _variant_images(image: Tensor, idx: np.ndarray, v: Variant) -> Tensor:
+    """The variant's photos (B, 3, 240, 320) for samples ``idx`` (deterministic per sample and variant)."""
+    out = image
+    if v.shift is not None:
+        rows = []
+        for i, im in zip(idx.tolist(), image):
+            g = torch.Generator().manual_seed(1_000_003 * int(i) + 7919 * (v.shift + 1))
+            rows.append(camera_shift(im[None], g)[0])
+        out = torch.stack(rows)
+    return torch.flip(out, dims=[-1]) if v.flip else out
+
+
+class TrunkCache:
+    """Memory-mapped float16 trunk features (N, V, L) plus the mirrored samples' code labels."""
+
+    def __init__(self, path: Path, variants: list[Variant], n: int):
+        self.path, self.variants, self.n = Path(path), list(variants), n
+        self.features = np.load(self.path / "features.npy", mmap_mode="r")
+        codes = torch.load(self.path / "codes.pt", weights_only=True)
+        self.z_sky_flip, self.z_sun_flip = codes["z_sky_flip"], codes["z_sun_flip"]
+
+    def __len__(self) -> int:
+        return self.n
+
+    def take(self, idx: np.ndarray, vidx: np.ndarray) -> list[Tensor]:
+        """The three feature maps (float32) of samples ``idx`` in variants ``vidx``."""
+        order = np.argsort(idx, kind="stable")
+        inv = np.argsort(order)
+        flat = np.ascontiguousarray(self.features[idx[order], vidx[order]][inv])
+        x = torch.from_numpy(flat).float()
+        out, o = [], 0
+        for c, (h, w) in zip(FEATURE_CHANNELS, _SIZES):
+            out.append(x[:, o:o + c * h * w].view(-1, c, h, w))
+            o += c * h * w
+        return out
+
+
+@torch.no_grad()
+def _fill(bb, data: PackedDataset, variants: list[Variant], feat_path: Path, prog_path: Path, done: int,
+          shape: tuple[int, int, int], batch: int, progress: bool) -> None:
+    """Compute the trunk features of samples done..N into the memmap, recording progress after each batch."""
+    N = shape[0]
+    feats = np.lib.format.open_memmap(feat_path, mode="r+" if done else "w+", dtype=np.float16, shape=shape)
+    bb.eval()
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=N, initial=done, desc="trunk cache", unit="sample")
+    for s in range(done, N, batch):
+        idx = np.arange(s, min(N, s + batch))
+        image = torch.from_numpy(np.ascontiguousarray(data.image[idx])).permute(0, 3, 1, 2).float() / 255.0
+        for j, v in enumerate(variants):
+            fs = bb.features(_variant_images(image, idx, v))
+            feats[idx, j] = torch.cat([f.flatten(1) for f in fs], 1).half().numpy()
+        feats.flush()
+        prog_path.write_text(json.dumps({"done": int(idx[-1]) + 1, "n": N}))
+        if bar is not None:
+            bar.update(len(idx))
+    if bar is not None:
+        bar.close()
+    del feats
+
+
+@torch.no_grad()
+def build_trunk_cache(m: LightingModel, data: PackedDataset, variants: list[Variant], sky_clip: float,
+                      cache_root: Path | None = None, batch: int = 8, progress: bool = True) -> TrunkCache:
+    """Run the frozen trunk over every sample and variant of ``data`` (resumable), return the cache."""
+    bb = m.estimator.backbone
+    if not hasattr(bb, "trunk") or not getattr(bb, "frozen", False):
+        raise ValueError("a trunk cache needs the effnet_lite0 backbone with freeze_backbone=True")
+    key = hashlib.sha256(json.dumps([list(data.names), _trunk_digest(m),
+                                     [(v.flip, v.shift) for v in variants]]).encode()).hexdigest()[:16]
+    root = Path(cache_root or Path(data.root) / ".packed") / f"trunk_{key}"
+    root.mkdir(parents=True, exist_ok=True)
+    N, V, L = len(data), len(variants), _feature_len()
+    feat_path, prog_path = root / "features.npy", root / "progress.json"
+    done = json.loads(prog_path.read_text())["done"] if prog_path.exists() and feat_path.exists() else 0
+    if done < N:
+        _fill(bb, data, variants, feat_path, prog_path, done, (N, V, L), batch, progress)
+    codes_path = root / "codes.pt"
+    if not codes_path.exists():
+        zs, zu = [], []
+        for s in range(0, N, 64):
+            G = mirror_dome(torch.from_numpy(np.array(data.sky[s:s + 64])).float().permute(0, 3, 1, 2))
+            zs.append(m.sky_encoder(tonemap(G.clamp_max(sky_clip))))
+            zu.append(m.sun_encoder(tonemap(G)))
+        torch.save({"z_sky_flip": torch.cat(zs), "z_sun_flip": torch.cat(zu)}, codes_path)
+    return TrunkCache(root, variants, N)

@@ -1,0 +1,135 @@
+"""Stage 3g: cached frozen-trunk features, mirrored labels, soft sun targets, and the stage on a fake dataset."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from model import LightingModel
+from model.lighting.frame import elaz_to_dir
+from model.lighting.panorama import dir_to_pixel
+from model.lighting.sun import NO_SUN, sun_class
+from model.train.cli import main as train_main
+from model.train.data import pack
+from model.train.stages import soft_sun_targets
+from model.train.trunk_cache import Variant, _variant_images, build_trunk_cache, mirror_dir, mirror_dome
+from tests.train.fake_data import make_fake_dataset
+
+
+@pytest.fixture(scope="module")
+def fake(tmp_path_factory):
+    return make_fake_dataset(tmp_path_factory.mktemp("fake3g"), scenes=2, lightings=2, probes=4, seed=3)
+
+
+@pytest.fixture()
+def home(tmp_path, monkeypatch):
+    monkeypatch.setenv("URBANLIGHT_HOME", str(tmp_path / "home"))
+    return tmp_path / "home"
+
+
+class TestMirror:
+    @pytest.mark.parametrize("az_deg", [-170.0, -91.0, -33.0, 0.5, 47.0, 133.0, 179.0])
+    def test_dome_and_direction_agree(self, az_deg):
+        """The mirrored direction lands in the mirrored dome's column (c → 127 − c) and the same row.
+
+        (Azimuths on a column edge are left out: cells are half-open, so an edge maps to the neighbour.)"""
+        d = elaz_to_dir(torch.tensor([math.radians(30.0)]), torch.tensor([math.radians(az_deg)]))
+        r, c = dir_to_pixel(d, 32)
+        dome = torch.zeros(1, 3, 32, 128)
+        dome[0, :, int(r), int(c)] = 1.0
+        r2, c2 = dir_to_pixel(mirror_dir(d), 32)
+        flipped = mirror_dome(dome)
+        assert int(r2) == int(r) and flipped[0, 0, int(r2), int(c2)] == 1.0
+
+    def test_mirror_is_an_involution_and_keeps_elevation(self):
+        d = torch.nn.functional.normalize(torch.randn(20, 3), dim=1)
+        assert torch.allclose(mirror_dir(mirror_dir(d)), d)
+        assert torch.allclose(mirror_dir(d)[:, 2], d[:, 2])
+
+    def test_photo_variant_is_deterministic_and_mirrored(self):
+        img = torch.rand(2, 3, 240, 320)
+        idx = np.array([4, 9])
+        a = _variant_images(img, idx, Variant(True, 1))
+        b = _variant_images(img, idx, Variant(True, 1))
+        c = _variant_images(img, idx, Variant(False, 1))
+        assert torch.equal(a, b) and torch.equal(a, torch.flip(c, dims=[-1]))
+        assert not torch.equal(c, img)  # the camera shift changed the photo
+        assert torch.equal(_variant_images(img, idx, Variant(False, None)), img)
+
+
+class TestSoftTargets:
+    def test_rows_are_distributions_peaked_at_the_true_cell(self):
+        d = elaz_to_dir(torch.tensor([0.3, 1.2, 0.05]), torch.tensor([2.0, -1.0, 3.1]))
+        sunny = torch.tensor([True, True, False])
+        t = soft_sun_targets(d, sunny, 6.0)
+        assert torch.allclose(t.sum(1), torch.ones(3))
+        hard = sun_class(d, sunny)
+        assert torch.equal(t.argmax(1), hard)
+        assert t[2, NO_SUN] == 1.0 and t[0, NO_SUN] == 0.0
+        assert 0.1 < float(t[0].max()) < 0.99  # spread over neighbours
+
+    def test_zero_width_is_one_hot(self):
+        d = elaz_to_dir(torch.tensor([0.7]), torch.tensor([-2.5]))
+        t = soft_sun_targets(d, torch.tensor([True]), 0.0)
+        assert t.sum() == 1.0 and t[0, sun_class(d, torch.tensor([True]))[0]] == 1.0
+
+
+def _effnet_tiny_run(fake, run_name):
+    common = ["--run", run_name, "--data", str(fake), "--batch", "2", "--steps", "1"]
+    assert train_main(["stage1", "--preset", "tiny", "--backbone", "effnet_lite0", *common]) == 0
+    assert train_main(["stage2", *common]) == 0
+
+
+@pytest.mark.slow
+def test_stage3g_pipeline(fake, home):
+    _effnet_tiny_run(fake, "g")
+    run = home / "runs" / "g"
+    before = LightingModel.load(run / "model.pt")
+    assert train_main(["stage3g", "--run", "g", "--data", str(fake), "--batch", "4", "--steps", "2",
+                       "--set", "n_shift=1"]) == 0
+    log = [json.loads(x) for x in (run / "stage3g.jsonl").read_text().splitlines()]
+    assert log[-1]["step"] == 2 and math.isfinite(log[-1]["loss/total"]) and 0 <= log[-1]["loss/acc_top1"] <= 1
+    after = LightingModel.load(run / "model.pt")
+    assert "stage3g" in after.meta["stages"]
+    pos_b = next(iter(before.estimator.sun_position_head.parameters()))
+    pos_a = next(iter(after.estimator.sun_position_head.parameters()))
+    assert not torch.equal(pos_a, pos_b)  # the sun-position head trained
+    trunk_b, trunk_a = before.estimator.backbone.trunk.state_dict(), after.estimator.backbone.trunk.state_dict()
+    assert all(torch.equal(trunk_a[k], trunk_b[k]) for k in trunk_b)  # the trunk stayed frozen
+    assert torch.equal(next(iter(after.estimator.visibility_head.parameters())),
+                       next(iter(before.estimator.visibility_head.parameters())))  # not a stage-3g network
+    # the full stage 3 continues from there
+    assert train_main(["stage3", "--run", "g", "--data", str(fake), "--batch", "2", "--steps", "1"]) == 0
+    assert set(LightingModel.load(run / "model.pt").meta["stages"]) >= {"stage1", "stage2", "stage3g", "stage3"}
+
+
+@pytest.mark.slow
+def test_trunk_cache_matches_live_trunk(fake, tmp_path):
+    m = LightingModel.build("tiny", estimator={"backbone": "effnet_lite0"})
+    data = pack(fake, cache=tmp_path / "c", progress=False)
+    variants = [Variant(False, None), Variant(True, 0)]
+    cache = build_trunk_cache(m, data, variants, sky_clip=50.0, cache_root=tmp_path / "tc", batch=3, progress=False)
+    idx = np.array([3, 1])
+    img = data.batch(idx)["image"]
+    with torch.no_grad():
+        for j, v in enumerate(variants):
+            live = m.estimator.backbone.features(_variant_images(img, idx, v))
+            got = cache.take(idx, np.array([j, j]))
+            for a, b in zip(got, live):
+                assert a.shape == b.shape
+                assert torch.allclose(a, b, rtol=1e-2, atol=1e-2 * float(b.abs().max()))
+    # mirrored code labels are the encoders' codes of the mirrored dome
+    G = mirror_dome(data.batch([2])["sky"])
+    from model.lighting.tonemap import tonemap
+
+    with torch.no_grad():
+        z = m.sky_encoder(tonemap(G.clamp_max(50.0)))
+    assert torch.allclose(cache.z_sky_flip[2:3], z, atol=1e-5)
+    # a second build finds the finished cache and does not recompute
+    stamp = (cache.path / "features.npy").stat().st_mtime_ns
+    again = build_trunk_cache(m, data, variants, sky_clip=50.0, cache_root=tmp_path / "tc", progress=False)
+    assert again.path == cache.path and (cache.path / "features.npy").stat().st_mtime_ns == stamp
