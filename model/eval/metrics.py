@@ -19,8 +19,8 @@ Definitions (the reported numbers mean exactly this):
   predicted and the true panorama. For a splatted sun on a smooth sky this returns the splatted irradiance.
 - Sun energy log ratio: ``ln(Ebar_pred / Ebar_gt)`` with ``Ebar`` the mean over R, G, B.
 - Probe visibility (:func:`visibility_accuracy`): the predicted class ("lit" 1, "shadowed" 0, "uncertain" -1)
-  against the true boolean. ``accuracy`` counts "uncertain" as lit (what the composed panorama does: only a
-  confident "shadowed" drops the sun); ``accuracy_strict`` counts it as wrong; ``accuracy_confident`` is over the
+  against the true boolean. ``accuracy`` decides "uncertain" by the soft visibility (lit when >= 0.5: the sun's
+  weight in the composed panorama); ``accuracy_strict`` counts it as wrong; ``accuracy_confident`` is over the
   confident verdicts only.
 - Relighting (:func:`render_sphere`): an orthographic S x S view along camera-forward (+y) of a unit sphere;
   image right = +x, image up = +z, the viewer at -y. Diffuse: ``rho/pi * sum_w L(w) max(0, n.w) Omega(w)``
@@ -216,29 +216,34 @@ LIT, SHADOWED, UNCERTAIN = 1, 0, -1
 """Codes of the predicted visibility classes."""
 
 
-def visibility_accuracy(pred_class: Tensor, gt_lit: Tensor) -> dict[str, float]:
+def visibility_accuracy(pred_class: Tensor, gt_lit: Tensor, p_vis: Tensor | None = None) -> dict[str, float]:
     """Lit / shadowed accuracy at probe pixels.
 
     Args:
         pred_class: (N,) int, 1 = "lit", 0 = "shadowed", -1 = "uncertain".
         gt_lit: (N,) bool, the true sun visibility of the surface point.
+        p_vis: (N,) the predicted soft visibility in [0, 1] (the weight of the sun in the composed panorama);
+            decides "uncertain" pixels in ``accuracy`` (lit when >= 0.5). Without it they count as lit.
 
     Returns:
-        ``accuracy`` (uncertain counted as lit, as the composed panorama keeps the sun), ``accuracy_strict``
-        (uncertain counted wrong), ``accuracy_confident`` (over lit/shadowed verdicts only), ``uncertain_fraction``,
-        ``lit_recall`` and ``shadowed_recall`` (of ``accuracy``'s verdicts), ``n``. NaN where a set is empty.
+        ``accuracy`` (the binary decision: lit / shadowed verdicts as given, uncertain ones by ``p_vis``),
+        ``accuracy_uncertain_as_lit``, ``accuracy_strict`` (uncertain counted wrong), ``accuracy_confident``
+        (over lit/shadowed verdicts only), ``uncertain_fraction``, ``lit_recall`` and ``shadowed_recall`` (of
+        ``accuracy``'s decisions), ``n``. NaN where a set is empty.
     """
     c, g = pred_class.long().flatten(), gt_lit.bool().flatten()
     nan = float("nan")
     if c.numel() == 0:
-        return {k: nan for k in ("accuracy", "accuracy_strict", "accuracy_confident", "uncertain_fraction",
-                                 "lit_recall", "shadowed_recall")} | {"n": 0}
-    as_lit = c != SHADOWED
-    ok = as_lit == g
+        return {k: nan for k in ("accuracy", "accuracy_uncertain_as_lit", "accuracy_strict", "accuracy_confident",
+                                 "uncertain_fraction", "lit_recall", "shadowed_recall")} | {"n": 0}
     conf = c != UNCERTAIN
+    soft_lit = (p_vis.flatten() >= 0.5) if p_vis is not None else torch.ones_like(g)
+    decided = torch.where(conf, c == LIT, soft_lit)
+    ok = decided == g
     strict = conf & ((c == LIT) == g)
     mean = lambda x: x.float().mean().item() if x.numel() else nan
-    return {"accuracy": mean(ok), "accuracy_strict": mean(strict), "accuracy_confident": mean(strict[conf]),
+    return {"accuracy": mean(ok), "accuracy_uncertain_as_lit": mean((c != SHADOWED) == g),
+            "accuracy_strict": mean(strict), "accuracy_confident": mean(strict[conf]),
             "uncertain_fraction": mean(~conf), "lit_recall": mean(ok[g]), "shadowed_recall": mean(ok[~g]),
             "n": int(c.numel())}
 

@@ -147,9 +147,11 @@ def predict_model(m: LightingModel, image: Tensor, xy_net: Tensor) -> dict[str, 
     res = {"dome": out["dome"].P_global.float().cpu(), "sun_dir": g.sun_dir.float().cpu(), "has_sun": g.has_sun.cpu()}
     if N == 0:
         return res | {"P_local": torch.zeros(B, 0, 3, 64, 128), "vis_class": torch.zeros(B, 0, dtype=torch.long),
+                      "vis_soft": torch.zeros(B, 0),
                       "M_vis": m.visibility(out["features"]).float().cpu(), "M_sil": torch.zeros(B, 0, 1, 64, 128)}
     codes = torch.tensor([[_VIS_CODE[c] for c in row] for row in out["local"].visibility_class], dtype=torch.long)
     return res | {"P_local": out["P_local"].float().cpu(), "vis_class": codes.reshape(B, N),
+                  "vis_soft": out["local"].sun_visibility.float().cpu().reshape(B, N),
                   "M_vis": out["features"].M_vis.float().cpu(), "M_sil": out["M_sil"].float().cpu()}
 
 
@@ -195,6 +197,8 @@ class Scorer:
                 self._add(f"relight_{kind}_mae", mae)
                 self._add(f"relight_{kind}_rmse", rmse)
             self._add("vis_class", pred["vis_class"][valid].float())
+            if "vis_soft" in pred:
+                self._add("vis_soft", pred["vis_soft"][valid].float())
             self._add("vis_gt", batch["pixel_vis"][valid].float())
         # optional ground truth: visibility map and silhouettes
         for b in range(B):
@@ -226,7 +230,8 @@ class Scorer:
             out[name]["n"] = int(self._cat(f"{name}_linear_mae").numel())
         lr = self._cat("energy_log_ratio")
         out["sun_energy"] = {"log_ratio": S(lr), "abs_log_ratio": S(lr, absolute=True), "n_sun_missed": self.n_sun_missed}
-        out["probe_visibility"] = M.visibility_accuracy(self._cat("vis_class").long(), self._cat("vis_gt") > 0.5)
+        out["probe_visibility"] = M.visibility_accuracy(self._cat("vis_class").long(), self._cat("vis_gt") > 0.5,
+                                                        self._cat("vis_soft") if "vis_soft" in self.v else None)
         out["relighting"] = {kind: {"mae": mean(f"relight_{kind}_mae"), "rmse": mean(f"relight_{kind}_rmse")}
                              for kind in ("diffuse", "glossy")}
         out["relighting"]["n"] = int(self._cat("relight_diffuse_mae").numel())
@@ -371,7 +376,8 @@ DEFINITIONS = {
                   "and truth; log_ratio = ln(mean_rgb E_pred / mean_rgb E_gt); n_sun_missed = sunny images "
                   "predicted as no sun",
     "probe_visibility": "predicted lit/shadowed/uncertain at each probe pixel vs meta pixel_sun_visible; "
-                        "accuracy counts 'uncertain' as lit (as the composed panorama keeps the sun), "
+                        "accuracy decides 'uncertain' by the soft visibility >= 0.5 (the sun's weight in the composed "
+                        "panorama), accuracy_uncertain_as_lit counts it as lit, "
                         "accuracy_strict counts it wrong, accuracy_confident leaves it out",
     "relighting": "orthographic 64x64 sphere along camera-forward under the predicted vs true local panorama; "
                   "diffuse albedo 0.8 (Lambert, exact sum over the 64x128 pixels), glossy = normalised Phong "

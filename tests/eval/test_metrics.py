@@ -201,6 +201,16 @@ class TestVisibilityAccuracy:
         assert r["uncertain_fraction"] == pytest.approx(2 / 6)
         assert r["lit_recall"] == pytest.approx(2 / 3) and r["shadowed_recall"] == pytest.approx(1 / 3)
 
+    def test_uncertain_decided_by_soft_visibility(self):
+        pred = torch.tensor([1, 0, -1, -1, 1, 0])
+        gt = torch.tensor([True, False, True, False, False, True])
+        r = M.visibility_accuracy(pred, gt, torch.tensor([0.9, 0.1, 0.7, 0.2, 0.8, 0.3]))
+        assert r["accuracy"] == pytest.approx(4 / 6)  # both uncertain ones decided right by p_vis
+        assert r["accuracy_uncertain_as_lit"] == pytest.approx(3 / 6)
+        r = M.visibility_accuracy(pred, gt, torch.tensor([0.9, 0.1, 0.3, 0.6, 0.8, 0.3]))
+        assert r["accuracy"] == pytest.approx(2 / 6)  # both decided wrong
+        assert r["accuracy_strict"] == pytest.approx(2 / 6)
+
     def test_empty(self):
         r = M.visibility_accuracy(torch.zeros(0, dtype=torch.long), torch.zeros(0, dtype=torch.bool))
         assert r["n"] == 0 and math.isnan(r["accuracy"])

@@ -24,7 +24,7 @@ METRIC_KEYS = {
        for p in ("dome", "local")},
     "sun_energy": {"log_ratio": {"mean", "median", "n"}, "abs_log_ratio": {"mean", "median", "n"},
                    "n_sun_missed": None},
-    "probe_visibility": {k: None for k in ("accuracy", "accuracy_strict", "accuracy_confident",
+    "probe_visibility": {k: None for k in ("accuracy", "accuracy_uncertain_as_lit", "accuracy_strict", "accuracy_confident",
                                            "uncertain_fraction", "lit_recall", "shadowed_recall", "n")},
     "relighting": {"diffuse": {"mae", "rmse"}, "glossy": {"mae", "rmse"}, "n": None},
     "visibility_map": {"accuracy": None, "iou_lit": None, "n": None},
