@@ -4,6 +4,7 @@
     python -m model.train stage2 --run small-v1 --data DIR
     python -m model.train stage3g --run small-v1 --data DIR   (frozen pretrained trunk only: global heads on cached features)
     python -m model.train stage3 --run small-v1 --data DIR
+    python -m model.train stage3h --run small-v1 --data DIR   (after stage3: global heads only, on cached F_global)
     python -m model.train all    --run small-v1 --preset small --domes DIR --data DIR
     python -m model.train export --run small-v1 --out model/weights/urbanlight-small.pt
 
@@ -166,34 +167,42 @@ def cmd_stage3(args, m: LightingModel, run: Path) -> None:
     _save_run_model(m, run, "stage3", summary, {**extra, "done": True})
 
 
-def cmd_stage3g(args, m: LightingModel, run: Path) -> None:
-    """The global heads and the fusion on cached frozen-trunk features (before the full stage 3)."""
-    from model.train.trunk_cache import build_trunk_cache, default_variants
+def cmd_stage3g(args, m: LightingModel, run: Path, heads_only: bool = False) -> None:
+    """The global heads and the fusion on cached frozen-trunk features (before the full stage 3); with
+    ``heads_only`` (stage 3h, after it) the fusion is frozen too and its output is cached, so only the global heads
+    train, several times faster per sample."""
+    from model.train.trunk_cache import build_fused_cache, build_trunk_cache, default_variants
+
+    stage = "stage3h" if heads_only else "stage3g"
 
     if "stage2" not in m.meta.get("stages", {}):
         raise SystemExit("stage3g needs the stage-1 and stage-2 networks: run stage1 and stage2 first")
     if not m.cfg.estimator.freeze_backbone or m.cfg.estimator.backbone != "effnet_lite0":
         raise SystemExit("stage3g needs a frozen pretrained trunk (--backbone effnet_lite0 with freeze_backbone)")
-    cfg = stage_config("stage3g", **_overrides(args))
+    cfg = stage_config(stage, **_overrides(args))
     data = pack(Path(args.data))
     codes = _codes(m, run, data, "stage2")
     sky_clip = m.meta["stages"]["stage1"].get("config", {}).get("sky_clip", 50.0)
     variants = default_variants(cfg.n_shift)
     t0 = time.time()
     cache = build_trunk_cache(m, data, variants, sky_clip=sky_clip)
+    if heads_only:
+        cache = build_fused_cache(m, cache)
     cache_s = round(time.time() - t0, 1)
     mod = S.Stage3Global(m, cfg, sky_clip=sky_clip)
     for p in mod.parameters():
         p.requires_grad_(True)
-    params = list(mod.parameters())
+    if heads_only:
+        mod.fusion.requires_grad_(False)
+    params = [p for p in mod.parameters() if p.requires_grad]
     extra = {"config": to_dict(cfg), "data": _data_seeds(data), "variants": len(variants),
              "trunk_cache": str(cache.path), "trunk_cache_s": cache_s,
              "trainable_params": sum(p.numel() for p in params)}
-    summary = train_loop("stage3g", mod, [{"params": params}],
+    summary = train_loop(stage, mod, [{"params": params}],
                          lambda g: S.stage3g_batch(data, cache, codes, cfg, g), cfg, run, args.device,
-                         on_checkpoint=lambda step, s: _save_run_model(m, run, "stage3g", s, extra),
+                         on_checkpoint=lambda step, s: _save_run_model(m, run, stage, s, extra),
                          max_minutes=args.max_minutes)
-    _save_run_model(m, run, "stage3g", summary, {**extra, "done": True})
+    _save_run_model(m, run, stage, summary, {**extra, "done": True})
 
 
 def cmd_export(args, run: Path) -> None:
@@ -234,7 +243,7 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m model.train", description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = ap.add_subparsers(dest="cmd", required=True)
-    for name in ("stage1", "stage2", "stage3g", "stage3", "all", "export"):
+    for name in ("stage1", "stage2", "stage3g", "stage3", "stage3h", "all", "export"):
         p = sub.add_parser(name)
         p.add_argument("--run", "--name", dest="run", required=True,
                        help="run name under $URBANLIGHT_HOME/runs, or a path (--name: the same, for torchrun)")
@@ -275,7 +284,8 @@ def main(argv: list[str] | None = None) -> int:
     for stage in todo:
         if args.cmd == "all" and _stage_done(m, stage, stage_config(stage, **_overrides(args)).steps):
             continue
-        {"stage1": cmd_stage1, "stage2": cmd_stage2, "stage3g": cmd_stage3g, "stage3": cmd_stage3}[stage](argparse.Namespace(**{**vars(args), "cmd": stage}), m, run)
+        {"stage1": cmd_stage1, "stage2": cmd_stage2, "stage3g": cmd_stage3g, "stage3": cmd_stage3,
+         "stage3h": lambda a, mm, r: cmd_stage3g(a, mm, r, heads_only=True)}[stage](argparse.Namespace(**{**vars(args), "cmd": stage}), m, run)
         m = LightingModel.load(run / "model.pt") if (run / "model.pt").exists() else m
     return 0
 

@@ -125,7 +125,7 @@ class Stage3GlobalConfig(_Common):
 
 
 STAGE_CONFIGS = {"stage1": Stage1Config, "stage2": Stage2Config, "stage3": Stage3Config,
-                 "stage3g": Stage3GlobalConfig}
+                 "stage3g": Stage3GlobalConfig, "stage3h": Stage3GlobalConfig}
 
 
 def stage_config(stage: str, **overrides) -> _Common:

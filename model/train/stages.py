@@ -229,9 +229,11 @@ class Stage3Global(nn.Module):
         self.sun_position_head = est.sun_position_head
         self._frozen = {"sky": m.sky_decoder, "sun": m.sun_decoder}
 
-    def forward(self, f8: Tensor, f16: Tensor, f32: Tensor, b: dict[str, Tensor]) -> dict[str, Tensor]:
+    def forward(self, *args) -> dict[str, Tensor]:
+        """``(f8, f16, f32, batch)``: trunk features through the fusion, or ``(F_global, batch)`` (stage 3h)."""
         c, fz = self.cfg, self._frozen
-        F_global = self.fusion([f8, f16, f32])
+        *feats, b = args
+        F_global = feats[0] if len(feats) == 1 else self.fusion(list(feats))
         z_sky, z_sun, logits = self.sky_code_head(F_global), self.sun_code_head(F_global), self.sun_position_head(F_global)
         sunny, sun_dir, G = b["sunny"], b["sun_dir"], b["sky"]
         target = soft_sun_targets(sun_dir, sunny, c.sun_sigma_deg)
@@ -253,12 +255,13 @@ class Stage3Global(nn.Module):
 
 def stage3g_batch(data: PackedDataset, cache, codes: dict[str, Tensor], cfg: Stage3GlobalConfig,
                   g: torch.Generator):
-    """Cached features of random (sample, variant) pairs and their global labels (mirrored where the variant is)."""
+    """Cached features (trunk or fused cache) of random (sample, variant) pairs and their global labels (mirrored
+    where the variant is)."""
     from model.train.trunk_cache import mirror_dir, mirror_dome
 
     idx = torch.randint(len(data), (cfg.batch,), generator=g).numpy()
     vidx = torch.randint(len(cache.variants), (cfg.batch,), generator=g).numpy()
-    f8, f16, f32 = cache.take(idx, vidx)
+    feats = cache.take(idx, vidx)
     flip = torch.tensor([cache.variants[v].flip for v in vidx])
     ii = torch.from_numpy(idx)
     sky = torch.from_numpy(np.ascontiguousarray(data.sky[idx])).float().permute(0, 3, 1, 2)
@@ -271,7 +274,7 @@ def stage3g_batch(data: PackedDataset, cache, codes: dict[str, Tensor], cfg: Sta
         "z_sky": torch.where(fl, cache.z_sky_flip[ii], codes["z_sky"][ii]),
         "z_sun": torch.where(fl, cache.z_sun_flip[ii], codes["z_sun"][ii]),
     }
-    return f8, f16, f32, b
+    return (*feats, b)
 
 
 @torch.no_grad()

@@ -33,7 +33,8 @@ from model.nets.effnet import FEATURE_CHANNELS
 from model.train.augment import camera_shift
 from model.train.data import PackedDataset
 
-__all__ = ["Variant", "default_variants", "TrunkCache", "build_trunk_cache", "mirror_dir", "mirror_dome"]
+__all__ = ["Variant", "default_variants", "TrunkCache", "FusedCache", "build_trunk_cache", "build_fused_cache",
+           "mirror_dir", "mirror_dome"]
 
 _SIZES = ((30, 40), (15, 20), (8, 10))  # strides 8, 16, 32 of a 240x320 photo (Conv2dSame: ceil)
 
@@ -166,3 +167,61 @@ def build_trunk_cache(m: LightingModel, data: PackedDataset, variants: list[Vari
             zu.append(m.sun_encoder(tonemap(G)))
         torch.save({"z_sky_flip": torch.cat(zs), "z_sun_flip": torch.cat(zu)}, codes_path)
     return TrunkCache(root, variants, N)
+
+
+class FusedCache:
+    """F_global (N, V, C, 30, 40) float16 of a frozen fusion over a :class:`TrunkCache` (stage 3h: heads only)."""
+
+    def __init__(self, trunk: TrunkCache, path: Path):
+        self.trunk, self.path, self.variants, self.n = trunk, Path(path), trunk.variants, trunk.n
+        self.features = np.load(self.path, mmap_mode="r")
+        self.z_sky_flip, self.z_sun_flip = trunk.z_sky_flip, trunk.z_sun_flip
+
+    def __len__(self) -> int:
+        return self.n
+
+    def take(self, idx: np.ndarray, vidx: np.ndarray) -> list[Tensor]:
+        order = np.argsort(idx, kind="stable")
+        inv = np.argsort(order)
+        return [torch.from_numpy(np.ascontiguousarray(self.features[idx[order], vidx[order]][inv])).float()]
+
+
+def _module_digest(mod: torch.nn.Module) -> str:
+    h = hashlib.sha256()
+    for k, v in sorted(mod.state_dict().items()):
+        h.update(k.encode())
+        h.update(v.detach().float().cpu().numpy().tobytes())
+    return h.hexdigest()[:12]
+
+
+@torch.no_grad()
+def build_fused_cache(m: LightingModel, trunk: TrunkCache, batch: int = 32, progress: bool = True) -> FusedCache:
+    """Run the model's (frozen from here on) fusion over every cached trunk feature; resumable, keyed by its weights."""
+    fusion = m.estimator.backbone.fusion
+    fusion.eval()
+    path = trunk.path / f"fused_{_module_digest(fusion)}.npy"
+    prog = path.with_suffix(".json")
+    N, V = trunk.n, len(trunk.variants)
+    C = m.estimator.backbone.out_channels
+    done = json.loads(prog.read_text())["done"] if prog.exists() and path.exists() else 0
+    if done < N:
+        out = np.lib.format.open_memmap(path, mode="r+" if done else "w+", dtype=np.float16, shape=(N, V, C, 30, 40))
+        bar = None
+        if progress:
+            from tqdm import tqdm
+
+            bar = tqdm(total=N, initial=done, desc="fused cache", unit="sample")
+        per = max(1, batch // V)
+        for s in range(done, N, per):
+            idx = np.arange(s, min(N, s + per))
+            ii, vv = np.repeat(idx, V), np.tile(np.arange(V), len(idx))
+            F_global = fusion(trunk.take(ii, vv))
+            out[idx] = F_global.view(len(idx), V, C, 30, 40).half().numpy()
+            out.flush()
+            prog.write_text(json.dumps({"done": int(idx[-1]) + 1, "n": N}))
+            if bar is not None:
+                bar.update(len(idx))
+        if bar is not None:
+            bar.close()
+        del out
+    return FusedCache(trunk, path)

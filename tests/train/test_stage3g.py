@@ -16,7 +16,8 @@ from model.lighting.sun import NO_SUN, sun_class
 from model.train.cli import main as train_main
 from model.train.data import pack
 from model.train.stages import soft_sun_targets
-from model.train.trunk_cache import Variant, _variant_images, build_trunk_cache, mirror_dir, mirror_dome
+from model.train.trunk_cache import (Variant, _variant_images, build_fused_cache, build_trunk_cache, mirror_dir,
+                                     mirror_dome)
 from tests.train.fake_data import make_fake_dataset
 
 
@@ -104,7 +105,17 @@ def test_stage3g_pipeline(fake, home):
                        next(iter(before.estimator.visibility_head.parameters())))  # not a stage-3g network
     # the full stage 3 continues from there
     assert train_main(["stage3", "--run", "g", "--data", str(fake), "--batch", "2", "--steps", "1"]) == 0
-    assert set(LightingModel.load(run / "model.pt").meta["stages"]) >= {"stage1", "stage2", "stage3g", "stage3"}
+    mid = LightingModel.load(run / "model.pt")
+    assert set(mid.meta["stages"]) >= {"stage1", "stage2", "stage3g", "stage3"}
+    # stage 3h: the global heads only, on cached F_global; the fusion stays as stage 3 left it
+    assert train_main(["stage3h", "--run", "g", "--data", str(fake), "--batch", "4", "--steps", "2",
+                       "--set", "n_shift=1"]) == 0
+    end = LightingModel.load(run / "model.pt")
+    fu_m, fu_e = mid.estimator.backbone.fusion.state_dict(), end.estimator.backbone.fusion.state_dict()
+    assert all(torch.equal(fu_m[k], fu_e[k]) for k in fu_m)
+    assert not torch.equal(next(iter(end.estimator.sky_code_head.parameters())),
+                           next(iter(mid.estimator.sky_code_head.parameters())))
+    assert end.meta["stages"]["stage3h"]["steps"] == 2
 
 
 @pytest.mark.slow
@@ -122,6 +133,12 @@ def test_trunk_cache_matches_live_trunk(fake, tmp_path):
             for a, b in zip(got, live):
                 assert a.shape == b.shape
                 assert torch.allclose(a, b, rtol=1e-2, atol=1e-2 * float(b.abs().max()))
+    # the fused cache holds the fusion's output of the cached trunk features
+    fused = build_fused_cache(m, cache, batch=4, progress=False)
+    with torch.no_grad():
+        ref = m.estimator.backbone.fusion(cache.take(idx, np.array([1, 1])))
+    got = fused.take(idx, np.array([1, 1]))[0]
+    assert got.shape == ref.shape and torch.allclose(got, ref, rtol=1e-2, atol=1e-2 * float(ref.abs().max()))
     # mirrored code labels are the encoders' codes of the mirrored dome
     G = mirror_dome(data.batch([2])["sky"])
     from model.lighting.tonemap import tonemap
