@@ -235,6 +235,8 @@ def cmd_export(args, run: Path) -> None:
         card["heldout_eval"] = {k: v for k, v in ev.items() if k != "metrics"}
     if args.notes:
         card["notes"] = args.notes
+    for path in args.extra or []:  # more measured results (e.g. a backbone comparison), merged as given
+        card.update(json.loads(Path(path).read_text()))
     out.with_suffix(".json").write_text(json.dumps(card, indent=2) + "\n")
     print(f"wrote {out} ({out.stat().st_size / 1e6:.1f} MB) and {out.with_suffix('.json')}")
 
@@ -251,6 +253,8 @@ def main(argv: list[str] | None = None) -> int:
             p.add_argument("--out", required=True)
             p.add_argument("--metrics", help="held-out metrics JSON (python -m model.eval) for the model card")
             p.add_argument("--notes", help="free text for the model card (limitations, what to do next)")
+            p.add_argument("--extra", action="append",
+                           help="JSON file of more card entries (e.g. a backbone comparison); repeatable")
             continue
         p.add_argument("--preset", help="model preset (needed when the run is new)")
         p.add_argument("--backbone", choices=["sold", "effnet_lite0"],

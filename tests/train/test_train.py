@@ -75,9 +75,12 @@ class TestStages:
         assert set(m.meta["stages"]) == {"stage1", "stage2", "stage3"}
         out = tmp_path / "w" / "urbanlight-test.pt"
         out.parent.mkdir()
-        assert train_main(["export", "--run", "t", "--out", str(out)]) == 0
+        extra = tmp_path / "extra.json"
+        extra.write_text(json.dumps({"backbone_comparison": {"sold": {"E_ang": 61.4}}}))
+        assert train_main(["export", "--run", "t", "--out", str(out), "--extra", str(extra)]) == 0
         card = json.loads(out.with_suffix(".json").read_text())
         assert card["preset"] == "tiny" and card["stages"]["stage3"]["steps"] == 2
+        assert card["backbone_comparison"] == {"sold": {"E_ang": 61.4}}
         # the exported file loads with weights_only and gives the same output as the run's model
         torch.load(out, weights_only=True)
         img = torch.rand(1, 3, 240, 320)
