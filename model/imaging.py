@@ -13,12 +13,17 @@ from PIL import Image, ImageOps, UnidentifiedImageError
 
 from model.errors import InputError
 
-__all__ = ["NET_W", "NET_H", "MAX_IMAGE_PIXELS", "FittedImage", "decode_image", "fit_image", "load_image_tensor"]
+__all__ = ["NET_W", "NET_H", "MAX_IMAGE_PIXELS", "IMAGE_FORMATS", "FittedImage", "decode_image", "fit_image",
+           "load_image_tensor"]
 
 NET_W, NET_H = 320, 240
 MAX_IMAGE_PIXELS = 40_000_000
 """Uploads with more pixels than this are refused (decompression-bomb guard)."""
 FIT_METHODS = ("resize", "crop", "pad")
+IMAGE_FORMATS = ("JPEG", "PNG", "WEBP", "GIF", "BMP", "TIFF")
+"""Decoders Pillow may use for uploads (JPEG includes the multi-picture MPO files of phones); no others are tried."""
+PAD_CANVAS_MAX = 16_000_000
+"""Largest letterbox canvas (pixels) built for fit="pad"; beyond it (extreme aspect ratios) it is built shrunk."""
 
 
 @dataclass(frozen=True)
@@ -64,7 +69,7 @@ def decode_image(data: bytes, max_pixels: int = MAX_IMAGE_PIXELS) -> Image.Image
     try:
         with warnings.catch_warnings():
             warnings.simplefilter("error", Image.DecompressionBombWarning)
-            im = Image.open(io.BytesIO(data))
+            im = Image.open(io.BytesIO(data), formats=IMAGE_FORMATS)
             w, h = im.size
             if w * h > max_pixels:
                 raise InputError(f"image: {w}x{h} = {w * h} pixels exceeds the limit of {max_pixels}")
@@ -74,7 +79,8 @@ def decode_image(data: bytes, max_pixels: int = MAX_IMAGE_PIXELS) -> Image.Image
     except (Image.DecompressionBombError, Image.DecompressionBombWarning):
         raise InputError(f"image: too many pixels (decompression-bomb guard, limit {max_pixels})") from None
     except UnidentifiedImageError:
-        raise InputError("image: not a recognised image format (JPEG, PNG or WebP expected)") from None
+        raise InputError("image: not a recognised image format (JPEG, PNG or WebP expected; also read: "
+                         f"{', '.join(IMAGE_FORMATS)})") from None
     except (OSError, SyntaxError, ValueError) as e:
         raise InputError(f"image: could not be decoded ({e}); truncated or corrupt file?") from None
     try:
@@ -96,26 +102,38 @@ def decode_image(data: bytes, max_pixels: int = MAX_IMAGE_PIXELS) -> Image.Image
     return im
 
 
+def _letterbox(im: Image.Image, pw: int, ph: int, x0: int, y0: int) -> Image.Image:
+    """``im`` pasted at (x0, y0) on a grey pw x ph canvas, built at most PAD_CANVAS_MAX pixels large.
+
+    A larger canvas (a 100000x1 upload pads to 100000x75000) is built shrunk by a common factor; after the resize
+    to 320x240 the content is then misplaced by under 1/8 of a network pixel.
+    """
+    f = math.sqrt(pw * ph / PAD_CANVAS_MAX)
+    if f > 1.0:
+        im = im.resize((max(1, round(im.width / f)), max(1, round(im.height / f))), Image.LANCZOS)
+        pw, ph, x0, y0 = max(1, round(pw / f)), max(1, round(ph / f)), round(x0 / f), round(y0 / f)
+    canvas = Image.new("RGB", (pw, ph), (128, 128, 128))
+    canvas.paste(im, (x0, y0))
+    return canvas
+
+
 def fit_image(im: Image.Image, method: str = "resize") -> FittedImage:
     """Fit an RGB image to the 320x240 network grid (see :class:`FittedImage` for the mapping)."""
     if method not in FIT_METHODS:
         raise InputError(f"fit: unknown method {method!r}; expected one of {FIT_METHODS}")
     W, H = im.size
     ox = oy = 0.0
-    src = im
+    src, (sw, sh) = im, im.size  # sw x sh: the region mapped onto the grid, in uploaded pixels
     if method == "crop":
         cw, ch = (W, round(W * 3 / 4)) if W * 3 <= H * 4 else (round(H * 4 / 3), H)
         cw, ch = max(1, min(cw, W)), max(1, min(ch, H))
         ox, oy = (W - cw) // 2, (H - ch) // 2
-        src = im.crop((ox, oy, ox + cw, oy + ch))
+        src, sw, sh = im.crop((ox, oy, ox + cw, oy + ch)), cw, ch
     elif method == "pad":
         pw, ph = (W, math.ceil(W * 3 / 4)) if W * 3 >= H * 4 else (math.ceil(H * 4 / 3), H)
         ox, oy = -((pw - W) // 2), -((ph - H) // 2)
-        canvas = Image.new("RGB", (pw, ph), (128, 128, 128))
-        canvas.paste(im, (int(-ox), int(-oy)))
-        src = canvas
-    sw, sh = src.size
-    net = src.resize((NET_W, NET_H), Image.BICUBIC if sw * sh < NET_W * NET_H else Image.LANCZOS)
+        src, sw, sh = _letterbox(im, pw, ph, int(-ox), int(-oy)), pw, ph
+    net = src.resize((NET_W, NET_H), Image.BICUBIC if src.width * src.height < NET_W * NET_H else Image.LANCZOS)
     t = torch.from_numpy(np.asarray(net, dtype=np.float32).copy()).permute(2, 0, 1) / 255.0
     return FittedImage(image=t.contiguous(), width=W, height=H, method=method, scale_x=NET_W / sw,
                        scale_y=NET_H / sh, offset_x=float(ox), offset_y=float(oy))

@@ -1,4 +1,9 @@
-"""Dependencies of the routers: the engine, the default model and the settings on ``app.state``."""
+"""Dependencies of the routers: the engine, the default model and the settings on ``app.state``.
+
+They are ``async def`` on purpose: FastAPI runs a plain-``def`` dependency in the threadpool, so ``/healthz`` would
+need a free worker thread; as coroutines they run on the event loop and ``/healthz`` answers however busy the
+threadpool is with queued inference requests.
+"""
 
 from __future__ import annotations
 
@@ -13,14 +18,14 @@ from service.settings import Settings
 __all__ = ["get_engine", "get_model", "get_app_settings", "EngineDep", "ModelDep", "SettingsDep"]
 
 
-def get_engine(request: Request) -> Engine:
+async def get_engine(request: Request) -> Engine:
     return request.app.state.engine
 
 
 EngineDep = Annotated[Engine, Depends(get_engine)]
 
 
-def get_model(engine: EngineDep) -> LightingModel:
+async def get_model(engine: EngineDep) -> LightingModel:
     """The model of the default quality mode."""
     return engine.models[engine.default_quality]
 
@@ -28,7 +33,7 @@ def get_model(engine: EngineDep) -> LightingModel:
 ModelDep = Annotated[LightingModel, Depends(get_model)]
 
 
-def get_app_settings(request: Request) -> Settings:
+async def get_app_settings(request: Request) -> Settings:
     return request.app.state.settings
 
 

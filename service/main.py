@@ -2,7 +2,8 @@
 
 Errors are JSON ``{"error": kind, "detail": message}`` (schemas.ErrorResponse):
 bad input (undecodable image, pixel out of range, codes of the wrong length, ...) -> 422; body larger than
-``max_body_bytes`` -> 413; unknown route -> 404; an Accept that cannot be met -> 406; all inference slots and queue
+``max_body_bytes`` -> 413; a body that cannot be parsed at all (broken multipart, non-UTF-8 JSON) -> 400;
+unknown route -> 404; an Accept that cannot be met -> 406; all inference slots and queue
 places busy -> 503 with ``Retry-After``. A 500 means a bug, never bad input.
 """
 
@@ -13,7 +14,7 @@ from contextlib import asynccontextmanager
 
 import anyio.to_thread
 import torch
-from fastapi import FastAPI, Request
+from fastapi import Depends, FastAPI, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
 from starlette.exceptions import HTTPException as StarletteHTTPException
@@ -22,12 +23,13 @@ from starlette.types import ASGIApp, Message, Receive, Scope, Send
 from model import __version__
 from model.errors import InputError
 from service.encoding import json_safe
+from service.gate import InferenceGate, inference_gate
 from service.inference import Engine, Overloaded, load_models
 from service.routers import demo, edits, health, lighting
 from service.schemas import ErrorResponse
 from service.settings import Settings, get_settings
 
-__all__ = ["create_app", "BodyLimitMiddleware"]
+__all__ = ["create_app", "limits_text", "BodyLimitMiddleware"]
 
 log = logging.getLogger("urbanlight.service")
 
@@ -86,6 +88,17 @@ def _validation_detail(exc: RequestValidationError) -> tuple[str, list[dict]]:
     return msg, errors
 
 
+def limits_text(s: Settings) -> str:
+    """The limits of this server as Markdown for the OpenAPI description (also in ``GET /v1/model``)."""
+    return (f"**Limits of this server** (settings `URBANLIGHT_*`, also in `GET /v1/model`): request body at most "
+            f"{s.max_body_bytes} bytes (else 413 `body_too_large`); decoded image at most {s.max_image_pixels} "
+            f"pixels, width x height (else 422: decompression-bomb guard); at most {s.max_pixels_per_request} pixel "
+            f"positions per `/v1/estimate` and local codes per `/v1/render` (else 422); {s.max_concurrency} "
+            f"inference(s) at once with {s.queue_size} more waiting at most {s.queue_timeout_s:g} s (else 503 "
+            f"`overloaded` with `Retry-After`). No field names a file: uploads are bytes, `quality` is one of the "
+            "modes of `GET /v1/model`, and JSON bodies refuse unknown fields. An empty form field counts as absent.")
+
+
 def create_app(settings: Settings | None = None) -> FastAPI:
     """The service app; the models of ``settings`` are loaded once, when the lifespan starts."""
     settings = settings if settings is not None else get_settings()
@@ -95,7 +108,9 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         if settings.torch_threads:
             torch.set_num_threads(settings.torch_threads)
         app.state.engine = Engine(settings, load_models(settings))
-        # Plain-def routes run in anyio's threadpool; leave room for every admitted request plus cheap routes.
+        app.state.gate = InferenceGate.from_settings(settings)  # created in the serving event loop
+        # Plain-def routes run in anyio's threadpool; the gate keeps queued inference requests out of it, and the
+        # limit leaves room for every admitted request plus cheap routes anyway.
         limiter = anyio.to_thread.current_default_thread_limiter()
         limiter.total_tokens = max(limiter.total_tokens, settings.max_concurrency + settings.queue_size + 16)
         log.info("urbanlight service ready: qualities %s", list(app.state.engine.models))
@@ -106,9 +121,12 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         title="urbanlight",
         version=__version__,
         description="Spatially-varying outdoor lighting from one urban photo (SOLD-Net re-implementation). "
-                    "Frame, units and pixel conventions: see the schemas and SPEC §2.",
+                    "Frame, units and pixel conventions: see the schemas and SPEC §2.\n\n" + limits_text(settings),
         lifespan=lifespan,
-        responses={413: {"model": ErrorResponse}, 422: {"model": ErrorResponse}, 503: {"model": ErrorResponse}},
+        responses={400: {"model": ErrorResponse, "description": "Malformed body (not parseable as JSON or multipart)"},
+                   413: {"model": ErrorResponse, "description": f"Body over {settings.max_body_bytes} bytes"},
+                   422: {"model": ErrorResponse, "description": "Invalid input, named in `detail`"},
+                   503: {"model": ErrorResponse, "description": "Inference queue full; retry after Retry-After s"}},
     )
     app.state.settings = settings
     app.add_middleware(BodyLimitMiddleware, max_bytes=settings.max_body_bytes)
@@ -135,8 +153,10 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         log.exception("unhandled error on %s %s", request.method, request.url.path)
         return _error(500, "internal error (a bug, not your input); see the server log", "internal")
 
-    app.include_router(lighting.router)
-    app.include_router(edits.router)
+    # Inference routes queue on the event loop (service/gate.py) after their body is read, not in worker threads.
+    gated = [Depends(inference_gate, scope="function")]
+    app.include_router(lighting.router, dependencies=gated)
+    app.include_router(edits.router, dependencies=gated)
     app.include_router(health.router)
     app.include_router(demo.router)
     return app

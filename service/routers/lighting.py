@@ -13,7 +13,7 @@ from fastapi import APIRouter, File, Form, Header, HTTPException, UploadFile
 from model.errors import InputError
 from service.deps import EngineDep
 from service.encoding import exr_response, EXR_MEDIA_TYPE, b64, finite, floats, wants_exr
-from service.outputs import exr_b64, identity, in_view, previews_out, render_panoramas, sh_outs, sun_light_out
+from service.outputs import exr_b64, identity, in_view, pixel_panoramas, previews_out, sh_outs, sun_light_out
 from service.previews import mask_png, panorama_png
 from service.schemas import (
     ESTIMATE_OUTPUTS,
@@ -46,10 +46,7 @@ def parse_outputs(text: str) -> set[str]:
     """
     text = (text or "").strip()
     if text.startswith("["):
-        try:
-            items = json.loads(text)
-        except json.JSONDecodeError as e:
-            raise InputError(f"outputs: not valid JSON ({e.msg})") from None
+        items = _load_json(text, "outputs", "a list of names")
         if not isinstance(items, list) or not all(isinstance(i, str) for i in items):
             raise InputError("outputs: expected a list of names")
     else:
@@ -62,17 +59,36 @@ def parse_outputs(text: str) -> set[str]:
     return out
 
 
+def _load_json(text: str, field: str, expected: str):
+    """``json.loads`` of a form field; every way it can fail is an InputError naming the field.
+
+    Besides syntax errors that covers integers of more than 4300 digits (ValueError) and nesting deeper than the
+    interpreter's recursion limit (RecursionError).
+    """
+    try:
+        return json.loads(text)
+    except json.JSONDecodeError as e:
+        raise InputError(f"{field}: not valid JSON ({e.msg} at position {e.pos}); expected {expected}") from None
+    except (ValueError, RecursionError) as e:
+        raise InputError(f"{field}: unusable JSON ({str(e)[:80]}); expected {expected}") from None
+
+
 def _number(v) -> bool:
     return isinstance(v, (int, float)) and not isinstance(v, bool)
+
+
+def _finite_number(v: int | float) -> bool:
+    """Finite and representable as a float (an integer of 400 digits is not: float() overflows)."""
+    try:
+        return math.isfinite(v)
+    except OverflowError:
+        return False
 
 
 def parse_pixels(text: str, limit: int) -> torch.Tensor:
     """JSON ``[[x, y], ...]`` -> (N, 2) float64 tensor; checks the structure, finiteness and the count."""
     text = (text or "").strip() or "[]"
-    try:
-        pts = json.loads(text)
-    except json.JSONDecodeError as e:
-        raise InputError(f"pixels: not valid JSON ({e.msg} at position {e.pos}); expected [[x, y], ...]") from None
+    pts = _load_json(text, "pixels", "[[x, y], ...]")
     if not isinstance(pts, list):
         raise InputError("pixels: expected a JSON list of [x, y] pairs")
     if len(pts) > limit:
@@ -80,8 +96,8 @@ def parse_pixels(text: str, limit: int) -> torch.Tensor:
     for i, p in enumerate(pts):
         if not (isinstance(p, list) and len(p) == 2 and all(_number(v) for v in p)):
             raise InputError(f"pixels[{i}] = {json.dumps(p)[:60]}: expected a pair of numbers [x, y]")
-        if not all(math.isfinite(v) for v in p):
-            raise InputError(f"pixels[{i}] = [{p[0]}, {p[1]}]: coordinates must be finite numbers")
+        if not all(_finite_number(v) for v in p):
+            raise InputError(f"pixels[{i}] = {json.dumps(p)[:60]}: coordinates must be finite numbers")
     return torch.tensor(pts, dtype=torch.float64).reshape(-1, 2)
 
 
@@ -106,9 +122,13 @@ def _ms(t0: float) -> float:
                         406: {"description": "image/x-exr asked for more than one panorama"}})
 def estimate(
     engine: EngineDep,
-    image: Annotated[UploadFile, File(description="JPEG, PNG or WebP, any size and aspect.")],
+    image: Annotated[UploadFile, File(description="JPEG, PNG or WebP (also GIF, BMP, TIFF), any aspect; at most "
+                                                  "max_image_pixels pixels (else 422) in a body of at most "
+                                                  "max_body_bytes (else 413): see the limits above and "
+                                                  "GET /v1/model.")],
     pixels: Annotated[str, Form(description="JSON [[x, y], ...] in the uploaded image's pixel coordinates "
-                                            "(integers = pixel centres); may be empty.")] = "[]",
+                                            "(integers = pixel centres); may be empty; at most "
+                                            "max_pixels_per_request points (else 422).")] = "[]",
     outputs: Annotated[str, Form(description="Comma-separated: global, local, visibility, sh, previews, sky_dome, "
                                              "panoramas (sky_dome implies global; sh and panoramas imply local).")]
     = DEFAULT_OUTPUTS,
@@ -160,8 +180,7 @@ def estimate(
             P_local = None
             if need_pano and loc is not None:
                 t0 = time.perf_counter()
-                P_local = render_panoramas(m, loc.z_local[0], g.z_sky, g.z_sun, g.sun_dir, has_sun, loc.sun_on[0],
-                                           dome)
+                P_local = pixel_panoramas(m, loc, g, has_sun, dome)
                 timing["render"] = _ms(t0)
             M_vis = m.visibility(f)[0, 0] if "visibility" in want else None
 
