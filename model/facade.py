@@ -26,7 +26,7 @@ from model.lighting.tonemap import inverse_tonemap
 from model.nets import build_networks
 
 __all__ = ["LightingModel", "ImageFeatures", "GlobalLighting", "LocalLighting", "DomeParts", "DEFAULT_WEIGHTS",
-           "ESTIMATOR_PARTS", "DECODER_PARTS", "ENCODER_PARTS"]
+           "ESTIMATOR_PARTS", "DECODER_PARTS", "ENCODER_PARTS", "map_patches", "classify_patches"]
 
 DEFAULT_WEIGHTS = Path(__file__).parent / "weights" / "urbanlight-small.pt"
 ENCODER_PARTS = ("sky_encoder", "sun_encoder", "local_encoder")
@@ -39,6 +39,9 @@ VIS_LIT, VIS_SHADOW = 0.75, 0.25
 """A pixel is lit when its whole patch is >= VIS_LIT, shadowed when it is all <= VIS_SHADOW."""
 NO_SUN_THRESHOLD = 0.5
 """An image has no sun when the no-sun class has at least this probability."""
+CODE_LIMIT = 1e6
+"""Codes are clamped to [-CODE_LIMIT, CODE_LIMIT] before decoding: trained codes are O(1) to O(10), and a code
+near the float32 maximum (legal JSON for /v1/render) would overflow the decoders' first layer into NaN."""
 
 
 @dataclass
@@ -52,6 +55,9 @@ class ImageFeatures:
     F_local: Tensor | None = None
     M_vis: Tensor | None = None
     global_: "GlobalLighting | None" = None
+    extras: dict = field(default_factory=dict)
+    """Further per-image intermediates kept by an execution path (model.modes), e.g. the visibility head's
+    statistics for windowed visibility; reused, like the fields above, by every later call on the same image."""
 
 
 @dataclass
@@ -81,6 +87,8 @@ class LocalLighting:
     z_local: Tensor  # (B, N, 64)
     sun_visibility: Tensor  # (B, N) in [0, 1]
     visibility_class: list[list[str]] = field(default_factory=list)  # (B, N) of "lit" | "shadowed" | "uncertain"
+    sh_log: Tensor | None = None
+    """(B, N, 36, 3) order-5 SH of the log-space panorama from the SH add-on head (model.modes), else None."""
 
     @property
     def sun_on(self) -> Tensor:
@@ -100,7 +108,7 @@ class DomeParts:
 
 def _finite(x: Tensor, name: str) -> Tensor:
     if not torch.isfinite(x).all():
-        raise InputError(f"{name}: contains NaN or infinite values")
+        raise InputError(f"{name}: contains NaN or infinite values (in float32: |v| > 3.4e38 is infinite)")
     return x
 
 
@@ -240,31 +248,14 @@ class LightingModel(nn.Module):
         return LocalLighting(xy_net=xy_net, z_local=z_local, sun_visibility=vis, visibility_class=cls)
 
     def _pixel_visibility(self, f: ImageFeatures, xy_net: Tensor, g: GlobalLighting):
-        M = self.visibility(f)[:, 0]  # (B, 240, 320)
-        B, N = xy_net.shape[:2]
-        H, W = M.shape[-2:]
-        half = VIS_PATCH // 2
-        cx = torch.round(xy_net[..., 0]).long().clamp(half, W - 1 - half)
-        cy = torch.round(xy_net[..., 1]).long().clamp(half, H - 1 - half)
-        off = torch.arange(-half, half + 1, device=M.device)
-        rows = (cy[..., None, None] + off[:, None]).expand(B, N, VIS_PATCH, VIS_PATCH)
-        cols = (cx[..., None, None] + off[None, :]).expand(B, N, VIS_PATCH, VIS_PATCH)
-        bidx = torch.arange(B, device=M.device).view(B, 1, 1, 1).expand_as(rows)
-        patch = M[bidx, rows, cols].flatten(2)  # (B, N, 49)
-        p_sun = (1.0 - g.no_sun_prob)[:, None]
-        vis = (patch.mean(-1) * p_sun).clamp(0, 1)
-        lit = (patch.min(-1).values >= VIS_LIT) & g.has_sun[:, None]
-        shadow = (patch.max(-1).values <= VIS_SHADOW) | ~g.has_sun[:, None]
-        cls = [["lit" if lit[b, n] else "shadowed" if shadow[b, n] else "uncertain" for n in range(N)]
-               for b in range(B)]
-        return vis, cls
+        return classify_patches(map_patches(self.visibility(f), xy_net), g)
 
     # ---------------------------------------------------------------- decoding (edits use these directly)
     def _check_codes(self, z_sky: Tensor, z_sun: Tensor) -> tuple[Tensor, Tensor]:
         check_shape(z_sky, ["B", 16], "sky_code")
         check_shape(z_sun, [z_sky.shape[0], 45], "sun_code")
-        return (_finite(z_sky.to(self.device, torch.float32), "sky_code"),
-                _finite(z_sun.to(self.device, torch.float32), "sun_code"))
+        return (_finite(z_sky.to(self.device, torch.float32), "sky_code").clamp(-CODE_LIMIT, CODE_LIMIT),
+                _finite(z_sun.to(self.device, torch.float32), "sun_code").clamp(-CODE_LIMIT, CODE_LIMIT))
 
     @torch.no_grad()
     def decode_dome(self, z_sky: Tensor, z_sun: Tensor, sun_dir: Tensor | None, has_sun: Tensor | None = None) -> DomeParts:
@@ -308,7 +299,7 @@ class LightingModel(nn.Module):
         """
         check_shape(z_local, ["N", 64], "local_code")
         N = z_local.shape[0]
-        z_local = _finite(z_local.to(self.device, torch.float32), "local_code")
+        z_local = _finite(z_local.to(self.device, torch.float32), "local_code").clamp(-CODE_LIMIT, CODE_LIMIT)
         z_sky, z_sun = self._check_codes(z_sky, z_sun)
         check_shape(z_sky, [N, 16], "sky_code")
         if dome is None:
@@ -353,3 +344,36 @@ class LightingModel(nn.Module):
                                          rep(g.has_sun), loc.sun_on.reshape(B * N).to(self.device), dome=dome_px)
             out.update(local=loc, P_local=P.reshape(B, N, 3, 64, 128), M_sil=M_sil.reshape(B, N, 1, 64, 128))
         return out
+
+
+def map_patches(M_vis: Tensor, xy_net: Tensor) -> Tensor:
+    """The VIS_PATCH x VIS_PATCH patches (B, N, 7, 7) of M_vis (B, 1, 240, 320) centred on the pixels' rounded
+    positions, shifted inward at the borders."""
+    M = M_vis[:, 0]
+    B, N = xy_net.shape[:2]
+    H, W = M.shape[-2:]
+    half = VIS_PATCH // 2
+    cx = torch.round(xy_net[..., 0]).long().clamp(half, W - 1 - half)
+    cy = torch.round(xy_net[..., 1]).long().clamp(half, H - 1 - half)
+    off = torch.arange(-half, half + 1, device=M.device)
+    rows = (cy[..., None, None] + off[:, None]).expand(B, N, VIS_PATCH, VIS_PATCH)
+    cols = (cx[..., None, None] + off[None, :]).expand(B, N, VIS_PATCH, VIS_PATCH)
+    bidx = torch.arange(B, device=M.device).view(B, 1, 1, 1).expand_as(rows)
+    return M[bidx, rows, cols]
+
+
+def classify_patches(patches: Tensor, g: GlobalLighting) -> tuple[Tensor, list[list[str]]]:
+    """Sun visibility (B, N) and lit / shadowed / uncertain per pixel from M_vis patches (B, N, 7, 7).
+
+    lit: the whole patch >= VIS_LIT and the image has a sun; shadowed: the whole patch <= VIS_SHADOW, or no sun;
+    else uncertain. The visibility is the patch mean times the probability that there is a sun.
+    """
+    B, N = patches.shape[:2]
+    patch = patches.flatten(2).float()  # (B, N, 49)
+    p_sun = (1.0 - g.no_sun_prob)[:, None]
+    vis = (patch.mean(-1) * p_sun).clamp(0, 1)
+    lit = (patch.min(-1).values >= VIS_LIT) & g.has_sun[:, None]
+    shadow = (patch.max(-1).values <= VIS_SHADOW) | ~g.has_sun[:, None]
+    cls = [["lit" if lit[b, n] else "shadowed" if shadow[b, n] else "uncertain" for n in range(N)]
+           for b in range(B)]
+    return vis, cls

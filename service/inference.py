@@ -7,11 +7,12 @@ after waiting ``queue_timeout_s``, :class:`Overloaded` is raised and answered as
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import threading
 import time
 from collections import OrderedDict
-from collections.abc import Iterator
+from collections.abc import Iterator, Mapping
 from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -19,12 +20,19 @@ from pathlib import Path
 import torch
 
 from model import LightingModel
-from model.errors import InputError
+from model.addons import sh_addon_path
+from model.errors import CheckpointError, InputError
 from model.facade import ImageFeatures
 from model.imaging import FittedImage, decode_image, fit_image
+from model.modes import MODES, ModeRunner, QualityMode
+from model.runtime import choose_precision
 from service.settings import Settings
 
-__all__ = ["Overloaded", "Admission", "CachedImage", "FeatureCache", "Engine", "load_models"]
+__all__ = ["Overloaded", "Admission", "CachedImage", "FeatureCache", "Engine", "Qualities", "load_models",
+           "LEGACY_DEFAULT"]
+
+LEGACY_DEFAULT = "standard"
+"""The default mode's name before the quality modes of issue 6; still accepted as an alias of the default."""
 
 
 class Overloaded(Exception):
@@ -119,42 +127,120 @@ class FeatureCache:
                 self._d.popitem(last=False)
 
 
-def _load_one(spec: str | Path | None, settings: Settings, random_preset: str | None = None) -> LightingModel:
-    if random_preset is not None:
-        m = LightingModel.build(random_preset, seed=settings.seed)
-        return m.to(settings.device)
-    return LightingModel.load(spec, device=settings.device)
+class Qualities(Mapping):
+    """The quality modes a service offers, by name: ``fast``, ``balanced``, ``best`` over ``settings.weights`` plus
+    ``settings.extra_qualities``. A mode's :class:`~model.modes.ModeRunner` is made on first use; modes over the same
+    weights share one :class:`~model.LightingModel` (one copy of the weights in memory). The default mode's model is
+    loaded at once, so a bad checkpoint fails at start-up; an extra checkpoint's file must exist at start-up and is
+    loaded on first use."""
+
+    def __init__(self, settings: Settings):
+        self.settings = settings
+        base_mode = lambda mode: dataclasses.replace(mode, compile=mode.compile or settings.compile)  # noqa: E731
+        self._specs: dict[str, tuple[QualityMode, str]] = {n: (base_mode(md), "default") for n, md in MODES.items()}
+        for name, spec in settings.extra_qualities.items():
+            mode = dataclasses.replace(MODES["best"], name=name, description=f"Custom model {spec} (best path).")
+            self._specs[name] = (base_mode(mode), spec)
+            if not spec.startswith("preset:") and not Path(spec).is_file():
+                raise CheckpointError(f"extra quality {name!r}: {spec}: no such checkpoint file")
+        if settings.default_quality not in self._specs:
+            raise ValueError(f"default_quality {settings.default_quality!r} is not one of the modes "
+                             f"{list(self._specs)}")
+        self._models: dict[str, LightingModel] = {}
+        self._runners: dict[str, ModeRunner] = {}
+        self._lock = threading.Lock()
+        self.base(self._specs[settings.default_quality][1])
+
+    def __iter__(self):
+        return iter(self._specs)
+
+    def __len__(self) -> int:
+        return len(self._specs)
+
+    def __contains__(self, name) -> bool:
+        return name in self._specs
+
+    def base(self, source: str) -> LightingModel:
+        """The model of a source: "default" (settings.weights / the random preset), a path, or ``preset:NAME``."""
+        with self._lock:
+            m = self._models.get(source)
+            if m is None:
+                st = self.settings
+                if source == "default":
+                    m = (LightingModel.build(st.preset, seed=st.seed).to(st.device) if st.random_weights
+                         else LightingModel.load(st.weights, device=st.device))
+                elif source.startswith("preset:"):
+                    m = LightingModel.build(source.split(":", 1)[1], seed=st.seed).to(st.device)
+                else:
+                    m = LightingModel.load(Path(source), device=st.device)
+                self._models[source] = m
+            return m
+
+    def __getitem__(self, name: str) -> ModeRunner:
+        r = self._runners.get(name)
+        if r is not None:
+            return r
+        mode, source = self._specs[name]
+        m = self.base(source)
+        with self._lock:
+            r = self._runners.get(name)
+            if r is None:
+                st = self.settings
+                default = source == "default" and not st.random_weights
+                r = ModeRunner.create(m, mode, sh_path=st.sh_weights if default else None,
+                                      weights_path=st.weights if default else source)
+                self._runners[name] = r
+            return r
+
+    def loaded(self, name: str) -> bool:
+        return name in self._runners
+
+    def describe(self, name: str) -> dict:
+        """What ``GET /v1/model`` says of a mode, without loading it."""
+        mode, source = self._specs[name]
+        r = self._runners.get(name)
+        out = mode.to_dict()
+        out.update(source="weights" if source == "default" else source, loaded=r is not None,
+                   default=name == self.settings.default_quality,
+                   precision=choose_precision(mode.precision, self.settings.device))
+        if r is not None:
+            out["local_decoder"] = r.local_decoder
+            if r.note:
+                out["note"] = r.note
+        elif mode.local_decoder == "sh":
+            st = self.settings
+            sh = st.sh_weights or (None if st.random_weights or source != "default" else sh_addon_path(st.weights))
+            if sh is None or not Path(sh).is_file():
+                out["note"] = "SH add-on not installed: the renderer decodes the panoramas"
+        return out
 
 
-def load_models(settings: Settings) -> dict[str, LightingModel]:
-    """The models of every quality mode (default mode first). Raises CheckpointError for a bad file."""
-    models = {settings.default_quality: _load_one(settings.weights, settings,
-                                                  settings.preset if settings.random_weights else None)}
-    for name, spec in settings.extra_qualities.items():
-        if spec.startswith("preset:"):
-            models[name] = _load_one(None, settings, spec.split(":", 1)[1])
-        else:
-            models[name] = _load_one(Path(spec), settings)
-    return models
+def load_models(settings: Settings) -> Qualities:
+    """The quality modes of ``settings`` (see :class:`Qualities`). Raises CheckpointError for a bad file."""
+    return Qualities(settings)
 
 
 class Engine:
     """What the routers use: models by quality mode, admission control and the feature cache."""
 
-    def __init__(self, settings: Settings, models: dict[str, LightingModel]):
+    def __init__(self, settings: Settings, models: Qualities | dict[str, LightingModel]):
         if not models:
             raise ValueError("no models")
         self.settings = settings
         self.models = models
-        self.default_quality = next(iter(models))
+        self.default_quality = settings.default_quality if settings.default_quality in models else next(iter(models))
         self.admission = Admission(settings.max_concurrency, settings.queue_size, settings.queue_timeout_s,
                                    settings.retry_after_s)
         self.cache = FeatureCache(settings.cache_size)
 
-    def model(self, quality: str | None) -> tuple[str, LightingModel]:
+    def model(self, quality: str | None) -> tuple[str, ModeRunner]:
+        """(mode name, its runner); ``None`` and the old name ``standard`` mean the default mode."""
         q = quality or self.default_quality
+        if q == LEGACY_DEFAULT and q not in self.models:
+            q = self.default_quality
         if q not in self.models:
-            raise InputError(f"quality: unknown mode {q!r}; this server offers {sorted(self.models)}")
+            raise InputError(f"quality: unknown mode {q!r}; this server offers {list(self.models)} (and "
+                             f"{LEGACY_DEFAULT!r}, the former name of the default {self.default_quality!r})")
         return q, self.models[q]
 
     @contextmanager

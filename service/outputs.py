@@ -16,7 +16,7 @@ from service.previews import panorama_png, sphere_png
 from service.schemas import ModelIdentity, PixelPreviews, SHOut, SunLight
 
 __all__ = ["RENDER_CHUNK", "identity", "wrap_deg", "in_view", "sun_light_out", "sh_outs", "previews_out", "exr_b64",
-           "render_panoramas", "repeat_dome"]
+           "render_panoramas", "pixel_panoramas", "repeat_dome"]
 
 RENDER_CHUNK = 64
 """Local panoramas are decoded in batches of this many pixels (bounds peak memory)."""
@@ -25,7 +25,9 @@ RENDER_CHUNK = 64
 def identity(m: LightingModel, quality: str) -> ModelIdentity:
     i = m.identity
     return ModelIdentity(name=str(i["name"]), preset=str(i["preset"]), version=str(i["version"]), sha256=i["sha256"],
-                         random_weights=bool(i.get("random_weights", False)), quality=quality)
+                         random_weights=bool(i.get("random_weights", False)), quality=quality,
+                         precision=i.get("precision"), local_decoder=i.get("local_decoder"),
+                         visibility=i.get("visibility"), input_size=i.get("input_size"), note=i.get("note"))
 
 
 def wrap_deg(a: float) -> float:
@@ -84,6 +86,14 @@ def repeat_dome(dome: DomeParts, n: int) -> DomeParts:
         return t[:1].expand(n, *t.shape[1:]).contiguous()
 
     return DomeParts(P_sky=rep(dome.P_sky), P_sun=rep(dome.P_sun), M_sun=rep(dome.M_sun), P_global=rep(dome.P_global))
+
+
+def pixel_panoramas(m, loc, g, has_sun: bool, dome: DomeParts) -> Tensor:
+    """The local panoramas (N, 3, 64, 128) of one image's pixels: from the SH add-on head's coefficients when the
+    mode computed them (``loc.sh_log``), else through the renderer (:func:`render_panoramas`)."""
+    if getattr(loc, "sh_log", None) is not None and hasattr(m, "local_panoramas"):
+        return m.local_panoramas(loc, g, dome)
+    return render_panoramas(m, loc.z_local[0], g.z_sky, g.z_sun, g.sun_dir, has_sun, loc.sun_on[0], dome)
 
 
 def render_panoramas(m: LightingModel, z_local: Tensor, z_sky: Tensor, z_sun: Tensor, sun_dir: Tensor | None,

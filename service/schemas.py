@@ -21,7 +21,8 @@ __all__ = [
     "FiniteFloat", "Encoding", "FitMethod", "EstimateOutput", "RenderOutput", "ESTIMATE_OUTPUTS", "ErrorResponse",
     "ModelIdentity", "FitInfo", "ImageInfo", "SunCandidate", "SunOut", "GlobalOut", "SunLight", "SHOut",
     "PixelPreviews", "PixelOut", "VisibilityOut", "EstimateResponse", "SunPosition", "RenderRequest",
-    "RenderSun", "RenderResponse", "ModelCardResponse", "Limits", "HealthResponse", "InferenceStatus",
+    "RenderSun", "RenderResponse", "QualityModeInfo", "ModelCardResponse", "Limits", "HealthResponse",
+    "InferenceStatus",
 ]
 
 FiniteFloat = Annotated[float, Field(allow_inf_nan=False)]
@@ -53,6 +54,13 @@ class ModelIdentity(BaseModel):
     sha256: str | None = Field(description="sha256 of the checkpoint file; null for random weights.")
     random_weights: bool = False
     quality: str = Field(description="The quality mode that served the request.")
+    precision: str | None = Field(None, description="fp32 or bf16: the precision the mode ran in on this machine.")
+    local_decoder: str | None = Field(None, description="How local panoramas were decoded: 'renderer' (D_sil + "
+                                                        "R_app) or 'sh_head' (the Ours_SH add-on, order-5 SH).")
+    visibility: str | None = Field(None, description="Sun visibility at pixels: 'map' (full map), 'pixels' or "
+                                                     "'pixels_proxy' (windows around the pixels).")
+    input_size: list[int] | None = Field(None, description="[H, W] the photo was resized to for the backbone.")
+    note: str | None = Field(None, description="A fallback the mode took (e.g. the SH add-on is not installed).")
 
 
 class FitInfo(BaseModel):
@@ -213,9 +221,29 @@ class Limits(BaseModel):
     queue_size: int
 
 
+class QualityModeInfo(BaseModel):
+    """One quality mode (model/modes.py): what it trades."""
+
+    name: str
+    description: str
+    default: bool = Field(description="Requests without 'quality' use this mode.")
+    loaded: bool = Field(description="Whether the mode has served a request yet (modes load lazily).")
+    source: str = Field(description="'weights' (the service's checkpoint, shared by the built-in modes) or the "
+                                    "extra mode's checkpoint.")
+    precision: str = Field(description="fp32 or bf16 as chosen for this machine.")
+    local_decoder: str = Field(description="'renderer', 'sh' (SH add-on head, renderer without it) or, once "
+                                           "loaded, what it uses: 'renderer' | 'sh_head'.")
+    visibility: str
+    input_size: list[int]
+    compile: bool
+    channels_last: bool
+    note: str | None = None
+
+
 class ModelCardResponse(BaseModel):
     model: ModelIdentity
     qualities: list[str]
+    modes: list[QualityModeInfo] = Field(default_factory=list, description="The quality modes with what they do.")
     parameters: int
     card: dict
     limits: Limits

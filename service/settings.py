@@ -26,10 +26,19 @@ class Settings(BaseSettings):
     """Preset of the random-weights model."""
     seed: int = 0
     """Seed of the random-weights model."""
-    default_quality: str = "standard"
-    """Name of the quality mode served by ``weights`` (or the random model)."""
+    default_quality: str = "balanced"
+    """Mode of requests that name none: one of the built-in modes ``fast``, ``balanced``, ``best`` (model/modes.py;
+    all three run ``weights``, sharing one copy of it) or of ``extra_qualities``. ``standard`` (the name before
+    issue 6) is accepted in requests as an alias of this mode."""
     extra_qualities: dict[str, str] = Field(default_factory=dict)
-    """More quality modes: name -> checkpoint path, or ``preset:NAME`` for random weights (JSON in the env)."""
+    """More quality modes: name -> checkpoint path, or ``preset:NAME`` for random weights (JSON in the env). They
+    run the ``best`` execution path on their own model, loaded on first use; a built-in name is replaced."""
+    sh_weights: Path | None = None
+    """SH add-on of ``weights`` for the ``fast`` mode (model/addons.py); None = ``NAME-sh.pt`` beside ``weights``
+    if it exists (else ``fast`` uses the renderer and says so in its identity)."""
+    compile: bool = False
+    """torch.compile the backbone, hourglass and renderer in every mode (opt-in: minutes of compiling on the first
+    requests of each mode; falls back to eager if compiling fails)."""
     device: str = "cpu"
     """Torch device of the models."""
     torch_threads: int | None = None
@@ -43,10 +52,13 @@ class Settings(BaseSettings):
     """Most pixel positions in one /v1/estimate, or local codes in one /v1/render; beyond it a 422."""
     max_concurrency: int = 1
     """Inference calls running at once (each uses torch's intra-op threads)."""
-    queue_size: int = 8
-    """Requests waiting for an inference slot; one more gets a 503 with Retry-After."""
-    queue_timeout_s: float = 30.0
-    """A request that waited this long for a slot gets a 503 instead of waiting on."""
+    queue_size: int = 64
+    """Requests waiting for an inference slot; one more gets a 503 with Retry-After. Waiters queue on the event loop
+    (service/gate.py), each holding only its upload (at most ``max_body_bytes``), so memory stays bounded; 64 lets
+    50 closed-loop clients queue without being shed."""
+    queue_timeout_s: float = 60.0
+    """A request that waited this long for a slot gets a 503 instead of waiting on (a full queue of shipped-model
+    requests drains in about 10 s on 2 CPU cores)."""
     retry_after_s: int = 2
     """Value of the Retry-After header of a 503."""
     cache_size: int = 32

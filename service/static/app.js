@@ -141,10 +141,12 @@ async function loadModel() {
     state.model = card.model; state.limits = card.limits;
     const sel = $("quality");
     sel.textContent = "";
+    const info = Object.fromEntries((card.modes || []).map((m) => [m.name, m]));
     for (const q of card.qualities) {
       const o = document.createElement("option");
       o.value = q; o.textContent = q;
-      if (q === card.model.quality) { o.selected = true; o.title = "the default mode"; }
+      if (info[q]) o.title = info[q].description;
+      if (q === card.model.quality) { o.selected = true; o.title = `the default mode. ${o.title}`; }
       sel.append(o);
     }
     const badge = $("model-badge");

@@ -177,7 +177,7 @@ class TestInfo:
     def test_info_in_process_and_url(self, server_url, capsys):
         assert main(["info", *RW]) == 0
         local = json.loads(capsys.readouterr().out)
-        assert local["model"]["preset"] == "tiny" and local["parameters"] > 0 and local["qualities"] == ["standard"]
+        assert local["model"]["preset"] == "tiny" and local["parameters"] > 0 and local["qualities"] == ["fast", "balanced", "best"]
         assert main(["info", "--url", server_url]) == 0
         remote = json.loads(capsys.readouterr().out)
         assert remote["parameters"] == local["parameters"] and remote["card"]["config"] == local["card"]["config"]
@@ -189,7 +189,7 @@ class TestErrors:
             (["estimate", str(tmp_path / "missing.jpg"), "--out", str(tmp_path)], "no such file or folder"),
             (["estimate", str(photos), "--out", str(tmp_path), "--shard", "2/2"], "0 <= K < N"),
             (["estimate", str(photos), "--out", str(tmp_path), "--pixels", "1,a"], "expected two numbers"),
-            (["estimate", str(photos), "--out", str(tmp_path), "--quality", "nope", *RW], "offers ['standard']"),
+            (["estimate", str(photos), "--out", str(tmp_path), "--quality", "nope", *RW], "offers ['fast', 'balanced', 'best']"),
             (["estimate", str(photos), "--out", str(tmp_path), "--url", "http://x", *RW], "--random-weights"),
             (["estimate", str(tmp_path), "--out", str(tmp_path / "o")], "no photos"),
             (["estimate", str(photos)], "--out"),

@@ -19,7 +19,7 @@ class TestEstimateContract:
     def test_smoke(self, full, h):
         assert set(full) == {"model", "image", "global", "sun_light", "pixels", "visibility", "timing_ms"}
         assert set(full["model"]) >= {"name", "preset", "version", "sha256"}
-        assert full["model"]["preset"] == "tiny" and full["model"]["quality"] == "standard"
+        assert full["model"]["preset"] == "tiny" and full["model"]["quality"] == "balanced"
         assert len(full["model"]["sha256"]) == 64
         h.assert_all_finite(full)
 
@@ -152,9 +152,31 @@ class TestEstimateOptions:
         assert dome.dtype == np.float16 and np.isfinite(dome).all() and dome.max() <= 65504
 
     def test_quality_modes(self, post, client, h):
-        j = h.strict_json(post(quality="fast"))
+        j = h.strict_json(post(quality="fast"))  # the settings' extra "fast" (a random tiny) replaces the built-in
         assert j["model"]["quality"] == "fast" and j["model"]["sha256"] is None
-        assert client.get("/v1/model").json()["qualities"] == ["standard", "fast"]
+        card = client.get("/v1/model").json()
+        assert card["qualities"] == ["fast", "balanced", "best"]
+        modes = {m["name"]: m for m in card["modes"]}
+        assert modes["balanced"]["default"] and modes["best"]["visibility"] == "map" and modes["fast"]["description"]
+        assert modes["balanced"]["source"] == modes["best"]["source"] == "weights"
+
+    @pytest.mark.parametrize("q", ["balanced", "best", "standard"])
+    def test_builtin_modes_share_the_weights(self, post, client, h, q):
+        j = h.strict_json(post(quality=q, pixels="[[10, 20], [200, 150]]", outputs="global,local,sh,panoramas"))
+        assert j["model"]["quality"] == ("balanced" if q == "standard" else q)
+        assert j["model"]["sha256"] == client.get("/v1/model").json()["model"]["sha256"]
+        assert j["model"]["local_decoder"] == "renderer" and j["model"]["precision"] in ("fp32", "bf16")
+        assert j["model"]["visibility"] == ("map" if q == "best" else "pixels")
+        assert len(j["pixels"]) == 2 and j["pixels"][0]["sh"] and j["pixels"][0]["panorama_exr"]
+        engine = client.app.state.engine
+        assert engine.models[j["model"]["quality"]].model is engine.models["balanced"].model  # one copy
+
+    def test_balanced_matches_best(self, post, h):
+        kw = dict(pixels="[[10, 20], [200, 150], [399, 299]]", outputs="global,local")
+        a, b = h.strict_json(post(quality="balanced", **kw)), h.strict_json(post(quality="best", **kw))
+        assert a["global"]["sky_code"] == b["global"]["sky_code"]
+        for pa, pb in zip(a["pixels"], b["pixels"]):
+            assert abs(pa["sun_visibility"] - pb["sun_visibility"]) < 0.02 and pa["local_code"] == pb["local_code"]
 
     def test_jpeg_and_webp(self, post, h):
         for fmt in ("JPEG", "WEBP"):

@@ -14,7 +14,7 @@ class TestHealth:
         r = client.get("/healthz")
         assert r.status_code == 200
         j = r.json()
-        assert j["status"] == "ok" and j["models"] == ["standard", "fast"]
+        assert j["status"] == "ok" and j["models"] == ["fast", "balanced", "best"]
         assert j["inference"]["capacity"] == 1 + 4
 
     def test_model_card(self, client, checkpoint, h):

@@ -1,0 +1,3 @@
+from model.bench.run import main
+
+raise SystemExit(main())

@@ -1,0 +1,338 @@
+"""One bench variant in its own process (so that its peak RSS is its own), driven over stdin/stdout JSON lines.
+
+``python -m model.bench.worker SPEC_JSON`` loads the variant's model and answers one JSON line per command line:
+
+- ``{"cmd": "time", "case": "global" | "px1" | "px4" | "px16", "image": k, "flops": false}`` → ``{"ms": ...}``
+  (the worker times the call itself, so the pipe is not in the number; ``flops`` also counts FLOPs once)
+- ``{"cmd": "rss"}`` → ``{"peak_rss_mb", "rss_mb"}``
+- ``{"cmd": "accuracy", "limit": n, "precision": "fp32" | "bf16" | null}`` → ``{"metrics": {...}, "wall_s"}``
+- ``{"cmd": "savings", "repeats": r, "compile": false}`` → the measured savings of issue 6 (see :func:`savings`)
+- ``{"cmd": "quit"}``
+
+Nothing else is written to stdout.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import resource
+import statistics
+import sys
+import time
+import warnings
+from pathlib import Path
+
+import torch
+
+__all__ = ["main", "savings", "CASES"]
+
+CASES = {"global": 0, "px1": 1, "px4": 4, "px16": 16}
+"""Timed cases: the global estimate (codes and sun position: no visibility map, no dome), and a whole request with
+1, 4 and 16 pixels (global lighting, dome, sun visibility, local codes and panoramas)."""
+
+
+def _rss_mb() -> tuple[float, float]:
+    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0  # KiB on Linux
+    cur = peak
+    try:
+        with open("/proc/self/statm") as f:
+            cur = int(f.read().split()[1]) * resource.getpagesize() / 2**20
+    except OSError:
+        pass
+    return peak, cur
+
+
+def _pixels(n: int, seed: int) -> torch.Tensor:
+    g = torch.Generator().manual_seed(seed)
+    return torch.rand(n, 2, generator=g) * torch.tensor([319.0, 239.0])
+
+
+def _load_model(spec: str):
+    from model.eval.run import resolve_model
+
+    return resolve_model(None if spec == "default" else spec)
+
+
+def _images(data: str | None, n: int = 8) -> list[torch.Tensor]:
+    """Photos to time on: the first held-out samples if there is data (realistic sun / no-sun verdicts), else noise."""
+    out = []
+    if data:
+        from model.eval.run import load_sample
+        from model.train.data import list_samples
+
+        out = [load_sample(d)["image"][None] for d in list_samples(Path(data))[:n]]
+    g = torch.Generator().manual_seed(0)
+    while len(out) < n:
+        out.append(torch.rand(1, 3, 240, 320, generator=g))
+    return out
+
+
+class Variant:
+    """A model and how it is run: ``kind`` "reference" (model.bench.reference) or "mode" (a ModeRunner)."""
+
+    def __init__(self, spec: dict):
+        from model.modes import QualityMode
+
+        self.spec = spec
+        self.model = _load_model(spec["model"])
+        self.kind = spec["kind"]
+        self.runner = None
+        if self.kind == "mode":
+            mode = QualityMode(**{**spec["mode"], "input_size": tuple(spec["mode"]["input_size"])})
+            self.runner = self._runner(mode, spec.get("sh"))
+        self.images = _images(spec.get("data"))
+
+    def _runner(self, mode, sh: str | None):
+        from model.addons import local_patch_features
+        from model.modes import ModeRunner
+        from model.nets.sh_head import SHHead
+
+        if mode.local_decoder == "sh" and sh == "random":  # timing-only head (same architecture, untrained)
+            torch.manual_seed(0)
+            head = SHHead(local_patch_features(self.model)).eval().requires_grad_(False)
+            return ModeRunner(self.model, mode, head, {"sha256": None, "untrained": True})
+        return ModeRunner.create(self.model, mode, sh_path=self.spec.get("sh_path"))
+
+    def identity(self) -> dict:
+        return (self.runner.identity if self.runner is not None else
+                {**self.model.identity, "quality": "reference", "precision": "fp32", "local_decoder": "renderer",
+                 "visibility": "map (original head)"})
+
+    @torch.no_grad()
+    def request(self, case: str, image: torch.Tensor, xy: torch.Tensor | None):
+        from model.bench.reference import reference_request
+
+        if self.runner is None:
+            return reference_request(self.model, image, xy)
+        r = self.runner
+        f = r.encode(image)
+        g = r.global_lighting(f)
+        if case == "global":
+            return g
+        dome = r.decode_dome(g.z_sky, g.z_sun, g.sun_dir, g.has_sun)
+        loc = r.local_lighting(f, xy)
+        return r.local_panoramas(loc, g, dome)
+
+    def time(self, case: str, k: int, flops: bool = False) -> dict:
+        n = CASES[case]
+        image = self.images[k % len(self.images)]
+        xy = _pixels(n, k) if n else None
+        out = {}
+        if flops:
+            from torch.utils.flop_counter import FlopCounterMode
+
+            with FlopCounterMode(display=False) as fc:
+                self.request(case, image, xy)
+            out["gflop"] = fc.get_total_flops() / 1e9
+        t0 = time.perf_counter()
+        self.request(case, image, xy)
+        out["ms"] = (time.perf_counter() - t0) * 1e3
+        return out
+
+    def accuracy(self, data: str, limit: int, precision: str | None) -> dict:
+        from model.bench.accuracy import evaluate_runner, headline
+        from model.modes import ModeRunner
+
+        r = self.runner
+        if precision is not None and precision != r.precision:
+            r = ModeRunner(self.model, dataclasses.replace(r.mode, precision=precision), r.sh_head, r.sh_info)
+            r.note = self.runner.note
+            r.local_decoder = self.runner.local_decoder
+        t0 = time.perf_counter()
+        res = evaluate_runner(r, Path(data), limit)
+        return {"metrics": headline(res), "n_samples": limit, "wall_s": time.perf_counter() - t0,
+                "precision": r.precision}
+
+
+def _interleaved(fns: dict, repeats: int) -> dict[str, float]:
+    """p50 ms of each function, alternating them (after one warm-up call each)."""
+    for fn in fns.values():
+        fn()
+    ts: dict[str, list[float]] = {k: [] for k in fns}
+    keys = list(fns)
+    for r in range(repeats):
+        for k in keys[r % len(keys):] + keys[:r % len(keys)]:
+            t0 = time.perf_counter()
+            fns[k]()
+            ts[k].append((time.perf_counter() - t0) * 1e3)
+    return {k: statistics.median(v) for k, v in ts.items()}
+
+
+def _pair(name: str, a: str, b: str, fa, fb, repeats: int, note: str = "") -> dict:
+    t = _interleaved({a: fa, b: fb}, repeats)
+    return {"saving": name, "without": a, "with": b, "without_ms": t[a], "with_ms": t[b],
+            "speedup": t[a] / t[b] if t[b] > 0 else None, "note": note}
+
+
+@torch.no_grad()
+def savings(v: Variant, repeats: int, with_compile: bool = False) -> list[dict]:
+    """What each compute rule of issue 6 saves, measured on this variant's model (interleaved, p50)."""
+    from model.bench.reference import reference_request
+    from model.facade import DomeParts
+    from model.modes import MODES, RENDER_BATCH, ModeRunner
+    from model.nets.fast_vis import FastVisibility
+
+    m = v.model
+    est = m.estimator
+    image = v.images[0]
+    xy4 = _pixels(4, 1)
+    xy16 = _pixels(16, 2)
+    F_global = est.forward_features(image)
+    fv = FastVisibility(est.visibility_head)
+    R = fv.res(F_global)
+    out = []
+    out.append(_pair("visibility map: polyphase up-sampling convs + 1x1/shift output conv (exact)", "original head",
+                     "polyphase", lambda: est.visibility(F_global), lambda: fv.full(F_global), repeats))
+    out.append(_pair("visibility at 4 pixels: windows with ~exact statistics instead of the full map",
+                     "full map (polyphase)", "windows (pixels)", lambda: fv.full(F_global),
+                     lambda: fv.at_pixels(F_global, xy4[None], stats=fv.phase_stats(R), R=R), repeats,
+                     "the R block is shared by both"))
+    out.append(_pair("visibility at 4 pixels: windows with proxy statistics instead of the full map",
+                     "full map (polyphase)", "windows (pixels_proxy)", lambda: fv.full(F_global),
+                     lambda: fv.at_pixels(F_global, xy4[None], stats=fv.proxy_stats(R), R=R), repeats))
+    r = ModeRunner(m, MODES["balanced"])
+
+    def request(xy):
+        f = r.encode(image)
+        g = r.global_lighting(f)
+        if xy is None:
+            return g
+        dome = r.decode_dome(g.z_sky, g.z_sun, g.sun_dir, g.has_sun)
+        return r.local_panoramas(r.local_lighting(f, xy), g, dome)
+
+    out.append(_pair("global-only request skips the hourglass, pixel heads, visibility and renderer",
+                     "request with 4 pixels", "global only", lambda: request(xy4), lambda: request(None), repeats))
+    g = r.global_lighting(r.encode(image))
+    yes, no = torch.tensor([True]), torch.tensor([False])
+    out.append(_pair("a no-sun verdict skips the sun decoder and M_sun", "dome with sun", "dome without sun",
+                     lambda: m.decode_dome(g.z_sky, g.z_sun, g.sun_dir, yes),
+                     lambda: m.decode_dome(g.z_sky, g.z_sun, g.sun_dir, no), repeats))
+    f0 = r.encode(image)
+    g0 = r.global_lighting(f0)
+    dome = r.decode_dome(g0.z_sky, g0.z_sun, g0.sun_dir, g0.has_sun)
+    for n, xy in ((4, xy4), (16, xy16)):
+        loc = r.local_lighting(f0, xy)
+        z = loc.z_local[0]
+        rep = lambda t, k: t[:1].expand(k, *t.shape[1:]).contiguous()  # noqa: E731
+
+        def one_by_one(z=z, loc=loc):
+            for i in range(z.shape[0]):
+                m.render_local(z[i:i + 1], g0.z_sky, g0.z_sun, g0.sun_dir, g0.has_sun, loc.sun_on[0, i:i + 1],
+                               dome=dome)
+
+        def batched(z=z, loc=loc):
+            k = z.shape[0]
+            m.render_local(z, rep(g0.z_sky, k), rep(g0.z_sun, k), rep(g0.sun_dir, k), rep(g0.has_sun, k),
+                           loc.sun_on[0], dome=DomeParts(*(rep(t, k) for t in (dome.P_sky, dome.P_sun, dome.M_sun,
+                                                                                dome.P_global))))
+        out.append(_pair(f"{n} pixels through the renderer as one batch", "one by one", "one batch", one_by_one,
+                         batched, max(2, repeats // 2)))
+        if n > RENDER_BATCH:
+            chunked = lambda z=z, loc=loc: r.render_local(  # noqa: E731
+                z, rep(g0.z_sky, z.shape[0]), rep(g0.z_sun, z.shape[0]), rep(g0.sun_dir, z.shape[0]),
+                rep(g0.has_sun, z.shape[0]), loc.sun_on[0],
+                dome=DomeParts(*(rep(t, z.shape[0]) for t in (dome.P_sky, dome.P_sun, dome.M_sun, dome.P_global))))
+            out.append(_pair(f"{n} pixels through the renderer in batches of {RENDER_BATCH} (the modes)",
+                             "one by one", f"batches of {RENDER_BATCH}", one_by_one, chunked, max(2, repeats // 2)))
+
+    def cached():
+        f = f0  # the per-image features of an earlier request on the same photo
+        gg = r.global_lighting(f)
+        d = r.decode_dome(gg.z_sky, gg.z_sun, gg.sun_dir, gg.has_sun)
+        return r.local_panoramas(r.local_lighting(f, xy4), gg, d)
+
+    r.local_lighting(f0, xy4)
+    out.append(_pair("feature cache: a second request (4 pixels) on the same photo", "fresh photo", "cached features",
+                     lambda: request(xy4), cached, repeats, "backbone, global heads, hourglass and visibility "
+                     "statistics reused; codes and panoramas recomputed"))
+    small = ModeRunner(m, dataclasses.replace(MODES["balanced"], input_size=MODES["fast"].input_size))
+    out.append(_pair("backbone on the photo resized to 160x120 (fast mode)", "320x240", "160x120",
+                     lambda: r.global_lighting(r.encode(image)), lambda: small.global_lighting(small.encode(image)),
+                     repeats, "global estimate (codes + sun position)"))
+    out.append(_pair("the whole pipeline vs the reference path (same weights, 4 pixels)", "reference path",
+                     "balanced", lambda: reference_request(m, image, xy4), lambda: request(xy4), max(2, repeats // 2)))
+    z1 = torch.randn(4, 64)
+    zs, zu = g0.z_sky.expand(4, -1), g0.z_sun.expand(4, -1)
+    Mc = torch.rand(4, 1, 64, 128)
+
+    def bf16(fn):
+        def run():
+            with torch.autocast("cpu", dtype=torch.bfloat16):
+                return fn()
+        return run
+
+    rend = lambda: m.appearance_renderer(z1, zs, zu, Mc)  # noqa: E731
+    out.append(_pair("bf16 autocast on this CPU (renderer, 4 pixels)", "fp32", "bf16", rend, bf16(rend),
+                     max(2, repeats // 2), "choose_precision uses bf16 only where it is faster (AMX, CUDA)"))
+    vis = lambda: fv.full(F_global)  # noqa: E731
+    out.append(_pair("bf16 autocast on this CPU (visibility map)", "fp32", "bf16", vis, bf16(vis),
+                     max(2, repeats // 2)))
+    Mcl = Mc.contiguous(memory_format=torch.channels_last)
+    out.append(_pair("channels_last inputs (renderer, 4 pixels)", "contiguous", "channels_last", rend,
+                     lambda: m.appearance_renderer(z1, zs, zu, Mcl), max(2, repeats // 2)))
+    with torch.utils.flop_counter.FlopCounterMode(display=False) as fc:
+        reference_request(m, image, xy4)
+    by_op = {str(k): v / 1e9 for k, v in fc.get_flop_counts().get("Global", {}).items()}
+    lin = sum(v for k, v in by_op.items() if "mm" in k)
+    out.append({"saving": "int8 dynamic quantisation of the Linear layers (not applied)", "without": "", "with": "",
+                "without_ms": None, "with_ms": None, "speedup": None,
+                "note": f"Linear layers are {100 * lin / max(1e-9, sum(by_op.values())):.3f} % of the reference "
+                        f"request's {sum(by_op.values()):.1f} GFLOP (1 image + 4 pixels): nothing to gain"})
+    if with_compile:
+        t0 = time.perf_counter()
+        comp = torch.compile(m.appearance_renderer, dynamic=False)
+        try:
+            comp(z1, zs, zu, Mc)
+            t_c = time.perf_counter() - t0
+            item = _pair("torch.compile of the renderer (4 pixels)", "eager", "compiled", rend,
+                         lambda: comp(z1, zs, zu, Mc), max(2, repeats // 2), f"compile time {t_c:.0f} s")
+        except Exception as e:
+            item = {"saving": "torch.compile of the renderer", "without": "eager", "with": "compiled",
+                    "without_ms": None, "with_ms": None, "speedup": None, "note": f"failed: {type(e).__name__}: {e}"}
+        out.append(item)
+    return out
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else argv
+    spec = json.loads(argv[0])
+    torch.set_num_threads(int(spec.get("threads") or torch.get_num_threads()))
+    warnings.simplefilter("ignore")
+    stdout = sys.stdout
+    sys.stdout = sys.stderr  # anything printed by libraries goes to stderr
+    t0 = time.perf_counter()
+    v = Variant(spec)
+
+    def reply(obj):
+        stdout.write(json.dumps(obj, allow_nan=True) + "\n")
+        stdout.flush()
+
+    reply({"ready": True, "load_s": time.perf_counter() - t0, "identity": v.identity(),
+           "threads": torch.get_num_threads(), "parameters": sum(p.numel() for p in v.model.parameters())})
+    for line in sys.stdin:
+        cmd = json.loads(line)
+        try:
+            c = cmd["cmd"]
+            if c == "quit":
+                break
+            if c == "time":
+                reply(v.time(cmd["case"], int(cmd.get("image", 0)), bool(cmd.get("flops"))))
+            elif c == "rss":
+                peak, cur = _rss_mb()
+                reply({"peak_rss_mb": peak, "rss_mb": cur})
+            elif c == "accuracy":
+                reply(v.accuracy(cmd["data"], int(cmd["limit"]), cmd.get("precision")))
+            elif c == "savings":
+                reply({"savings": savings(v, int(cmd.get("repeats", 5)), bool(cmd.get("compile")))})
+            else:
+                reply({"error": f"unknown command {c!r}"})
+        except Exception as e:  # report, keep serving
+            import traceback
+
+            reply({"error": f"{type(e).__name__}: {e}", "traceback": traceback.format_exc()[-2000:]})
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

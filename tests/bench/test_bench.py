@@ -1,0 +1,82 @@
+"""`python -m model.bench` in its quickest form on random `tiny` weights: every JSON field the README table and the
+targets read is there and plausible."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import pytest
+
+from model.bench.run import main
+from tests.train.fake_data import make_fake_dataset
+
+pytestmark = pytest.mark.slow  # ~1 min: worker processes, every variant warmed up and timed
+
+
+@pytest.fixture(scope="module")
+def bench(tmp_path_factory):
+    root = tmp_path_factory.mktemp("bench")
+    data = make_fake_dataset(root / "data", scenes=2, lightings=1, probes=4)
+    out = root / "out"
+    rc = main(["--weights", "random:tiny", "--reference-preset", "tiny", "--data", str(data), "--quick",
+               "--modes", "fast,best", "--cases", "global,px4", "--repeats", "2", "--limit", "2", "--out", str(out),
+               "--threads", "1"])
+    assert rc == 0
+    return json.loads((out / "bench.json").read_text()), out
+
+
+def _pos(x) -> bool:
+    return isinstance(x, (int, float)) and math.isfinite(x) and x > 0
+
+
+def test_files(bench):
+    res, out = bench
+    md = (out / "bench.md").read_text()
+    assert "Machine: " in md and "| reference/paper |" in md and "What each rule saves" in md
+    assert (out / "bench.png").stat().st_size > 1000
+    assert res["format"] == "urbanlight-bench" and res["wall_s"] > 0
+
+
+def test_machine(bench):
+    m = bench[0]["machine"]
+    assert m["cpu"] and m["cores"] >= 1 and m["threads"] == 1 and m["torch"]
+    assert m["isa_class"] in ("amx", "avx512", "avx2", "other") and isinstance(m["amx_bf16"], bool)
+
+
+def test_variants_and_latency(bench):
+    res = bench[0]
+    expected = {"reference/paper", "fast/paper", "best/paper", "reference/shipped", "fast/shipped", "best/shipped"}
+    assert expected <= set(res["variants"]) and expected <= set(res["latency"])
+    for n in expected:
+        for c in ("global", "px4"):
+            st = res["latency"][n][c]
+            assert st["n"] == (1 if n.endswith("/paper") else 2), (n, c, st)
+            assert _pos(st["p50_ms"]) and st["p90_ms"] >= st["p50_ms"] and _pos(st["gflop"])
+            assert _pos(st["speedup_vs_reference_paper"]) and _pos(st["speedup_vs_reference_same_model"])
+    assert res["latency"]["reference/paper"]["px4"]["speedup_vs_reference_paper"] == pytest.approx(1.0)
+    # the reference computes every head and renders one by one: more FLOPs than best, and best than fast
+    g = {n: res["latency"][n]["px4"]["gflop"] for n in ("reference/paper", "best/paper", "fast/paper")}
+    assert g["reference/paper"] > g["best/paper"] > g["fast/paper"], g
+    assert res["variants"]["fast/paper"]["identity"]["local_decoder"] == "sh_head"
+    assert res["variants"]["fast/shipped"]["identity"]["note"]  # random weights: no add-on, says so
+    for n in expected:
+        assert _pos(res["memory"][n]["peak_rss_mb"])
+
+
+def test_accuracy_drift_savings_targets(bench):
+    res = bench[0]
+    assert set(res["accuracy"]) == {"fast", "best"} and set(res["drift"]) == {"fast", "best"}
+    for a in res["accuracy"].values():
+        assert a["n_samples"] == 2 and a["precision"] in ("fp32", "bf16")
+        for k in ("sun_E_ang_mean_deg", "no_sun_accuracy", "local_log_mae", "diffuse_relight_rmse"):
+            assert isinstance(a[k], float) and math.isfinite(a[k]), (k, a)
+    for d in res["drift"].values():
+        assert d["local_rmse_linear"] is not None and d["local_rmse_linear"] >= 0
+    rules = [s["saving"] for s in res["savings"]["shipped"]]
+    assert len(rules) >= 10 and any("no-sun" in r for r in rules) and any("one batch" in r for r in rules)
+    for s in res["savings"]["shipped"]:
+        assert s["speedup"] is None or _pos(s["speedup"])
+    t = res["targets"]
+    assert {"best_path_paper_speedup_1img_4px", "fastest_mode_global_ms", "paper_width_peak_rss_mb",
+            "bf16_drift_max"} <= set(t)

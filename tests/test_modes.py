@@ -1,0 +1,128 @@
+"""model/modes.py: the quality modes run the facade's computation (exactly for `best`), compute only what is asked,
+cache per image, and fall back cleanly (SH add-on missing, torch.compile failing)."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import pytest
+import torch
+
+from model import LightingModel
+from model.modes import DEFAULT_MODE, MODES, RENDER_BATCH, WINDOW_MAX_PIXELS, ModeRunner, QualityMode, _MaybeCompiled
+
+XY = torch.tensor([[-0.5, -0.5], [319.5, 239.5], [160.3, 120.7], [33.0, 200.0]])
+
+
+@pytest.fixture(scope="module")
+def ref(tiny_model, tiny_image):
+    return tiny_model.estimate(tiny_image, XY)
+
+
+@pytest.fixture(scope="module", params=list(MODES))
+def runner(request, tiny_model):
+    return ModeRunner.create(tiny_model, request.param)
+
+
+class TestModes:
+    def test_table(self):
+        assert list(MODES) == ["fast", "balanced", "best"] and DEFAULT_MODE in MODES
+        for m in MODES.values():
+            assert m.description and m.to_dict()["name"] == m.name
+
+    def test_exception(self):
+        with pytest.raises(ValueError):
+            QualityMode("x", "d", visibility="nope")
+        with pytest.raises(ValueError):
+            QualityMode("x", "d", input_size=(10, 10))
+        with pytest.raises(ValueError):
+            QualityMode("x", "d", precision="fp8")
+
+    def test_smoke(self, runner, tiny_image):
+        out = runner.estimate(tiny_image, XY)
+        assert out["P_local"].shape == (2, 4, 3, 64, 128) and torch.isfinite(out["P_local"]).all()
+        assert out["dome"].P_global.shape == (2, 3, 32, 128)
+        ident = runner.identity
+        assert ident["quality"] == runner.mode.name and ident["precision"] in ("fp32", "bf16")
+        assert ident["local_decoder"] == "renderer"  # no add-on for a random model
+        assert runner.parameters is not None and runner.preset == "tiny"  # delegated to the model
+
+    def test_best_is_the_facade(self, tiny_model, tiny_image, ref):
+        r = ModeRunner.create(tiny_model, "best")
+        if r.precision != "fp32":
+            pytest.skip("bf16 machine")
+        out = r.estimate(tiny_image, XY)
+        torch.testing.assert_close(out["dome"].P_global, ref["dome"].P_global)
+        torch.testing.assert_close(out["P_local"], ref["P_local"], rtol=1e-4, atol=1e-4)
+        assert out["local"].visibility_class == ref["local"].visibility_class
+        torch.testing.assert_close(out["local"].sun_visibility, ref["local"].sun_visibility, rtol=0, atol=1e-5)
+
+    def test_render_batches_equal_one_call(self, tiny_model, tiny_image):
+        g = torch.Generator().manual_seed(5)
+        xy = torch.rand(RENDER_BATCH * 2 + 1, 2, generator=g) * torch.tensor([319.0, 239.0])
+        r = ModeRunner(tiny_model, dataclasses.replace(MODES["best"], precision="fp32"))
+        P, P_ref = r.estimate(tiny_image, xy)["P_local"], tiny_model.estimate(tiny_image, xy)["P_local"]
+        torch.testing.assert_close(P, P_ref, rtol=1e-4, atol=1e-4)
+
+    def test_balanced_close_to_best(self, tiny_model, tiny_image, ref):
+        r = ModeRunner.create(tiny_model, "balanced")
+        f = r.encode(tiny_image)
+        loc = r.local_lighting(f, XY)
+        assert f.M_vis is None and ("vis_windows", "pixels") in f.extras  # no full map computed
+        torch.testing.assert_close(loc.sun_visibility, ref["local"].sun_visibility, rtol=0, atol=0.02)
+        torch.testing.assert_close(loc.z_local, ref["local"].z_local)
+
+    def test_many_pixels_use_the_map(self, tiny_model, tiny_image):
+        r = ModeRunner.create(tiny_model, "balanced")
+        f = r.encode(tiny_image[:1])
+        xy = torch.rand(WINDOW_MAX_PIXELS["pixels"] + 1, 2) * torch.tensor([319.0, 239.0])
+        r.local_lighting(f, xy)
+        assert f.M_vis is not None
+
+    def test_global_only_skips_local(self, tiny_model, tiny_image):
+        r = ModeRunner.create(tiny_model, "fast")
+        f = r.encode(tiny_image)
+        r.global_lighting(f)
+        assert f.F_local is None and f.M_vis is None and not f.extras
+
+    @pytest.mark.parametrize("backbone", ["sold", "effnet_lite0"])
+    def test_low_input_size(self, backbone, tiny_image):
+        m = LightingModel.build("tiny", estimator={"backbone": backbone})
+        r = ModeRunner(m, dataclasses.replace(MODES["fast"], input_size=(120, 160)))
+        f = r.encode(tiny_image)
+        assert f.F_global.shape[-2:] == (30, 40) and f.image.shape[-2:] == (240, 320)
+        out = r.estimate(tiny_image, XY)
+        assert torch.isfinite(out["P_local"]).all()
+
+    def test_bf16_runs(self, tiny_model, tiny_image):
+        r = ModeRunner(tiny_model, dataclasses.replace(MODES["balanced"], precision="bf16"))
+        out = r.estimate(tiny_image[:1], XY[:2])
+        assert r.precision == "bf16" and torch.isfinite(out["P_local"]).all()
+
+    def test_input_errors(self, runner, tiny_image):
+        from model.errors import InputError, ShapeError
+
+        with pytest.raises(ShapeError):
+            runner.encode(torch.rand(1, 3, 100, 100))
+        f = runner.encode(tiny_image[:1])
+        with pytest.raises(InputError):
+            runner.local_lighting(f, torch.tensor([[float("nan"), 1.0]]))
+
+
+class TestCompileFallback:
+    def test_failing_compile_runs_eagerly(self, monkeypatch):
+        def broken_compile(fn, **kw):
+            def run(*a):
+                raise RuntimeError("no compiler here")
+            return run
+
+        monkeypatch.setattr(torch, "compile", broken_compile)
+        f = _MaybeCompiled(lambda x: x + 1, True, "add")
+        assert f(torch.tensor(1.0)) == 2 and "no compiler" in f.failed
+        assert f(torch.tensor(2.0)) == 3  # stays eager
+
+    def test_compiled_mode_identity(self, tiny_model, monkeypatch):
+        monkeypatch.setattr(torch, "compile", lambda fn, **kw: (_ for _ in ()).throw(RuntimeError("unsupported")))
+        r = ModeRunner(tiny_model, dataclasses.replace(MODES["best"], compile=True))
+        out = r.estimate(torch.rand(1, 3, 240, 320), XY[:3])
+        assert torch.isfinite(out["P_local"]).all() and r.identity["compiled"]["failed"]

@@ -1,0 +1,112 @@
+"""The Ours_SH add-on: training on frozen features (loss goes down), the add-on file, and its use by `fast`."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from model import LightingModel
+from model.addons import load_sh_head, save_sh_head
+from model.errors import CheckpointError
+from model.modes import MODES, ModeRunner
+from model.nets.sh_head import SHHead
+from model.train.data import pack
+from model.train.sh_head import SHHeadConfig, extract_sh_data, main, sh_targets, train_sh_head
+from tests.train.fake_data import make_fake_dataset
+
+
+@pytest.fixture(scope="module")
+def fake(tmp_path_factory):
+    return make_fake_dataset(tmp_path_factory.mktemp("fake_sh"), scenes=4, lightings=2, probes=4)
+
+
+@pytest.fixture(scope="module")
+def model():
+    return LightingModel.build("tiny", seed=3)
+
+
+@pytest.fixture(scope="module")
+def trained(fake, model, tmp_path_factory):
+    data = pack(fake, cache=tmp_path_factory.mktemp("pack"), progress=False)
+    d = extract_sh_data(model, data, batch=4, progress=False)
+    cfg = SHHeadConfig(steps=60, batch=16, log_every=5, lr=3e-3, weight_decay=0.0)
+    head, hist = train_sh_head(model, d, cfg, progress=False)
+    return d, head, hist
+
+
+class TestTargets:
+    def test_constant_panorama(self):
+        L = torch.ones(2, 3, 64, 128)
+        c = sh_targets(L, torch.zeros(2, 1, 64, 128))
+        assert c.shape == (2, 36, 3)
+        assert abs(c[0, 0, 0].item() - (4 * torch.pi) ** 0.5) < 1e-3 and c[:, 1:].abs().max() < 1e-2  # T(1) = 1
+
+    def test_sun_clipped(self):
+        L = torch.ones(1, 3, 64, 128)
+        L2 = L.clone()
+        L2[..., 5, 40] = 2e4  # a sun pixel
+        d = (sh_targets(L2, torch.zeros(1, 1, 64, 128)) - sh_targets(L, torch.zeros(1, 1, 64, 128))).abs().max()
+        assert d < 0.01
+
+
+class TestTraining:
+    def test_data(self, trained, model):
+        d, _, _ = trained
+        assert d["x"].shape == (32, model.estimator.local_code_head.in_features) and d["y"].shape == (32, 36, 3)
+
+    def test_loss_goes_down(self, trained):
+        _, _, hist = trained
+        first, last = hist["train"][0][1], hist["train"][-1][1]
+        assert last < 0.7 * first, hist["train"]
+        assert hist["n_val"] > 0 and hist["val_last"] is not None
+
+    def test_folded_standardisation(self, trained):
+        d, head, _ = trained
+        assert torch.isfinite(head(d["x"][:4])).all() and not any(p.requires_grad for p in head.parameters())
+
+
+class TestAddon:
+    def test_round_trip_and_fast_mode(self, trained, model, tmp_path, tiny_image):
+        _, head, _ = trained
+        path = tmp_path / "tiny-sh.pt"
+        save_sh_head(path, head, model, {"steps": 40})
+        loaded, info = load_sh_head(path, model)
+        x = torch.randn(3, head.in_features)
+        torch.testing.assert_close(loaded(x), head(x))
+        assert info["config"]["head"]["order"] == 5
+        r = ModeRunner.create(model, "fast", sh_path=path)
+        assert r.local_decoder == "sh_head" and "note" not in r.identity
+        out = r.estimate(tiny_image, torch.tensor([[10.0, 20.0], [300.0, 200.0]]))
+        assert out["local"].sh_log.shape == (2, 2, 36, 3)
+        assert out["P_local"].shape == (2, 2, 3, 64, 128) and torch.isfinite(out["P_local"]).all()
+        assert out["P_local"].min() >= 0
+
+    def test_refuses_other_model(self, trained, model, tmp_path):
+        _, head, _ = trained
+        path = tmp_path / "x-sh.pt"
+        save_sh_head(path, head, model)
+        other = LightingModel.build("small")
+        with pytest.raises(CheckpointError, match="features"):
+            load_sh_head(path, other)
+        wrong = SHHead(head.in_features)
+        model2 = LightingModel.build("tiny", seed=3)
+        model2.sha256 = "b" * 64
+        save_sh_head(path, wrong, model2)
+        model.sha256 = "a" * 64
+        try:
+            with pytest.raises(CheckpointError, match="trained on the features"):
+                load_sh_head(path, model)
+        finally:
+            model.sha256 = None
+
+    def test_fast_without_addon_says_so(self, model):
+        r = ModeRunner.create(model, MODES["fast"])
+        assert r.local_decoder == "renderer" and "SH add-on not available" in r.identity["note"]
+
+
+def test_cli(fake, tmp_path, monkeypatch):
+    monkeypatch.setenv("URBANLIGHT_HOME", str(tmp_path / "home"))
+    out = tmp_path / "cli-sh.pt"
+    assert main(["--data", str(fake), "--weights", "random:tiny", "--out", str(out), "--steps", "5", "--batch", "8",
+                 "--no-progress"]) == 0
+    assert out.is_file() and out.with_suffix(".json").is_file()
