@@ -46,3 +46,10 @@ def tiny_image():
     x[:, :, 10:20, 10:30] = 1.0
     x[:, :, 200:210, 250:270] = 0.0
     return x
+
+
+@pytest.fixture()
+def home(tmp_path, monkeypatch):
+    """$URBANLIGHT_HOME in a fresh temporary directory (runs, caches, eval output go there)."""
+    monkeypatch.setenv("URBANLIGHT_HOME", str(tmp_path / "home"))
+    return tmp_path / "home"

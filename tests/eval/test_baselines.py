@@ -19,12 +19,6 @@ def train_dir(tmp_path_factory):
     return make_fake_dataset(tmp_path_factory.mktemp("train"), scenes=2, lightings=2, probes=4, seed=3)
 
 
-@pytest.fixture()
-def home(tmp_path, monkeypatch):
-    monkeypatch.setenv("URBANLIGHT_HOME", str(tmp_path / "home"))
-    return tmp_path / "home"
-
-
 class TestMeanLighting:
     def test_smoke(self, train_dir):
         b = mean_lighting(train_dir, progress=False)

@@ -70,12 +70,6 @@ def datasets(tmp_path_factory):
     return ev, tr
 
 
-@pytest.fixture()
-def home(tmp_path, monkeypatch):
-    monkeypatch.setenv("URBANLIGHT_HOME", str(tmp_path / "home"))
-    return tmp_path / "home"
-
-
 class TestCommand:
     def test_end_to_end(self, datasets, tiny_checkpoint, home, tmp_path, capsys):
         ev, tr = datasets

@@ -26,12 +26,6 @@ def fake(tmp_path_factory):
     return make_fake_dataset(tmp_path_factory.mktemp("fake3g"), scenes=2, lightings=2, probes=4, seed=3)
 
 
-@pytest.fixture()
-def home(tmp_path, monkeypatch):
-    monkeypatch.setenv("URBANLIGHT_HOME", str(tmp_path / "home"))
-    return tmp_path / "home"
-
-
 class TestMirror:
     @pytest.mark.parametrize("az_deg", [-170.0, -91.0, -33.0, 0.5, 47.0, 133.0, 179.0])
     def test_dome_and_direction_agree(self, az_deg):

@@ -26,12 +26,6 @@ def fake(tmp_path_factory):
     return make_fake_dataset(tmp_path_factory.mktemp("fake"), scenes=2, lightings=2, probes=4)
 
 
-@pytest.fixture()
-def home(tmp_path, monkeypatch):
-    monkeypatch.setenv("URBANLIGHT_HOME", str(tmp_path / "home"))
-    return tmp_path / "home"
-
-
 class TestPack:
     def test_smoke(self, fake, tmp_path):
         d = pack(fake, cache=tmp_path / "c", progress=False)
@@ -116,10 +110,12 @@ def test_torchrun_two_processes(fake, tmp_path):
 def test_time_budget_cuts_steps(fake, home):
     """--max-minutes shortens the run to fit the budget and the schedule still ends at its final learning rate."""
     assert train_main(["stage1", "--run", "budget", "--preset", "tiny", "--data", str(fake), "--batch", "2",
-                       "--steps", "100000", "--max-minutes", "0.05"]) == 0
+                       "--steps", "100000", "--max-minutes", "0.2"]) == 0
     run = home / "runs" / "budget"
     log = [json.loads(x) for x in (run / "stage1.jsonl").read_text().splitlines()]
     m = LightingModel.load(run / "model.pt")
     steps = m.meta["stages"]["stage1"]["steps"]
-    assert 10 <= steps < 100000 and log[-1]["step"] == steps
+    # the cut happens after 10 timed steps; a 12 s budget leaves room for more on a loaded machine, so the
+    # schedule really is re-planned (a cut at step 10 itself would end the run before the lr could decay)
+    assert 10 < steps < 100000 and log[-1]["step"] == steps
     assert log[-1]["lr"] == pytest.approx(2e-4 * 0.05, rel=1e-6)
