@@ -27,7 +27,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import os
 import subprocess
 import sys
@@ -39,6 +38,7 @@ import torch
 
 from model.bench.accuracy import HEADLINE, drift
 from model.bench.report import write_markdown, write_plot
+from model.eval.run import _jsonable
 from model.modes import MODES
 from model.runtime import cpu_info
 
@@ -274,18 +274,6 @@ def run_bench(a: argparse.Namespace) -> dict:
     res["targets"] = _targets(res)
     res["wall_s"] = time.perf_counter() - t_start
     return res
-
-
-def _jsonable(x):
-    if isinstance(x, dict):
-        return {str(k): _jsonable(v) for k, v in x.items()}
-    if isinstance(x, (list, tuple)):
-        return [_jsonable(v) for v in x]
-    if isinstance(x, float) and not math.isfinite(x):
-        return None
-    if isinstance(x, (np.floating, np.integer)):
-        return _jsonable(x.item())
-    return x
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -451,8 +451,9 @@ def format_table(res: dict) -> str:
 
 
 def _jsonable(x):
+    """Plain JSON values: str keys, NaN/inf -> null, numpy scalars -> Python numbers (also used by model.bench)."""
     if isinstance(x, dict):
-        return {k: _jsonable(v) for k, v in x.items()}
+        return {str(k): _jsonable(v) for k, v in x.items()}
     if isinstance(x, (list, tuple)):
         return [_jsonable(v) for v in x]
     if isinstance(x, float) and not math.isfinite(x):
