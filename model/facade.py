@@ -26,7 +26,8 @@ from model.lighting.tonemap import inverse_tonemap
 from model.nets import build_networks
 
 __all__ = ["LightingModel", "ImageFeatures", "GlobalLighting", "LocalLighting", "DomeParts", "DEFAULT_WEIGHTS",
-           "ESTIMATOR_PARTS", "DECODER_PARTS", "ENCODER_PARTS", "map_patches", "classify_patches"]
+           "ESTIMATOR_PARTS", "DECODER_PARTS", "ENCODER_PARTS", "map_patches", "classify_patches",
+           "prepare_pixels", "empty_local"]
 
 DEFAULT_WEIGHTS = Path(__file__).parent / "weights" / "urbanlight-small.pt"
 ENCODER_PARTS = ("sky_encoder", "sun_encoder", "local_encoder")
@@ -231,16 +232,10 @@ class LightingModel(nn.Module):
     @torch.no_grad()
     def local_lighting(self, f: ImageFeatures, xy_net: Tensor) -> LocalLighting:
         """Local codes and sun visibility at pixels xy_net (B, N, 2) or (N, 2) of the 320x240 grid."""
-        B = f.F_global.shape[0]
-        if xy_net.dim() == 2:
-            xy_net = xy_net[None].expand(B, -1, -1)
-        check_shape(xy_net, [B, "N", 2], "xy_net")
-        xy_net = _finite(xy_net.to(self.device, torch.float32), "xy_net")
-        N = xy_net.shape[1]
+        xy_net = prepare_pixels(xy_net, f.F_global.shape[0], self.device)
         g = self.global_lighting(f)
-        if N == 0:
-            z = torch.zeros(B, 0, 64, device=self.device)
-            return LocalLighting(xy_net, z, torch.zeros(B, 0, device=self.device), [[] for _ in range(B)])
+        if xy_net.shape[1] == 0:
+            return empty_local(xy_net)
         if f.F_local is None:
             f.F_local = self.estimator.local_features(f.F_global)
         z_local = self.estimator.local_codes(f.F_local, xy_net).float()
@@ -344,6 +339,20 @@ class LightingModel(nn.Module):
                                          rep(g.has_sun), loc.sun_on.reshape(B * N).to(self.device), dome=dome_px)
             out.update(local=loc, P_local=P.reshape(B, N, 3, 64, 128), M_sil=M_sil.reshape(B, N, 1, 64, 128))
         return out
+
+
+def prepare_pixels(xy_net: Tensor, B: int, device) -> Tensor:
+    """Pixel positions (N, 2) (the same for every image) or (B, N, 2) → finite float32 (B, N, 2) on ``device``."""
+    if xy_net.dim() == 2:
+        xy_net = xy_net[None].expand(B, -1, -1)
+    check_shape(xy_net, [B, "N", 2], "xy_net")
+    return _finite(xy_net.to(device, torch.float32), "xy_net")
+
+
+def empty_local(xy_net: Tensor) -> LocalLighting:
+    """The local lighting of a request with no pixels (xy_net (B, 0, 2))."""
+    B, dev = xy_net.shape[0], xy_net.device
+    return LocalLighting(xy_net, torch.zeros(B, 0, 64, device=dev), torch.zeros(B, 0, device=dev), [[] for _ in range(B)])
 
 
 def map_patches(M_vis: Tensor, xy_net: Tensor) -> Tensor:

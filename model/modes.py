@@ -46,7 +46,7 @@ from torch import Tensor
 from model.config import F_GLOBAL_H, F_GLOBAL_W, IMAGE_H, IMAGE_W
 from model.errors import CheckpointError, InputError, check_shape
 from model.facade import (DomeParts, GlobalLighting, ImageFeatures, LightingModel, LocalLighting, classify_patches,
-                          map_patches)
+                          empty_local, map_patches, prepare_pixels)
 from model.lighting.compose import compose_local, pad_dome
 from model.lighting.sh_order import eval_sh_grid
 from model.lighting.sun import cos_mask
@@ -341,18 +341,10 @@ class ModeRunner:
     @torch.no_grad()
     def local_lighting(self, f: ImageFeatures, xy_net: Tensor) -> LocalLighting:
         """Local codes, sun visibility (and, with the SH head, log-space SH) at pixels xy_net (B, N, 2) or (N, 2)."""
-        B = f.F_global.shape[0]
-        if xy_net.dim() == 2:
-            xy_net = xy_net[None].expand(B, -1, -1)
-        check_shape(xy_net, [B, "N", 2], "xy_net")
-        xy_net = xy_net.to(self.model.device, torch.float32)
-        if not torch.isfinite(xy_net).all():
-            raise InputError("xy_net: contains NaN or infinite values")
-        N = xy_net.shape[1]
+        xy_net = prepare_pixels(xy_net, f.F_global.shape[0], self.model.device)
         g = self.global_lighting(f)
-        if N == 0:
-            z = torch.zeros(B, 0, 64, device=self.model.device)
-            return LocalLighting(xy_net, z, torch.zeros(B, 0, device=self.model.device), [[] for _ in range(B)])
+        if xy_net.shape[1] == 0:
+            return empty_local(xy_net)
         est = self.model.estimator
         with self._ctx():
             if f.F_local is None:
