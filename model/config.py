@@ -30,6 +30,7 @@ __all__ = [
     "IMAGE_H",
     "IMAGE_W",
     "LOCAL_HEADS",
+    "SUN_HEADS",
     "NO_SUN",
     "N_SUN_CELLS",
     "N_SUN_CLASSES",
@@ -85,6 +86,7 @@ PATCH_SIZE = 3
 BACKBONES = ("sold", "effnet_lite0")
 """Implemented estimator backbones: "sold" (the original's) and "effnet_lite0" (ImageNet EfficientNet-Lite0)."""
 LOCAL_HEADS = ("code",)
+SUN_HEADS = ("paper", "compact")
 """Implemented local heads. "sh" (Ours_SH, supplement §7.5) is planned, not implemented."""
 PATCH_WINDOWS = ("centred", "legacy")
 """Row window of the 3x3 patch: "centred" = rows [R-1, R+2) (ours), "legacy" = rows [R-3, R) (original)."""
@@ -189,6 +191,11 @@ class EstimatorNetConfig:
     Ignored by "sold"."""
     local_head: str = "code"
     """Per-pixel head: "code" = MLP to z_local for D_sil/R_app. "sh" (Ours_SH) is planned."""
+    sun_head: str = "paper"
+    """Sun-position head: "paper" (C(3) R×1 at 30×40, two average pools to 3×4, FC) or "compact" (pool to
+    15×20, three thin convs, dropout, FC from an 8×10 map; 0.054 vs 0.37 GFLOP forward at ``small``, 0.79 M vs
+    0.27 M parameters). Trained on the same cached features, "compact" generalised far better with the data we
+    have (held-out figures in the shipped model card and ``model/weights/README``)."""
     patch_window: str = "centred"
     """Rows of the 3x3 F_local patch: "centred" on the pixel's cell (ours) or "legacy" = [R-3, R) (original)."""
 
@@ -203,6 +210,7 @@ class EstimatorNetConfig:
             raise ValueError(f"{owner}.freeze_backbone must be a bool, got {self.freeze_backbone!r}")
         _check_choice(owner, "local_head", self.local_head, LOCAL_HEADS, ("sh",))
         _check_choice(owner, "patch_window", self.patch_window, PATCH_WINDOWS)
+        _check_choice(owner, "sun_head", self.sun_head, SUN_HEADS)
 
     def channels(self, c: int) -> int:
         """Scaled channel count of the paper's ``c``."""

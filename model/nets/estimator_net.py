@@ -48,6 +48,7 @@ from model.nets.hourglass import LocalFeatureExtractor
 __all__ = [
     "Backbone",
     "CodeHead",
+    "CompactSunPositionHead",
     "EstimatorNet",
     "EstimatorOutput",
     "LocalCodeMLP",
@@ -218,6 +219,41 @@ class SunPositionHead(nn.Module):
         return self.fc(x.flatten(1))
 
 
+class CompactSunPositionHead(nn.Module):
+    """F_global → sun_logits (B, 257), the cheap alternative (``sun_head="compact"``).
+
+    avg-pool 2 → 15×20, C(3, → ch(256)) GN ReLU, C(3, s2) GN ReLU → 8×10, C(3, → ch(128)) ReLU, flatten,
+    dropout, FC. About 7× fewer FLOPs than :class:`SunPositionHead` (0.054 vs 0.37 GFLOP forward at ``small``);
+    its FC sees an 8×10 map rather than 3×4, keeping more of the layout (where the lit and shadowed regions are)
+    that the sun's azimuth depends on.
+    """
+
+    def __init__(self, cfg: EstimatorNetConfig, in_channels: int, dropout: float = 0.3, device=None,
+                 dtype=None) -> None:
+        super().__init__()
+        dd = {"device": device, "dtype": dtype}
+        c32, c64 = cfg.channels(128), cfg.channels(256)  # (32, 64) at ``small``
+        groups = 8 if c64 % 8 == 0 else 1
+        self.layers = nn.Sequential(OrderedDict([
+            ("pool", nn.AvgPool2d(2)),
+            ("conv1", nn.Conv2d(in_channels, c64, 3, padding=1, **dd)),
+            ("norm1", nn.GroupNorm(groups, c64, **dd)),
+            ("act1", nn.ReLU(inplace=True)),
+            ("conv2", nn.Conv2d(c64, c64, 3, stride=2, padding=1, **dd)),
+            ("norm2", nn.GroupNorm(groups, c64, **dd)),
+            ("act2", nn.ReLU(inplace=True)),
+            ("conv3", nn.Conv2d(c64, c32, 3, padding=1, **dd)),
+            ("act3", nn.ReLU(inplace=True)),
+            ("flatten", nn.Flatten()),
+            ("drop", nn.Dropout(dropout)),
+        ]))
+        h, w = (F_GLOBAL_H // 2 + 1) // 2, (F_GLOBAL_W // 2 + 1) // 2  # 8 × 10
+        self.fc = nn.Linear(c32 * h * w, N_SUN_CLASSES, **dd)
+
+    def forward(self, F_global: Tensor) -> Tensor:
+        return self.fc(self.layers(F_global))
+
+
 class LocalCodeMLP(nn.Module):
     """Patch features (*, 9·C') → z_local (*, 64): 1152 → 512 → 256 → 128 → 64 at ``paper`` width.
 
@@ -282,7 +318,8 @@ class EstimatorNet(nn.Module):
         self.visibility_head = VisibilityHead(cfg, c_global, **dd)
         self.sky_code_head = CodeHead(cfg, c_global, Z_SKY, **dd)
         self.sun_code_head = CodeHead(cfg, c_global, Z_SUN, **dd)
-        self.sun_position_head = SunPositionHead(cfg, c_global, **dd)
+        sun_head = CompactSunPositionHead if cfg.sun_head == "compact" else SunPositionHead
+        self.sun_position_head = sun_head(cfg, c_global, **dd)
         self.local_feature = LocalFeatureExtractor(cfg, **dd)
         c_local = self.local_feature.out_channels
         self.local_code_head = LocalCodeMLP(cfg, c_local * PATCH_SIZE**2, **dd)

@@ -5,6 +5,7 @@
     python -m model.train stage3g --run small-v1 --data DIR   (frozen pretrained trunk only: global heads on cached features)
     python -m model.train stage3 --run small-v1 --data DIR
     python -m model.train stage3h --run small-v1 --data DIR   (after stage3: global heads only, on cached F_global)
+    python -m model.train stage3s --run small-v1 --data DIR   (a fresh "compact" sun-position head alone, on cached F_global)
     python -m model.train all    --run small-v1 --preset small --domes DIR --data DIR
     python -m model.train export --run small-v1 --out model/weights/urbanlight-small.pt
 
@@ -167,13 +168,30 @@ def cmd_stage3(args, m: LightingModel, run: Path) -> None:
     _save_run_model(m, run, "stage3", summary, {**extra, "done": True})
 
 
-def cmd_stage3g(args, m: LightingModel, run: Path, heads_only: bool = False) -> None:
+def set_sun_head(m: LightingModel, kind: str) -> None:
+    """Replace the model's sun-position head by a freshly initialised one of ``kind`` (recorded in its config)."""
+    import dataclasses
+
+    from model.nets.estimator_net import CompactSunPositionHead, SunPositionHead
+
+    est_cfg = dataclasses.replace(m.cfg.estimator, sun_head=kind)
+    m.cfg = dataclasses.replace(m.cfg, estimator=est_cfg)
+    est = m.estimator
+    est.cfg = est_cfg
+    old = est.sun_position_head
+    p = next(old.parameters())
+    cls = CompactSunPositionHead if kind == "compact" else SunPositionHead
+    est.sun_position_head = cls(est_cfg, est.backbone.out_channels, device=p.device, dtype=p.dtype)
+
+
+def cmd_stage3g(args, m: LightingModel, run: Path, heads_only: bool = False, sun_only: bool = False) -> None:
     """The global heads and the fusion on cached frozen-trunk features (before the full stage 3); with
     ``heads_only`` (stage 3h, after it) the fusion is frozen too and its output is cached, so only the global heads
     train, several times faster per sample."""
     from model.train.trunk_cache import build_fused_cache, build_trunk_cache, default_variants
 
-    stage = "stage3h" if heads_only else "stage3g"
+    stage = "stage3s" if sun_only else ("stage3h" if heads_only else "stage3g")
+    heads_only = heads_only or sun_only
 
     if "stage2" not in m.meta.get("stages", {}):
         raise SystemExit("stage3g needs the stage-1 and stage-2 networks: run stage1 and stage2 first")
@@ -181,7 +199,7 @@ def cmd_stage3g(args, m: LightingModel, run: Path, heads_only: bool = False) -> 
         raise SystemExit("stage3g needs a frozen pretrained trunk (--backbone effnet_lite0 with freeze_backbone)")
     cfg = stage_config(stage, **_overrides(args))
     data = pack(Path(args.data))
-    codes = _codes(m, run, data, "stage2")
+    codes = None if sun_only else _codes(m, run, data, "stage2")
     sky_clip = m.meta["stages"]["stage1"].get("config", {}).get("sky_clip", 50.0)
     variants = default_variants(cfg.n_shift)
     t0 = time.time()
@@ -189,9 +207,13 @@ def cmd_stage3g(args, m: LightingModel, run: Path, heads_only: bool = False) -> 
     if heads_only:
         cache = build_fused_cache(m, cache)
     cache_s = round(time.time() - t0, 1)
-    mod = S.Stage3Global(m, cfg, sky_clip=sky_clip)
+    if sun_only and cfg.new_head and m.cfg.estimator.sun_head != cfg.new_head:
+        set_sun_head(m, cfg.new_head)  # a fresh head of that kind (a resumed run already has it)
+    mod = S.Stage3Global(m, cfg, sky_clip=sky_clip, sun_only=sun_only)
     for p in mod.parameters():
-        p.requires_grad_(True)
+        p.requires_grad_(not sun_only)
+    if sun_only:
+        mod.sun_position_head.requires_grad_(True)
     if heads_only:
         mod.fusion.requires_grad_(False)
     params = [p for p in mod.parameters() if p.requires_grad]
@@ -245,7 +267,7 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m model.train", description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = ap.add_subparsers(dest="cmd", required=True)
-    for name in ("stage1", "stage2", "stage3g", "stage3", "stage3h", "all", "export"):
+    for name in ("stage1", "stage2", "stage3g", "stage3", "stage3h", "stage3s", "all", "export"):
         p = sub.add_parser(name)
         p.add_argument("--run", "--name", dest="run", required=True,
                        help="run name under $URBANLIGHT_HOME/runs, or a path (--name: the same, for torchrun)")
@@ -289,7 +311,8 @@ def main(argv: list[str] | None = None) -> int:
         if args.cmd == "all" and _stage_done(m, stage, stage_config(stage, **_overrides(args)).steps):
             continue
         {"stage1": cmd_stage1, "stage2": cmd_stage2, "stage3g": cmd_stage3g, "stage3": cmd_stage3,
-         "stage3h": lambda a, mm, r: cmd_stage3g(a, mm, r, heads_only=True)}[stage](argparse.Namespace(**{**vars(args), "cmd": stage}), m, run)
+         "stage3h": lambda a, mm, r: cmd_stage3g(a, mm, r, heads_only=True),
+         "stage3s": lambda a, mm, r: cmd_stage3g(a, mm, r, sun_only=True)}[stage](argparse.Namespace(**{**vars(args), "cmd": stage}), m, run)
         m = LightingModel.load(run / "model.pt") if (run / "model.pt").exists() else m
     return 0
 

@@ -122,10 +122,32 @@ class Stage3GlobalConfig(_Common):
     """Camera-shifted variants per photo in the cache (plus the clean one; all also mirrored)."""
     sun_sigma_deg: float = 6.0
     """Angular width of the soft sun-position target over the cell centres (0: the paper's one-hot target)."""
+    w_sun_cos: float = 0.0
+    """Weight of 1 − cos(angle) between the true sun and the probability-weighted mean of the cell centres (sunny
+    samples): a dense signal that neighbouring cells share, beside the cross-entropy."""
+
+
+@dataclass(frozen=True)
+class Stage3SunConfig(Stage3GlobalConfig):
+    """Stage 3s: only the sun-position head, on cached F_global (after stage 3 or 3h; everything else frozen).
+
+    With ``new_head``, a model whose head is of another kind gets a freshly initialised one of that kind first
+    (``sun_head`` of the estimator config, e.g. "compact", recorded in the model's config); a head of that kind
+    already is fine-tuned. Defaults are those that measured
+    best on held-out seeds (wide soft target, the cosine term, a larger batch: the head is cheap).
+    """
+
+    steps: int = 2000
+    batch: int = 64
+    lr: float = 1e-3
+    sun_sigma_deg: float = 15.0
+    w_sun_cos: float = 1.0
+    new_head: str = "compact"
+    """"" keeps the model's current sun-position head, whatever its kind, and fine-tunes it."""
 
 
 STAGE_CONFIGS = {"stage1": Stage1Config, "stage2": Stage2Config, "stage3": Stage3Config,
-                 "stage3g": Stage3GlobalConfig, "stage3h": Stage3GlobalConfig}
+                 "stage3g": Stage3GlobalConfig, "stage3h": Stage3GlobalConfig, "stage3s": Stage3SunConfig}
 
 
 def stage_config(stage: str, **overrides) -> _Common:

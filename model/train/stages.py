@@ -10,6 +10,7 @@ import math
 
 import numpy as np
 import torch
+import torch.nn.functional as F
 from torch import Tensor, nn
 
 from model.facade import LightingModel
@@ -22,7 +23,7 @@ from model.train.config import Stage1Config, Stage2Config, Stage3Config, Stage3G
 from model.train.data import PackedDataset
 from model.train.losses import code_l2, log_energy_loss, masked_l1, masked_l2, sun_energy, sun_position_ce
 
-__all__ = ["Stage1", "Stage2", "Stage3", "Stage3Global", "stage3g_batch", "soft_sun_targets", "extract_global_codes", "extract_local_codes", "clip_local"]
+__all__ = ["Stage1", "Stage2", "Stage3", "Stage3Global", "stage3g_batch", "soft_sun_targets", "expected_direction_loss", "extract_global_codes", "extract_local_codes", "clip_local"]
 
 
 def clip_local(L: Tensor, S: Tensor, clip: float) -> Tensor:
@@ -217,12 +218,24 @@ def soft_sun_targets(sun_dir: Tensor, sunny: Tensor, sigma_deg: float) -> Tensor
     return target
 
 
+def expected_direction_loss(logits: Tensor, sun_dir: Tensor, sunny: Tensor) -> Tensor:
+    """Mean over sunny items of 1 − cos(angle) between ``sun_dir`` and the direction of the mean of the 256 cell
+    centres under the softmax of the cell logits (the mean's length is ignored: only where it points counts)."""
+    el, az = cell_to_elaz(torch.arange(N_CELLS, device=logits.device))
+    centres = elaz_to_dir(el, az).to(torch.float32)
+    mean = torch.softmax(logits[:, :N_CELLS].float(), 1) @ centres
+    cos = F.cosine_similarity(mean, sun_dir.float(), dim=1)
+    w = sunny.float()
+    return ((1 - cos) * w).sum() / w.sum().clamp_min(1.0)
+
+
 class Stage3Global(nn.Module):
     """Stage 3g: trunk fusion + global heads on cached trunk features (see model.train.trunk_cache)."""
 
-    def __init__(self, m: LightingModel, cfg: Stage3GlobalConfig, sky_clip: float = 50.0):
+    def __init__(self, m: LightingModel, cfg: Stage3GlobalConfig, sky_clip: float = 50.0, sun_only: bool = False):
+        """``sun_only`` (stage 3s): only the sun-position head's losses are computed."""
         super().__init__()
-        self.cfg, self.sky_clip = cfg, sky_clip
+        self.cfg, self.sky_clip, self.sun_only = cfg, sky_clip, sun_only
         est = m.estimator
         self.fusion = est.backbone.fusion
         self.sky_code_head, self.sun_code_head = est.sky_code_head, est.sun_code_head
@@ -234,18 +247,23 @@ class Stage3Global(nn.Module):
         c, fz = self.cfg, self._frozen
         *feats, b = args
         F_global = feats[0] if len(feats) == 1 else self.fusion(list(feats))
-        z_sky, z_sun, logits = self.sky_code_head(F_global), self.sun_code_head(F_global), self.sun_position_head(F_global)
-        sunny, sun_dir, G = b["sunny"], b["sun_dir"], b["sky"]
+        logits = self.sun_position_head(F_global)
+        sunny, sun_dir = b["sunny"], b["sun_dir"]
         target = soft_sun_targets(sun_dir, sunny, c.sun_sigma_deg)
         logp = torch.log_softmax(logits.float(), 1)
-        M = sun_mask(sun_dir, present=sunny)
-        losses = {
-            "pos": c.w_pos * -(target * logp).sum(1).mean(),
-            "sky_code": c.w_sky_code * code_l2(z_sky, b["z_sky"]),
-            "sun_code": c.w_sun_code * code_l2(z_sun, b["z_sun"], sunny.float()),
-            "pano_sky": c.w_pano_sky * masked_l1(fz["sky"](z_sky), tonemap(G.clamp_max(self.sky_clip)), 1 - M),
-            "pano_sun": c.w_pano_sun * masked_l1(fz["sun"](z_sun, M), tonemap(G), M),
-        }
+        losses = {"pos": c.w_pos * -(target * logp).sum(1).mean()}
+        if c.w_sun_cos:
+            losses["sun_cos"] = c.w_sun_cos * expected_direction_loss(logits, sun_dir, sunny)
+        if not self.sun_only:
+            G = b["sky"]
+            z_sky, z_sun = self.sky_code_head(F_global), self.sun_code_head(F_global)
+            M = sun_mask(sun_dir, present=sunny)
+            losses.update({
+                "sky_code": c.w_sky_code * code_l2(z_sky, b["z_sky"]),
+                "sun_code": c.w_sun_code * code_l2(z_sun, b["z_sun"], sunny.float()),
+                "pano_sky": c.w_pano_sky * masked_l1(fz["sky"](z_sky), tonemap(G.clamp_max(self.sky_clip)), 1 - M),
+                "pano_sun": c.w_pano_sun * masked_l1(fz["sun"](z_sun, M), tonemap(G), M),
+            })
         with torch.no_grad():  # logged, not optimised: top-1 class accuracy of the batch
             acc = (logits.argmax(1) == sun_class(sun_dir, sunny)).float().mean()
         losses["total"] = sum(losses.values())
@@ -271,9 +289,10 @@ def stage3g_batch(data: PackedDataset, cache, codes: dict[str, Tensor], cfg: Sta
         "sky": torch.where(flip[:, None, None, None], mirror_dome(sky), sky),
         "sun_dir": torch.where(fl, mirror_dir(sun_dir), sun_dir),
         "sunny": torch.from_numpy(np.ascontiguousarray(data.sunny[idx])).bool(),
-        "z_sky": torch.where(fl, cache.z_sky_flip[ii], codes["z_sky"][ii]),
-        "z_sun": torch.where(fl, cache.z_sun_flip[ii], codes["z_sun"][ii]),
     }
+    if codes is not None:  # (stage 3s trains the sun position only and needs no code labels)
+        b["z_sky"] = torch.where(fl, cache.z_sky_flip[ii], codes["z_sky"][ii])
+        b["z_sun"] = torch.where(fl, cache.z_sun_flip[ii], codes["z_sun"][ii])
     return (*feats, b)
 
 

@@ -142,6 +142,38 @@ def _fill(bb, data: PackedDataset, variants: list[Variant], feat_path: Path, pro
     del feats
 
 
+def _reuse_prefix(root: Path, ident: dict, shape: tuple[int, int, int]) -> int:
+    """Start a new cache from a finished sibling whose samples are a prefix of ours (same trunk and variants):
+    a grown dataset then only computes its new samples. Returns how many rows were copied."""
+    best, best_n = None, 0
+    for other in root.parent.glob("trunk_*"):
+        if other == root or not (other / "meta.json").exists() or not (other / "progress.json").exists():
+            continue
+        try:
+            o = json.loads((other / "meta.json").read_text())
+            o_done = json.loads((other / "progress.json").read_text())["done"]
+        except (ValueError, KeyError, OSError):
+            continue
+        n = len(o.get("names", []))
+        if (o.get("trunk") == ident["trunk"] and o.get("variants") == ident["variants"] and o_done == n
+                and best_n < n <= shape[0] and o["names"] == ident["names"][:n]):
+            best, best_n = other, n
+    if best is None:
+        return 0
+    src = np.load(best / "features.npy", mmap_mode="r")
+    if tuple(src.shape[1:]) != tuple(shape[1:]):
+        return 0
+    dst = np.lib.format.open_memmap(root / "features.npy", mode="w+", dtype=np.float16, shape=shape)
+    for s in range(0, best_n, 64):
+        e = min(best_n, s + 64)
+        dst[s:e] = src[s:e]
+    dst.flush()
+    del dst
+    (root / "progress.json").write_text(json.dumps({"done": best_n, "n": shape[0]}))
+    (root / "meta.json").write_text(json.dumps({**ident, "copied_from": best.name, "copied": best_n}))
+    return best_n
+
+
 @torch.no_grad()
 def build_trunk_cache(m: LightingModel, data: PackedDataset, variants: list[Variant], sky_clip: float,
                       cache_root: Path | None = None, batch: int = 8, progress: bool = True) -> TrunkCache:
@@ -155,7 +187,11 @@ def build_trunk_cache(m: LightingModel, data: PackedDataset, variants: list[Vari
     root.mkdir(parents=True, exist_ok=True)
     N, V, L = len(data), len(variants), _feature_len()
     feat_path, prog_path = root / "features.npy", root / "progress.json"
+    ident = {"names": list(data.names), "trunk": _trunk_digest(m), "variants": [[v.flip, v.shift] for v in variants]}
+    (root / "meta.json").write_text(json.dumps(ident))
     done = json.loads(prog_path.read_text())["done"] if prog_path.exists() and feat_path.exists() else 0
+    if done == 0:
+        done = _reuse_prefix(root, ident, (N, V, L))
     if done < N:
         _fill(bb, data, variants, feat_path, prog_path, done, (N, V, L), batch, progress)
     codes_path = root / "codes.pt"

@@ -157,6 +157,22 @@ class TestEveryPreset:
         assert tuple(net(image, xy).z_local.shape) == expected["z_local"]
 
 
+class TestSunHeads:
+    def test_compact_head_builds_with_the_same_output_and_other_parts(self):
+        paper = EstimatorNet(get_config("small").estimator, device="meta")
+        compact = EstimatorNet(get_config("small", estimator={"sun_head": "compact"}).estimator, device="meta")
+        assert type(compact.sun_position_head).__name__ == "CompactSunPositionHead"
+        F_global = torch.empty(2, compact.backbone.out_channels, 30, 40, device="meta")
+        assert tuple(compact.sun_position_head(F_global).shape) == (2, 257)
+        # the rest of the estimator is unchanged
+        other = {k for k in paper.state_dict() if not k.startswith("sun_position_head.")}
+        assert other == {k for k in compact.state_dict() if not k.startswith("sun_position_head.")}
+
+    def test_unknown_head_is_refused(self):
+        with pytest.raises(ValueError, match="sun_head"):
+            get_config("small", estimator={"sun_head": "huge"})
+
+
 def _reference_patches(F_local: torch.Tensor, xy: torch.Tensor, window: str) -> torch.Tensor:
     """Per-pixel loop, written independently from SPEC §2.4: the slow reference."""
     B, C, H, W = F_local.shape

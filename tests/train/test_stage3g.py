@@ -110,6 +110,19 @@ def test_stage3g_pipeline(fake, home):
     assert not torch.equal(next(iter(end.estimator.sky_code_head.parameters())),
                            next(iter(mid.estimator.sky_code_head.parameters())))
     assert end.meta["stages"]["stage3h"]["steps"] == 2
+    # stage 3s: a fresh compact sun-position head alone; everything else stays as 3h left it
+    assert train_main(["stage3s", "--run", "g", "--data", str(fake), "--batch", "4", "--steps", "2",
+                       "--set", "n_shift=1"]) == 0
+    s3 = LightingModel.load(run / "model.pt")
+    assert s3.cfg.estimator.sun_head == "compact"
+    assert type(s3.estimator.sun_position_head).__name__ == "CompactSunPositionHead"
+    sd_e, sd_s = end.estimator.state_dict(), s3.estimator.state_dict()
+    assert all(torch.equal(sd_e[k], sd_s[k]) for k in sd_e if not k.startswith("sun_position_head."))
+    log = [json.loads(x) for x in (run / "stage3s.jsonl").read_text().splitlines()]
+    assert "loss/sun_cos" in log[-1] and "loss/sky_code" not in log[-1] and math.isfinite(log[-1]["loss/total"])
+    with torch.no_grad():  # the saved model runs end to end with the new head
+        out = s3.estimator(torch.rand(1, 3, 240, 320))
+    assert out.sun_logits.shape == (1, 257) and torch.isfinite(out.sun_logits).all()
 
 
 @pytest.mark.slow
@@ -144,3 +157,63 @@ def test_trunk_cache_matches_live_trunk(fake, tmp_path):
     stamp = (cache.path / "features.npy").stat().st_mtime_ns
     again = build_trunk_cache(m, data, variants, sky_clip=50.0, cache_root=tmp_path / "tc", progress=False)
     assert again.path == cache.path and (cache.path / "features.npy").stat().st_mtime_ns == stamp
+
+
+@pytest.mark.slow
+def test_trunk_cache_grown_dataset_reuses_its_prefix(fake, tmp_path):
+    """A dataset that grew computes only its new samples; the copied rows equal a fresh build's."""
+    from model.train.data import PackedDataset
+
+    m = LightingModel.build("tiny", estimator={"backbone": "effnet_lite0"})
+    full = pack(fake, cache=tmp_path / "c", progress=False)
+    variants = [Variant(False, None), Variant(True, 0)]
+
+    def subset(n):
+        return PackedDataset(**{**full.__dict__, "names": full.names[:n]})
+
+    small = build_trunk_cache(m, subset(len(full) - 2), variants, sky_clip=50.0, cache_root=tmp_path / "tc", progress=False)
+    grown = build_trunk_cache(m, full, variants, sky_clip=50.0, cache_root=tmp_path / "tc", progress=False)
+    assert grown.path != small.path
+    prog = json.loads((grown.path / "progress.json").read_text())
+    meta = json.loads((grown.path / "meta.json").read_text())
+    assert prog["done"] == len(full) and meta.get("copied_from") == small.path.name
+    assert meta["copied"] == len(full) - 2
+    fresh = build_trunk_cache(m, full, variants, sky_clip=50.0, cache_root=tmp_path / "other", progress=False)
+    a, b = np.asarray(grown.features), np.asarray(fresh.features)
+    assert a.shape == b.shape and np.allclose(a.astype(np.float32), b.astype(np.float32), atol=2e-3, rtol=1e-2)
+    # another trunk's cache is not reused
+    m2 = LightingModel.build("tiny", seed=1, estimator={"backbone": "effnet_lite0"})
+    with torch.no_grad():
+        for p in m2.estimator.backbone.trunk.parameters():
+            p.mul_(1.01)
+    other = build_trunk_cache(m2, full, variants, sky_clip=50.0, cache_root=tmp_path / "tc", progress=False)
+    assert "copied_from" not in json.loads((other.path / "meta.json").read_text())
+
+
+class TestExpectedDirectionLoss:
+    def test_peaked_at_truth_is_near_zero_and_wrong_is_large(self):
+        from model.lighting.sun import cell_to_elaz
+        from model.train.stages import expected_direction_loss
+
+        el, az = cell_to_elaz(torch.tensor([100, 116]))
+        d = elaz_to_dir(el, az).float()
+        logits = torch.full((2, 257), -30.0)
+        logits[0, 100] = 30.0  # right cell
+        logits[1, 100] = 30.0  # the other sample's truth is cell 116
+        loss_each = [float(expected_direction_loss(logits[i:i + 1], d[i:i + 1], torch.tensor([True])))
+                     for i in range(2)]
+        assert loss_each[0] < 1e-4 and loss_each[1] > 0.2
+        # a flat distribution's mean points at the zenith: a low sun is far from it; sunless items are ignored
+        flat = torch.zeros(1, 257)
+        low = elaz_to_dir(torch.tensor(math.radians(5.0)), torch.tensor(0.3))[None].float()
+        assert float(expected_direction_loss(flat, low, torch.tensor([True]))) > 0.8
+        assert float(expected_direction_loss(logits[1:2], d[1:2], torch.tensor([False]))) == 0.0
+
+    def test_has_gradient_toward_the_truth(self):
+        from model.train.stages import expected_direction_loss
+
+        d = elaz_to_dir(torch.tensor(math.radians(30.0)), torch.tensor(math.radians(40.0)))[None].float()
+        logits = torch.zeros(1, 257, requires_grad=True)
+        expected_direction_loss(logits, d, torch.tensor([True])).backward()
+        true_cell = int(sun_class(d, torch.tensor([True])))
+        assert logits.grad[0, true_cell] < 0  # raising the true cell's logit lowers the loss
