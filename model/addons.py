@@ -1,22 +1,27 @@
 """Add-on weights beside a main checkpoint: the ``Ours_SH`` head (``NAME-sh.pt`` next to ``NAME.pt``).
 
 An add-on is a SPEC §6 checkpoint file (``torch.load(weights_only=True)``) whose ``config`` says what it is
-(``addon = "sh_head"``), which main checkpoint's features it was trained on (``base.sha256``) and the head's
-constructor arguments; ``state_dicts`` holds the one network ``sh_head``. It stays a separate file so that the
-main file keeps under the 25 MB limit and can be retrained without it. A head trained on another model's features
-would give nonsense, so loading refuses a base checkpoint hash that differs from the model's.
+(``addon = "sh_head"``), which main checkpoint's features it was trained on (``base.sha256``, and
+``base.features_sha256``: a digest of just the networks that make its input, the backbone and the local feature
+extractor) and the head's constructor arguments; ``state_dicts`` holds the one network ``sh_head``. It stays a
+separate file so that the main file keeps under the 25 MB limit and can be retrained without it. A head trained on
+another model's features would give nonsense, so loading refuses a model whose feature networks differ (files
+without ``features_sha256``: whose checkpoint hash differs). Retraining only the global heads keeps the add-on valid.
 """
 
 from __future__ import annotations
 
+import hashlib
 from pathlib import Path
+
+import torch
 
 from model.checkpoint import file_sha256, load_checkpoint, save_checkpoint
 from model.errors import CheckpointError
 from model.facade import LightingModel
 from model.nets.sh_head import LOCAL_CLIP, SKY_CLIP, SHHead
 
-__all__ = ["SH_ADDON", "sh_addon_path", "save_sh_head", "load_sh_head", "local_patch_features"]
+__all__ = ["SH_ADDON", "sh_addon_path", "save_sh_head", "load_sh_head", "local_patch_features", "features_digest"]
 
 SH_ADDON = "sh_head"
 
@@ -24,6 +29,18 @@ SH_ADDON = "sh_head"
 def local_patch_features(m: LightingModel) -> int:
     """Input size of a head on the model's 3×3 F_local patches (9·C')."""
     return m.estimator.local_code_head.in_features
+
+
+def features_digest(m: LightingModel) -> str:
+    """sha256 of the weights the SH head's input depends on: the estimator's backbone and local feature extractor
+    (names, shapes and values) and the patch window."""
+    h = hashlib.sha256(m.cfg.estimator.patch_window.encode())
+    for part in ("backbone", "local_feature"):
+        for k, v in sorted(getattr(m.estimator, part).state_dict().items()):
+            t = v.detach().cpu().contiguous()
+            h.update(f"{part}.{k}:{tuple(t.shape)}:{t.dtype}".encode())
+            h.update(t.view(-1).view(torch.uint8).numpy().tobytes() if t.numel() else b"")
+    return h.hexdigest()
 
 
 def sh_addon_path(weights: str | Path | None) -> Path | None:
@@ -40,7 +57,7 @@ def save_sh_head(path: str | Path, head: SHHead, base: LightingModel, meta: dict
     """Write the add-on file for ``head`` trained on the features of ``base``."""
     config = {"addon": SH_ADDON, "head": head.config, "domain": "log", "local_clip": LOCAL_CLIP, "sky_clip": SKY_CLIP,
               "base": {"preset": base.preset, "sha256": base.sha256, "name": base.identity["name"],
-                       "patch_window": base.cfg.estimator.patch_window}}
+                       "patch_window": base.cfg.estimator.patch_window, "features_sha256": features_digest(base)}}
     save_checkpoint(path, config, {SH_ADDON: head.state_dict()}, dict(meta or {}))
 
 
@@ -52,7 +69,11 @@ def load_sh_head(path: str | Path, m: LightingModel) -> tuple[SHHead, dict]:
     if cfg.get("addon") != SH_ADDON:
         raise CheckpointError(f"{path}: not an SH-head add-on (config.addon = {cfg.get('addon')!r})")
     base = cfg.get("base") or {}
-    if base.get("sha256") and m.sha256 and base["sha256"] != m.sha256:
+    if base.get("features_sha256"):
+        if base["features_sha256"] != features_digest(m):
+            raise CheckpointError(f"{path}: trained on other backbone / local-feature weights than the model's "
+                                  f"(retrain it: python -m model.train.sh_head)")
+    elif base.get("sha256") and m.sha256 and base["sha256"] != m.sha256:
         raise CheckpointError(f"{path}: trained on the features of checkpoint {base['sha256'][:12]}…, but the model "
                               f"is {m.sha256[:12]}… (retrain it: python -m model.train.sh_head)")
     try:

@@ -86,12 +86,36 @@ class TestAddon:
         path = tmp_path / "x-sh.pt"
         save_sh_head(path, head, model)
         other = LightingModel.build("small")
-        with pytest.raises(CheckpointError, match="features"):
+        with pytest.raises(CheckpointError, match="feature"):
             load_sh_head(path, other)
         wrong = SHHead(head.in_features)
-        model2 = LightingModel.build("tiny", seed=3)
-        model2.sha256 = "b" * 64
+        model2 = LightingModel.build("tiny", seed=4)  # other backbone / local-feature weights
         save_sh_head(path, wrong, model2)
+        with pytest.raises(CheckpointError, match="local-feature weights"):
+            load_sh_head(path, model)
+
+    def test_follows_the_feature_networks_not_the_whole_checkpoint(self, trained, model, tmp_path):
+        import copy
+
+        from model.checkpoint import load_checkpoint, save_checkpoint
+
+        _, head, _ = trained
+        path = tmp_path / "g-sh.pt"
+        save_sh_head(path, head, model)
+        m2 = copy.deepcopy(model)
+        with torch.no_grad():  # retrained global heads: the add-on still applies
+            for p in m2.estimator.sun_position_head.parameters():
+                p.add_(0.5)
+            m2.sha256 = "c" * 64
+            load_sh_head(path, m2)
+            next(iter(m2.estimator.local_feature.parameters())).add_(1e-3)  # other local features: refused
+        with pytest.raises(CheckpointError, match="local-feature weights"):
+            load_sh_head(path, m2)
+        # an older add-on without the feature digest falls back to the checkpoint hash
+        ck = load_checkpoint(path, required=("sh_head",))
+        cfg = {**ck["config"], "base": {k: v for k, v in ck["config"]["base"].items() if k != "features_sha256"}}
+        cfg["base"]["sha256"] = "b" * 64
+        save_checkpoint(path, cfg, ck["state_dicts"], ck["meta"])
         model.sha256 = "a" * 64
         try:
             with pytest.raises(CheckpointError, match="trained on the features"):
