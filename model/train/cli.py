@@ -6,6 +6,7 @@
     python -m model.train stage3 --run small-v1 --data DIR
     python -m model.train stage3h --run small-v1 --data DIR   (after stage3: global heads only, on cached F_global)
     python -m model.train stage3s --run small-v1 --data DIR   (a fresh "compact" sun-position head alone, on cached F_global)
+    python -m model.train stage3v --run small-v1 --data DIR   (the visibility head alone, on cached F_global)
     python -m model.train all    --run small-v1 --preset small --domes DIR --data DIR
     python -m model.train export --run small-v1 --out model/weights/urbanlight-small.pt
 
@@ -184,22 +185,23 @@ def set_sun_head(m: LightingModel, kind: str) -> None:
     est.sun_position_head = cls(est_cfg, est.backbone.out_channels, device=p.device, dtype=p.dtype)
 
 
-def cmd_stage3g(args, m: LightingModel, run: Path, heads_only: bool = False, sun_only: bool = False) -> None:
+def cmd_stage3g(args, m: LightingModel, run: Path, heads_only: bool = False, part: str = "global") -> None:
     """The global heads and the fusion on cached frozen-trunk features (before the full stage 3); with
     ``heads_only`` (stage 3h, after it) the fusion is frozen too and its output is cached, so only the global heads
-    train, several times faster per sample."""
+    train, several times faster per sample. ``part`` "sun" (stage 3s) or "vis" (stage 3v) trains that one head
+    alone on the cached F_global."""
     from model.train.trunk_cache import build_fused_cache, build_trunk_cache, default_variants
 
-    stage = "stage3s" if sun_only else ("stage3h" if heads_only else "stage3g")
-    heads_only = heads_only or sun_only
+    stage = {"sun": "stage3s", "vis": "stage3v"}.get(part) or ("stage3h" if heads_only else "stage3g")
+    heads_only = heads_only or part != "global"
 
     if "stage2" not in m.meta.get("stages", {}):
-        raise SystemExit("stage3g needs the stage-1 and stage-2 networks: run stage1 and stage2 first")
+        raise SystemExit(f"{stage} needs the stage-1 and stage-2 networks: run stage1 and stage2 first")
     if not m.cfg.estimator.freeze_backbone or m.cfg.estimator.backbone != "effnet_lite0":
-        raise SystemExit("stage3g needs a frozen pretrained trunk (--backbone effnet_lite0 with freeze_backbone)")
+        raise SystemExit(f"{stage} needs a frozen pretrained trunk (--backbone effnet_lite0 with freeze_backbone)")
     cfg = stage_config(stage, **_overrides(args))
     data = pack(Path(args.data))
-    codes = None if sun_only else _codes(m, run, data, "stage2")
+    codes = _codes(m, run, data, "stage2") if part == "global" else None
     sky_clip = m.meta["stages"]["stage1"].get("config", {}).get("sky_clip", 50.0)
     variants = default_variants(cfg.n_shift)
     t0 = time.time()
@@ -207,21 +209,27 @@ def cmd_stage3g(args, m: LightingModel, run: Path, heads_only: bool = False, sun
     if heads_only:
         cache = build_fused_cache(m, cache)
     cache_s = round(time.time() - t0, 1)
-    if sun_only and cfg.new_head and m.cfg.estimator.sun_head != cfg.new_head:
+    if part == "sun" and cfg.new_head and m.cfg.estimator.sun_head != cfg.new_head:
         set_sun_head(m, cfg.new_head)  # a fresh head of that kind (a resumed run already has it)
-    mod = S.Stage3Global(m, cfg, sky_clip=sky_clip, sun_only=sun_only)
+    if part == "vis":
+        mod = S.Stage3Vis(m, cfg)
+        batch_fn = lambda g: S.stage3v_batch(data, cache, cfg, g)  # noqa: E731
+    else:
+        mod = S.Stage3Global(m, cfg, sky_clip=sky_clip, sun_only=part == "sun")
+        batch_fn = lambda g: S.stage3g_batch(data, cache, codes, cfg, g)  # noqa: E731
     for p in mod.parameters():
-        p.requires_grad_(not sun_only)
-    if sun_only:
+        p.requires_grad_(part == "global")
+    if part == "sun":
         mod.sun_position_head.requires_grad_(True)
-    if heads_only:
+    if part == "vis":
+        mod.visibility_head.requires_grad_(True)
+    if heads_only and part == "global":
         mod.fusion.requires_grad_(False)
     params = [p for p in mod.parameters() if p.requires_grad]
     extra = {"config": to_dict(cfg), "data": _data_seeds(data), "variants": len(variants),
              "trunk_cache": str(cache.path), "trunk_cache_s": cache_s,
              "trainable_params": sum(p.numel() for p in params)}
-    summary = train_loop(stage, mod, [{"params": params}],
-                         lambda g: S.stage3g_batch(data, cache, codes, cfg, g), cfg, run, args.device,
+    summary = train_loop(stage, mod, [{"params": params}], batch_fn, cfg, run, args.device,
                          on_checkpoint=lambda step, s: _save_run_model(m, run, stage, s, extra),
                          max_minutes=args.max_minutes)
     _save_run_model(m, run, stage, summary, {**extra, "done": True})
@@ -267,7 +275,7 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m model.train", description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = ap.add_subparsers(dest="cmd", required=True)
-    for name in ("stage1", "stage2", "stage3g", "stage3", "stage3h", "stage3s", "all", "export"):
+    for name in ("stage1", "stage2", "stage3g", "stage3", "stage3h", "stage3s", "stage3v", "all", "export"):
         p = sub.add_parser(name)
         p.add_argument("--run", "--name", dest="run", required=True,
                        help="run name under $URBANLIGHT_HOME/runs, or a path (--name: the same, for torchrun)")
@@ -312,7 +320,8 @@ def main(argv: list[str] | None = None) -> int:
             continue
         {"stage1": cmd_stage1, "stage2": cmd_stage2, "stage3g": cmd_stage3g, "stage3": cmd_stage3,
          "stage3h": lambda a, mm, r: cmd_stage3g(a, mm, r, heads_only=True),
-         "stage3s": lambda a, mm, r: cmd_stage3g(a, mm, r, sun_only=True)}[stage](argparse.Namespace(**{**vars(args), "cmd": stage}), m, run)
+         "stage3s": lambda a, mm, r: cmd_stage3g(a, mm, r, part="sun"),
+         "stage3v": lambda a, mm, r: cmd_stage3g(a, mm, r, part="vis")}[stage](argparse.Namespace(**{**vars(args), "cmd": stage}), m, run)
         m = LightingModel.load(run / "model.pt") if (run / "model.pt").exists() else m
     return 0
 

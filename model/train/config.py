@@ -146,8 +146,25 @@ class Stage3SunConfig(Stage3GlobalConfig):
     """"" keeps the model's current sun-position head, whatever its kind, and fine-tunes it."""
 
 
+@dataclass(frozen=True)
+class Stage3VisConfig(_Common):
+    """Stage 3v: only the sun-visibility head M_vis, on cached F_global (after stage 3; everything else frozen).
+
+    The full stage 3 sees each photo a few times at most on a CPU; with F_global cached (clean and camera-shifted
+    photos, each mirrored with its mirrored visibility map) the head alone gets many more passes. Same L2 loss as
+    stage 3's L_vis.
+    """
+
+    steps: int = 1500
+    batch: int = 16
+    lr: float = 2e-4
+    w_vis: float = 2.0
+    n_shift: int = 2
+    """Camera-shifted variants per photo in the cache (as stage 3g/3h: the same cache is reused)."""
+
+
 STAGE_CONFIGS = {"stage1": Stage1Config, "stage2": Stage2Config, "stage3": Stage3Config,
-                 "stage3g": Stage3GlobalConfig, "stage3h": Stage3GlobalConfig, "stage3s": Stage3SunConfig}
+                 "stage3g": Stage3GlobalConfig, "stage3h": Stage3GlobalConfig, "stage3s": Stage3SunConfig, "stage3v": Stage3VisConfig}
 
 
 def stage_config(stage: str, **overrides) -> _Common:

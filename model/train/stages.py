@@ -23,7 +23,7 @@ from model.train.config import Stage1Config, Stage2Config, Stage3Config, Stage3G
 from model.train.data import PackedDataset
 from model.train.losses import code_l2, log_energy_loss, masked_l1, masked_l2, sun_energy, sun_position_ce
 
-__all__ = ["Stage1", "Stage2", "Stage3", "Stage3Global", "stage3g_batch", "soft_sun_targets", "expected_direction_loss", "extract_global_codes", "extract_local_codes", "clip_local"]
+__all__ = ["Stage1", "Stage2", "Stage3", "Stage3Global", "Stage3Vis", "stage3g_batch", "stage3v_batch", "soft_sun_targets", "expected_direction_loss", "extract_global_codes", "extract_local_codes", "clip_local"]
 
 
 def clip_local(L: Tensor, S: Tensor, clip: float) -> Tensor:
@@ -269,6 +269,38 @@ class Stage3Global(nn.Module):
         losses["total"] = sum(losses.values())
         losses["acc_top1"] = acc
         return losses
+
+
+class Stage3Vis(nn.Module):
+    """Stage 3v: the visibility head alone on cached F_global (L2 to the true visibility map, as stage 3)."""
+
+    def __init__(self, m: LightingModel, cfg):
+        super().__init__()
+        self.cfg = cfg
+        self.visibility_head = m.estimator.visibility_head
+
+    def forward(self, F_global: Tensor, b: dict[str, Tensor]) -> dict[str, Tensor]:
+        M_vis = self.visibility_head(F_global).float()
+        losses = {"vis": self.cfg.w_vis * ((M_vis - b["vis"]) ** 2).mean()}
+        losses["total"] = losses["vis"]
+        with torch.no_grad():  # logged: pixel accuracy of the lit/shadowed verdict over sunny photos
+            s = b["sunny"]
+            hit = ((M_vis >= 0.5) == (b["vis"] >= 0.5)).float().mean(dim=(1, 2, 3))
+            losses["acc_sunny"] = (hit * s).sum() / s.sum().clamp_min(1)
+        return losses
+
+
+def stage3v_batch(data: PackedDataset, cache, cfg, g: torch.Generator):
+    """Cached F_global of random (sample, variant) pairs and the visibility maps (mirrored where the variant is)."""
+    idx = torch.randint(len(data), (cfg.batch,), generator=g).numpy()
+    vidx = torch.randint(len(cache.variants), (cfg.batch,), generator=g).numpy()
+    (F_global,) = cache.take(idx, vidx)
+    flip = torch.tensor([cache.variants[v].flip for v in vidx])
+    order = np.argsort(idx, kind="stable")
+    vis = torch.from_numpy(np.ascontiguousarray(data.vis[idx[order]][np.argsort(order)])).float()[:, None]
+    vis = torch.where(flip[:, None, None, None], torch.flip(vis, dims=[-1]), vis)
+    b = {"vis": vis, "sunny": torch.from_numpy(np.ascontiguousarray(data.sunny[idx])).float()}
+    return F_global, b
 
 
 def stage3g_batch(data: PackedDataset, cache, codes: dict[str, Tensor], cfg: Stage3GlobalConfig,

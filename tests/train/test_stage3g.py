@@ -123,6 +123,15 @@ def test_stage3g_pipeline(fake, home):
     with torch.no_grad():  # the saved model runs end to end with the new head
         out = s3.estimator(torch.rand(1, 3, 240, 320))
     assert out.sun_logits.shape == (1, 257) and torch.isfinite(out.sun_logits).all()
+    # stage 3v: the visibility head alone, on the same cached F_global
+    assert train_main(["stage3v", "--run", "g", "--data", str(fake), "--batch", "2", "--steps", "2",
+                       "--set", "n_shift=1"]) == 0
+    v3 = LightingModel.load(run / "model.pt")
+    sd_v = v3.estimator.state_dict()
+    changed = {k.split(".")[0] for k in sd_s if not torch.equal(sd_s[k], sd_v[k])}
+    assert changed == {"visibility_head"}, changed
+    log = [json.loads(x) for x in (run / "stage3v.jsonl").read_text().splitlines()]
+    assert math.isfinite(log[-1]["loss/vis"]) and 0 <= log[-1]["loss/acc_sunny"] <= 1
 
 
 @pytest.mark.slow
