@@ -4,8 +4,9 @@
 ``cli`` drives ``python -m model.synth``.
 """
 
-GENERATOR_VERSION = "0.2.0"
+GENERATOR_VERSION = "0.3.0"
 """Bumped whenever a seed would render differently (0.1.0: held-out set of the first session;
-0.2.0: tree crowns at eye level keep the camera out)."""
+0.2.0: tree crowns at eye level keep the camera out; 0.3.0: quality "default" is chosen per CPU class, 8/16 spp
+on AVX-512, and the old 16/32 spp default is "standard")."""
 
 __all__ = ["GENERATOR_VERSION"]

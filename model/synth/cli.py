@@ -18,6 +18,7 @@ import time
 from pathlib import Path
 
 from model.synth import GENERATOR_VERSION
+from model.synth.render import QUALITY_NAMES
 
 __all__ = ["main", "urbanlight_home", "parse_seeds"]
 
@@ -188,7 +189,8 @@ def main(argv=None) -> int:
     g.add_argument("--seeds", required=True, help="A:B scene seeds (B exclusive)")
     g.add_argument("--lightings", type=int, default=2)
     g.add_argument("--pixels", type=int, default=4, help="probes per image (>= 4)")
-    g.add_argument("--quality", default="default", choices=["preview", "default", "high", "test"])
+    g.add_argument("--quality", default="default", choices=list(QUALITY_NAMES),
+                   help="render settings; default: chosen for this machine's CPU class (model.synth.render)")
     g.add_argument("--shard", default=None, help="k/n: render seeds with seed %% n == k")
     g.add_argument("--threads", type=int, default=None)
     g.add_argument("--contact-sheet", default=None)
@@ -207,7 +209,8 @@ def main(argv=None) -> int:
     c.add_argument("--json", default=None)
     c.set_defaults(fn=cmd_check)
     b = sub.add_parser("bench", help="seconds per sample on this machine")
-    b.add_argument("--quality", default="default", choices=["preview", "default", "high", "test"])
+    b.add_argument("--quality", default="default", choices=list(QUALITY_NAMES),
+                   help="render settings; default: chosen for this machine's CPU class (model.synth.render)")
     b.add_argument("--n", type=int, default=4, help="scenes (x2 lightings)")
     b.add_argument("--threads", type=int, default=None)
     b.set_defaults(fn=cmd_bench)

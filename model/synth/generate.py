@@ -164,9 +164,9 @@ def render_scene(R, seed: int, cfg: GenConfig, lightings: list[int] | None = Non
     ``scene`` replaces the generated city (a city.CityScene in its own frame; tests). Each returned dict
     also carries ``_city`` (the scene in the lighting frame) and ``_camera`` for checks; they are not written.
     """
-    from model.synth.render import QUALITIES
+    from model.synth.render import get_quality
 
-    q = QUALITIES[cfg.quality]
+    q = get_quality(cfg.quality)
     t0 = time.time()
     sc = city.generate_city(seed) if scene is None else scene
     cam = scw = hits = None
@@ -272,6 +272,7 @@ def render_scene(R, seed: int, cfg: GenConfig, lightings: list[int] | None = Non
             "visibility_sky_value": 0,
             "generator_version": GENERATOR_VERSION,
             "quality": cfg.quality,
+            "render": {"image_spp": q.image_spp, "probe_spp": q.probe_spp, "max_depth": q.max_depth},
             "variant": R.variant,
             "image_size": [W, H],
         }

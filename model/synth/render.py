@@ -18,10 +18,11 @@ import subprocess
 import sys
 import warnings
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 
-__all__ = ["Quality", "QUALITIES", "select_variant", "Renderer", "HosekWilkie", "llvm_path"]
+__all__ = ["Quality", "QUALITIES", "QUALITY_NAMES", "DEFAULT_BY_MACHINE", "get_quality", "machine_class", "select_variant", "Renderer", "HosekWilkie", "llvm_path"]
 
 _LLVM_GLOBS = ("/usr/lib/x86_64-linux-gnu/libLLVM.so.19*", "/lib/x86_64-linux-gnu/libLLVM.so.19*",
                "/usr/lib/llvm-19/lib/libLLVM.so*", "/usr/lib/x86_64-linux-gnu/libLLVM-19.so*",
@@ -41,10 +42,44 @@ class Quality:
 
 QUALITIES = {
     "preview": Quality(8, 8, 3),
-    "default": Quality(16, 32, 3),
+    "standard": Quality(16, 32, 3),  # "default" of generator 0.2 (the first ~3,000 training samples)
     "high": Quality(64, 128, 4),
     "test": Quality(2, 2, 3, env_res=(32, 64)),
 }
+
+DEFAULT_BY_MACHINE = {
+    # Intel AVX-512 class, measured (python -m model.synth bench, 2 cores, idle): image 16 spp + probes 32 spp
+    # took 1.6 s per sample, over the <= 1.0 s budget; the render is ~90 % of it and linear in spp, so halve both.
+    "avx512": Quality(8, 16, 3),
+    # AVX2-only class (the rendering notes: the same render 10-16x slower; not measured here, no such machine was
+    # lent): a quarter of the paths and one bounce fewer (depth 3 -> 2 cut the image render by 42 % on Intel).
+    "avx2": Quality(4, 8, 2),
+}
+
+
+def machine_class() -> str:
+    """"avx512" where the CPU has AVX-512F (or is not x86: no measured class), else "avx2"."""
+    try:
+        flags = Path("/proc/cpuinfo").read_text()
+    except OSError:
+        return "avx512"
+    if "avx512f" in flags or " avx2" not in flags:
+        return "avx512"
+    return "avx2"
+
+
+def get_quality(name: str | Quality) -> Quality:
+    """A quality preset by name; "default" is the one chosen for this machine's class (see DEFAULT_BY_MACHINE)."""
+    if isinstance(name, Quality):
+        return name
+    if name == "default":
+        return DEFAULT_BY_MACHINE[machine_class()]
+    if name not in QUALITIES:
+        raise ValueError(f"unknown quality {name!r}; choose from {['default', *QUALITIES]}")
+    return QUALITIES[name]
+
+
+QUALITY_NAMES = ("default", *QUALITIES)
 
 
 def llvm_path() -> str | None:
@@ -303,7 +338,7 @@ class Renderer:
                  height: int = 240, threads: int | None = None, n_probes: int = 4):
         from model.synth import city
 
-        self.quality = QUALITIES[quality] if isinstance(quality, str) else quality
+        self.quality = get_quality(quality)
         self.variant = variant or select_variant()
         mi, dr = _init(self.variant, threads)
         self.mi, self.dr = mi, dr

@@ -151,3 +151,24 @@ class TestSky:
             for T in (2.0, 6.0):
                 v = sky.preetham(dirs, s, T)
                 assert np.isfinite(v).all() and v.min() >= 0 and v.max() > 0
+
+
+class TestQualityPresets:
+    def test_default_follows_the_machine_class(self, monkeypatch):
+        from model.synth import render
+
+        for cls in ("avx512", "avx2"):
+            monkeypatch.setattr(render, "machine_class", lambda c=cls: c)
+            assert render.get_quality("default") == render.DEFAULT_BY_MACHINE[cls]
+        # the slower class renders fewer paths per sample
+        a, b = render.DEFAULT_BY_MACHINE["avx512"], render.DEFAULT_BY_MACHINE["avx2"]
+        assert b.image_spp * b.max_depth < a.image_spp * a.max_depth and b.probe_spp < a.probe_spp
+
+    def test_named_presets_and_refusal(self):
+        from model.synth import render
+
+        assert render.get_quality("standard") == render.Quality(16, 32, 3)
+        assert render.get_quality(render.QUALITIES["test"]) is render.QUALITIES["test"]
+        assert set(render.QUALITY_NAMES) == {"default", *render.QUALITIES}
+        with pytest.raises(ValueError, match="unknown quality"):
+            render.get_quality("ultra")
