@@ -174,12 +174,24 @@ class LightingModel(nn.Module):
                 raise CheckpointError(f"{source}: weights of {name!r} do not match the config "
                                       f"(preset {self.cfg.name!r}): {' '.join(msg[:3])}") from None
 
-    def save(self, path: str | Path, meta: dict | None = None) -> None:
-        """Write the SPEC §6 checkpoint (config, every network's weights, meta)."""
+    def save(self, path: str | Path, meta: dict | None = None, fp16_parts: tuple[str, ...] = ()) -> None:
+        """Write the SPEC §6 checkpoint (config, every network's weights, meta).
+
+        ``fp16_parts``: networks whose floating-point tensors are stored as float16 (to fit a file-size limit);
+        loading casts them back to the parameters' float32, and ``meta["stored_fp16"]`` lists them.
+        """
         m = dict(self.meta)
         m.update(meta or {})
         m.setdefault("version", __version__)
-        save_checkpoint(path, config_to_dict(self.cfg), self.state_dicts(), m)
+        sds = self.state_dicts()
+        unknown = sorted(set(fp16_parts) - set(sds))
+        if unknown:
+            raise ValueError(f"fp16_parts: unknown networks {unknown}; known: {sorted(sds)}")
+        for name in fp16_parts:
+            sds[name] = {k: v.half() if v.is_floating_point() else v for k, v in sds[name].items()}
+        if fp16_parts:
+            m["stored_fp16"] = list(fp16_parts)
+        save_checkpoint(path, config_to_dict(self.cfg), sds, m)
 
     @property
     def preset(self) -> str:

@@ -132,6 +132,27 @@ class TestSaveLoad:
         assert torch.equal(a["local"].z_local, b["local"].z_local)
         assert torch.equal(tiny_model.visibility(a["features"]), m.visibility(b["features"]))
 
+    def test_fp16_parts_are_smaller_and_load_as_float32(self, tiny_model, tmp_path):
+        from model.checkpoint import load_checkpoint
+        from model.facade import LightingModel
+
+        full, half = tmp_path / "full.pt", tmp_path / "half.pt"
+        tiny_model.save(full)
+        tiny_model.save(half, fp16_parts=("visibility_head", "sky_code_head"))
+        assert half.stat().st_size < full.stat().st_size
+        ck = load_checkpoint(half)
+        assert ck["meta"]["stored_fp16"] == ["visibility_head", "sky_code_head"]
+        assert {v.dtype for v in ck["state_dicts"]["visibility_head"].values()} == {torch.float16}
+        assert {v.dtype for v in ck["state_dicts"]["sun_code_head"].values()} == {torch.float32}
+        m = LightingModel.load(half)
+        assert all(p.dtype == torch.float32 for p in m.parameters())
+        a = tiny_model.estimator.visibility_head.state_dict()
+        b = m.estimator.visibility_head.state_dict()
+        for k in a:  # float16 rounding only
+            torch.testing.assert_close(b[k], a[k], rtol=1e-3, atol=1e-4)
+        with pytest.raises(ValueError, match="unknown networks"):
+            tiny_model.save(tmp_path / "x.pt", fp16_parts=("no_such_head",))
+
     def test_meta(self, tiny_model, tmp_path):
         from model import __version__
         from model.facade import LightingModel

@@ -239,7 +239,8 @@ def cmd_export(args, run: Path) -> None:
     m = LightingModel.load(run / "model.pt")
     out = Path(args.out)
     m.meta["exported_at"] = time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())
-    m.save(out)
+    fp16 = tuple(p for p in (getattr(args, "fp16", None) or "").split(",") if p)
+    m.save(out, fp16_parts=fp16)
     stages = m.meta.get("stages", {})
     card = {
         "name": out.stem, "preset": m.preset, "backbone": m.cfg.estimator.backbone,
@@ -259,6 +260,9 @@ def cmd_export(args, run: Path) -> None:
         "samples_per_s": {stage: st.get("samples_per_s") for stage, st in stages.items()},
         "machine": m.meta.get("machine"), "stages": stages,
     }
+    if fp16:
+        card["stored_fp16"] = {"networks": list(fp16), "note": "stored as float16 to fit the 25 MB file limit, "
+                               "loaded into float32; the held-out metrics were measured on the float32 weights"}
     if args.metrics:
         ev = json.loads(Path(args.metrics).read_text())
         card["heldout_metrics"] = ev.get("metrics", ev)
@@ -285,6 +289,8 @@ def main(argv: list[str] | None = None) -> int:
             p.add_argument("--notes", help="free text for the model card (limitations, what to do next)")
             p.add_argument("--extra", action="append",
                            help="JSON file of more card entries (e.g. a backbone comparison); repeatable")
+            p.add_argument("--fp16", help="comma-separated networks stored as float16 (to fit the 25 MB limit), "
+                                          "e.g. visibility_head,sun_position_head")
             continue
         p.add_argument("--preset", help="model preset (needed when the run is new)")
         p.add_argument("--backbone", choices=["sold", "effnet_lite0"],
