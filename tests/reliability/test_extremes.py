@@ -49,6 +49,10 @@ BF16_TOLERANCE = {
 """Tolerances of bf16 against float32 (about 3x the measured differences)."""
 BF16_SILHOUETTE_P99 = 0.05
 BF16_SUN_DEG = 2.0
+"""Sun-direction drift allowed where float32's estimate is decisive (see :func:`decisive`). Where the distribution
+is flat, its argmax cell (SPEC §2.3's refinement starts from it) may flip between near-tied cells under any
+rounding: there the distribution itself must stay close (BF16_SUN_TV)."""
+BF16_SUN_TV = 0.1
 BF16_NO_SUN_PROB = 0.03
 
 
@@ -320,12 +324,29 @@ def bf16_pair(model) -> tuple[dict, dict, str]:
     return ref, low, name
 
 
+def decisive(probs: torch.Tensor, margin: float = 0.05) -> torch.Tensor:
+    """(B,) True where the top sun cell beats every cell outside its 3×3 neighbourhood by ``margin``."""
+    from model.lighting.sun import SUN_COLS, SUN_ROWS
+
+    p = probs[:, :SUN_ROWS * SUN_COLS].float().reshape(-1, SUN_ROWS, SUN_COLS)
+    out = []
+    for q in p:
+        k = int(q.argmax())
+        i, j = divmod(k, SUN_COLS)
+        rest = q.clone()
+        rest[max(i - 1, 0):i + 2, [(j + d) % SUN_COLS for d in (-1, 0, 1)]] = 0
+        out.append(bool(q[i, j] - rest.max() >= margin))
+    return torch.tensor(out)
+
+
 @pytest.mark.parametrize("key", ["codes_dome", "codes_local", "P_local"])
 def test_bf16_panoramas_within_tolerance(bf16_pair, key):
     ref, low, name = bf16_pair
     mean_tol, p99_tol = BF16_TOLERANCE[name]
-    if key == "P_local":  # the estimate's dome too
-        assert log_diff(ref["dome"].P_global, low["dome"].P_global).mean().item() <= mean_tol
+    if key == "P_local":  # the estimate's dome too: its sky always, the sun where its position is decisive
+        assert log_diff(ref["dome"].P_sky, low["dome"].P_sky).mean().item() <= mean_tol
+        if decisive(ref["global"].sun_probs).all():
+            assert log_diff(ref["dome"].P_global, low["dome"].P_global).mean().item() <= mean_tol
     assert finite(low[key])
     e = log_diff(ref[key], low[key])
     assert e.mean().item() <= mean_tol, f"mean |dT| {e.mean().item():.4f} > {mean_tol}"
@@ -337,5 +358,20 @@ def test_bf16_silhouettes_and_sun(bf16_pair):
     assert torch.quantile((ref["codes_sil"] - low["codes_sil"].float()).abs().flatten(), 0.99) <= BF16_SILHOUETTE_P99
     g_ref, g_low = ref["global"], low["global"]
     assert finite(g_low.z_sky, g_low.z_sun, g_low.sun_dir)
-    assert angle_deg(g_ref.sun_dir, g_low.sun_dir).max().item() <= BF16_SUN_DEG
+    p_ref, p_low = g_ref.sun_probs.float(), g_low.sun_probs.float()
+    assert 0.5 * (p_ref - p_low).abs().sum(-1).max().item() <= BF16_SUN_TV
+    sure = decisive(p_ref)
+    if sure.any():
+        assert angle_deg(g_ref.sun_dir[sure], g_low.sun_dir[sure]).max().item() <= BF16_SUN_DEG
     assert (g_ref.no_sun_prob - g_low.no_sun_prob).abs().max().item() <= BF16_NO_SUN_PROB
+
+
+def test_decisive_separates_peaked_from_flat():
+    flat = torch.full((1, 257), 1 / 257)
+    peaked = torch.full((1, 257), 0.1 / 256)
+    peaked[0, 40] = 0.9
+    near_tie = torch.full((1, 257), 0.0)
+    near_tie[0, 40], near_tie[0, 200] = 0.5, 0.48  # two distant cells
+    neighbours = torch.full((1, 257), 0.0)
+    neighbours[0, 40], neighbours[0, 41] = 0.5, 0.49  # a tie inside the 3x3 window is harmless
+    assert decisive(torch.cat([flat, peaked, near_tie, neighbours])).tolist() == [False, True, False, True]
