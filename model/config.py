@@ -86,8 +86,9 @@ PATCH_SIZE = 3
 BACKBONES = ("sold", "effnet_lite0")
 """Implemented estimator backbones: "sold" (the original's) and "effnet_lite0" (ImageNet EfficientNet-Lite0)."""
 LOCAL_HEADS = ("code",)
-SUN_HEADS = ("paper", "compact")
 """Implemented local heads. "sh" (Ours_SH, supplement §7.5) is planned, not implemented."""
+SUN_HEADS = ("paper", "compact")
+"""Implemented sun-position heads (``EstimatorNetConfig.sun_head``)."""
 PATCH_WINDOWS = ("centred", "legacy")
 """Row window of the 3x3 patch: "centred" = rows [R-1, R+2) (ours), "legacy" = rows [R-3, R) (original)."""
 

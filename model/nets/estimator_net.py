@@ -52,6 +52,7 @@ __all__ = [
     "EstimatorNet",
     "EstimatorOutput",
     "LocalCodeMLP",
+    "SUN_POSITION_HEADS",
     "SunPositionHead",
     "VisibilityHead",
     "gather_patches",
@@ -254,6 +255,10 @@ class CompactSunPositionHead(nn.Module):
         return self.fc(self.layers(F_global))
 
 
+SUN_POSITION_HEADS = {"paper": SunPositionHead, "compact": CompactSunPositionHead}
+"""Sun-position head class by ``EstimatorNetConfig.sun_head``."""
+
+
 class LocalCodeMLP(nn.Module):
     """Patch features (*, 9·C') → z_local (*, 64): 1152 → 512 → 256 → 128 → 64 at ``paper`` width.
 
@@ -318,8 +323,7 @@ class EstimatorNet(nn.Module):
         self.visibility_head = VisibilityHead(cfg, c_global, **dd)
         self.sky_code_head = CodeHead(cfg, c_global, Z_SKY, **dd)
         self.sun_code_head = CodeHead(cfg, c_global, Z_SUN, **dd)
-        sun_head = CompactSunPositionHead if cfg.sun_head == "compact" else SunPositionHead
-        self.sun_position_head = sun_head(cfg, c_global, **dd)
+        self.sun_position_head = SUN_POSITION_HEADS[cfg.sun_head](cfg, c_global, **dd)
         self.local_feature = LocalFeatureExtractor(cfg, **dd)
         c_local = self.local_feature.out_channels
         self.local_code_head = LocalCodeMLP(cfg, c_local * PATCH_SIZE**2, **dd)

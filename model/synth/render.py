@@ -18,7 +18,6 @@ import subprocess
 import sys
 import warnings
 from dataclasses import dataclass
-from pathlib import Path
 
 import numpy as np
 
@@ -59,13 +58,10 @@ DEFAULT_BY_MACHINE = {
 
 def machine_class() -> str:
     """"avx512" where the CPU has AVX-512F (or is not x86: no measured class), else "avx2"."""
-    try:
-        flags = Path("/proc/cpuinfo").read_text()
-    except OSError:
-        return "avx512"
-    if "avx512f" in flags or " avx2" not in flags:
-        return "avx512"
-    return "avx2"
+    from model.runtime import cpu_info
+
+    ci = cpu_info()
+    return "avx512" if ci["avx512f"] or not ci["avx2"] else "avx2"
 
 
 def get_quality(name: str | Quality) -> Quality:

@@ -173,16 +173,15 @@ def set_sun_head(m: LightingModel, kind: str) -> None:
     """Replace the model's sun-position head by a freshly initialised one of ``kind`` (recorded in its config)."""
     import dataclasses
 
-    from model.nets.estimator_net import CompactSunPositionHead, SunPositionHead
+    from model.nets.estimator_net import SUN_POSITION_HEADS
 
     est_cfg = dataclasses.replace(m.cfg.estimator, sun_head=kind)
     m.cfg = dataclasses.replace(m.cfg, estimator=est_cfg)
     est = m.estimator
     est.cfg = est_cfg
-    old = est.sun_position_head
-    p = next(old.parameters())
-    cls = CompactSunPositionHead if kind == "compact" else SunPositionHead
-    est.sun_position_head = cls(est_cfg, est.backbone.out_channels, device=p.device, dtype=p.dtype)
+    p = next(est.sun_position_head.parameters())
+    est.sun_position_head = SUN_POSITION_HEADS[kind](est_cfg, est.backbone.out_channels, device=p.device,
+                                                     dtype=p.dtype)
 
 
 def cmd_stage3g(args, m: LightingModel, run: Path, heads_only: bool = False, part: str = "global") -> None:
@@ -239,7 +238,7 @@ def cmd_export(args, run: Path) -> None:
     m = LightingModel.load(run / "model.pt")
     out = Path(args.out)
     m.meta["exported_at"] = time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())
-    fp16 = tuple(p for p in (getattr(args, "fp16", None) or "").split(",") if p)
+    fp16 = tuple(p for p in (args.fp16 or "").split(",") if p)
     m.save(out, fp16_parts=fp16)
     stages = m.meta.get("stages", {})
     card = {

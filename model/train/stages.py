@@ -296,8 +296,7 @@ def stage3v_batch(data: PackedDataset, cache, cfg, g: torch.Generator):
     vidx = torch.randint(len(cache.variants), (cfg.batch,), generator=g).numpy()
     (F_global,) = cache.take(idx, vidx)
     flip = torch.tensor([cache.variants[v].flip for v in vidx])
-    order = np.argsort(idx, kind="stable")
-    vis = torch.from_numpy(np.ascontiguousarray(data.vis[idx[order]][np.argsort(order)])).float()[:, None]
+    vis = torch.from_numpy(np.ascontiguousarray(data.vis[idx])).float()[:, None]
     vis = torch.where(flip[:, None, None, None], torch.flip(vis, dims=[-1]), vis)
     b = {"vis": vis, "sunny": torch.from_numpy(np.ascontiguousarray(data.sunny[idx])).float()}
     return F_global, b
