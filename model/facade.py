@@ -21,7 +21,7 @@ from model.errors import CheckpointError, InputError, check_shape
 from model.lighting.compose import compose_local, pad_dome
 from model.lighting.frame import dir_to_elaz
 from model.lighting.panorama import DOME_H, solid_angle
-from model.lighting.sun import NO_SUN, cos_mask, refine_sun, sun_mask, top_k_cells
+from model.lighting.sun import NO_SUN, cos_mask, mean_sun_direction, sun_mask, top_k_cells
 from model.lighting.tonemap import inverse_tonemap
 from model.nets import build_networks
 
@@ -227,7 +227,7 @@ class LightingModel(nn.Module):
         if f.global_ is None:
             z_sky, z_sun, logits = self.estimator.global_codes(f.F_global)
             probs = torch.softmax(logits.float(), dim=1)
-            d, _ = refine_sun(probs)
+            d = mean_sun_direction(probs)
             el, az = dir_to_elaz(d)
             no_sun = probs[:, NO_SUN]
             f.global_ = GlobalLighting(z_sky=z_sky.float(), z_sun=z_sun.float(), sun_probs=probs, no_sun_prob=no_sun,

@@ -240,15 +240,18 @@ class TestGlobalLighting:
         assert torch.equal(g.has_sun, g.no_sun_prob < 0.5)
 
     def test_convention_sun_direction(self, tiny_model, feats):
-        """Unit vector toward the sun, consistent with (el, az); az in (-pi, pi]; in the argmax cell's 3x3 area."""
+        """Unit vector toward the sun, consistent with (el, az); az in (-pi, pi]; the normalised mean of the cell
+        centres under the reported distribution (recomputed here from the cell grid, not by the library)."""
         g = tiny_model.global_lighting(feats)
         torch.testing.assert_close(g.sun_dir.norm(dim=1), torch.ones(len(g.sun_dir)))
         torch.testing.assert_close(elaz_to_dir(g.sun_el, g.sun_az), g.sun_dir, atol=1e-5, rtol=0)
         assert ((g.sun_az > -math.pi) & (g.sun_az <= math.pi)).all()
         assert (g.sun_el >= 0).all()  # every cell is on the dome
-        k = g.sun_probs[:, :256].argmax(1)
+        k = torch.arange(256)
         c_el = math.pi / 2 - (torch.div(k, 32, rounding_mode="floor") + 0.5) * math.pi / 16
-        assert ((g.sun_el - c_el).abs() <= 1.5 * math.pi / 16).all()
+        c_az = -math.pi + (k % 32 + 0.5) * math.pi / 16
+        mean = g.sun_probs[:, :256].double() @ elaz_to_dir(c_el, c_az).double()
+        torch.testing.assert_close(g.sun_dir.double(), mean / mean.norm(dim=1, keepdim=True), atol=1e-5, rtol=0)
 
     def test_batch_independent(self, tiny_model, feats1, feats2):
         g1, g2 = tiny_model.global_lighting(feats1), tiny_model.global_lighting(feats2)

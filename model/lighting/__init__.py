@@ -19,6 +19,7 @@ from model.lighting.sun import (
     cell_to_elaz,
     cos_mask,
     elaz_to_cell,
+    mean_sun_direction,
     refine_sun,
     splat_sun,
     sun_mask,
@@ -29,5 +30,5 @@ __all__ = [
     "DOME_H", "PANO_H", "PANO_W", "NO_SUN", "N_CELLS", "SUN_COLS", "SUN_ROWS", "H_MAX", "MU", "T_MAX",
     "elaz_to_dir", "dir_to_elaz", "wrap_azimuth", "pixel_elaz", "pano_directions", "solid_angle",
     "dir_to_pixel", "roll_azimuth", "cell_to_elaz", "elaz_to_cell", "sun_mask", "cos_mask", "refine_sun",
-    "splat_sun", "tonemap", "inverse_tonemap", "display_tonemap",
+    "mean_sun_direction", "splat_sun", "tonemap", "inverse_tonemap", "display_tonemap",
 ]

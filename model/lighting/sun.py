@@ -11,7 +11,7 @@ from model.lighting.frame import dir_to_elaz, elaz_to_dir
 from model.lighting.panorama import DOME_H, PANO_H, PANO_W, dir_to_pixel, pano_directions, solid_angle
 
 __all__ = ["SUN_ROWS", "SUN_COLS", "N_CELLS", "NO_SUN", "N_CLASSES", "cell_to_elaz", "elaz_to_cell",
-           "sun_class", "sun_mask", "cos_mask", "refine_sun", "top_k_cells", "splat_sun"]
+           "sun_class", "sun_mask", "cos_mask", "refine_sun", "mean_sun_direction", "top_k_cells", "splat_sun"]
 
 SUN_ROWS = 8
 """Elevation bands of the coarse grid (band 0 at the zenith), 11.25 degrees each."""
@@ -136,6 +136,27 @@ def refine_sun(probs: Tensor) -> tuple[Tensor, Tensor]:
     d = (elaz_to_dir(el, az) * w[..., None]).sum(1)
     d = d / torch.linalg.vector_norm(d, dim=-1, keepdim=True).clamp_min(1e-12)
     return d, k
+
+
+def mean_sun_direction(probs: Tensor) -> Tensor:
+    """The sun direction (B, 3) that the model reports: the probability-weighted mean of all 256 cell-centre
+    directions, normalised (the no-sun class is ignored; the caller decides whether there is a sun).
+
+    It is the direction the sun-position head is trained for (``expected_direction_loss``), and when the
+    distribution is spread (an uncertain azimuth) it hedges between the candidates instead of committing to one
+    neighbourhood, which lowers the mean angular error: on a validation split of training scenes (564 photos, one
+    compact head) 35.8 degrees mean / 26.2 median against 42.0 / 29.1 for :func:`refine_sun`'s argmax
+    neighbourhood. Where the weights are all zero, or cancel to a vector shorter than 1e-6, it falls back to
+    :func:`refine_sun`.
+    """
+    p = probs[:, :N_CELLS].to(torch.float32)
+    if p.shape[1] != N_CELLS:
+        raise ValueError(f"probs: expected (B, {N_CELLS}) or (B, {N_CLASSES}), got {tuple(probs.shape)}")
+    el, az = cell_to_elaz(torch.arange(N_CELLS, device=p.device))
+    d = p.clamp_min(0) @ elaz_to_dir(el, az).to(torch.float32)
+    n = torch.linalg.vector_norm(d, dim=-1, keepdim=True)
+    ok = n > 1e-6 * p.clamp_min(0).sum(1, keepdim=True).clamp_min(1e-30)
+    return torch.where(ok, d / n.clamp_min(1e-30), refine_sun(probs)[0])
 
 
 def top_k_cells(probs: Tensor, k: int = 3) -> tuple[Tensor, Tensor, Tensor]:

@@ -16,7 +16,8 @@ from torch import Tensor, nn
 from model.facade import LightingModel
 from model.lighting.panorama import PANO_W, roll_azimuth
 from model.lighting.frame import elaz_to_dir
-from model.lighting.sun import N_CELLS, NO_SUN, cell_to_elaz, cos_mask, refine_sun, sun_class, sun_mask
+from model.lighting.sun import (N_CELLS, NO_SUN, cell_to_elaz, cos_mask, mean_sun_direction, sun_class,
+                               sun_mask)
 from model.lighting.tonemap import inverse_tonemap, tonemap
 from model.train.augment import camera_shift, maybe_distort, rotate_dir_z
 from model.train.config import Stage1Config, Stage2Config, Stage3Config, Stage3GlobalConfig
@@ -169,7 +170,7 @@ class Stage3(nn.Module):
         use_pred = rep(g_pred_mask.to(image.device))
         with torch.no_grad():
             probs = torch.softmax(logits.float(), 1)
-            d_pred, _ = refine_sun(probs)
+            d_pred = mean_sun_direction(probs)
             has_pred = probs[:, NO_SUN] < 0.5
         zs = torch.where(use_pred[:, None], rep(z_sky), rep(b["z_sky"]))
         zu = torch.where(use_pred[:, None], rep(z_sun), rep(b["z_sun"]))

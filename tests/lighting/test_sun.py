@@ -12,7 +12,7 @@ from hypothesis import strategies as st
 from model.lighting.frame import dir_to_elaz, elaz_to_dir
 from model.lighting.panorama import DOME_H, PANO_H, PANO_W, dir_to_pixel, pano_directions, pixel_elaz, solid_angle
 from model.lighting.sun import N_CELLS, N_CLASSES, NO_SUN, SUN_COLS, SUN_ROWS, cell_to_elaz, cos_mask, elaz_to_cell, \
-    refine_sun, splat_sun, sun_class, sun_mask, top_k_cells
+    mean_sun_direction, refine_sun, splat_sun, sun_class, sun_mask, top_k_cells
 
 CELL_DEG = 11.25
 HALF_CELL_DEG = 5.625
@@ -464,3 +464,79 @@ class TestSplatSun:
         for b in range(2):
             nz = out[b, 0].nonzero().tolist()
             assert nz == [[int(row[b]), int(col[b])]]
+
+
+class TestMeanSunDirection:
+    """The reported sun direction: the normalised probability-weighted mean of all 256 cell centres."""
+
+    @pytest.mark.parametrize("k", [0, 31, 32, 100, 224, 255])
+    def test_one_hot_is_cell_centre(self, k):
+        d = mean_sun_direction(_one_hot([k]))
+        torch.testing.assert_close(d, elaz_to_dir(*cell_to_elaz(torch.tensor([k]))), atol=1e-6, rtol=0)
+
+    @pytest.mark.parametrize("B", [1, 3])
+    @pytest.mark.parametrize("n", [N_CELLS, N_CLASSES])
+    def test_cardinality_and_unit(self, B, n):
+        d = mean_sun_direction(torch.rand(B, n))
+        assert d.shape == (B, 3)
+        torch.testing.assert_close(d.norm(dim=-1), torch.ones(B))
+
+    def test_exception(self):
+        with pytest.raises(ValueError, match="probs"):
+            mean_sun_direction(torch.rand(2, 100))
+
+    def test_no_sun_class_ignored(self):
+        p = torch.rand(1, N_CLASSES, generator=torch.Generator().manual_seed(3))
+        q = p.clone()
+        q[0, NO_SUN] *= 1000.0
+        torch.testing.assert_close(mean_sun_direction(p), mean_sun_direction(q))
+
+    def test_scale_invariant(self):
+        p = torch.rand(2, N_CELLS, generator=torch.Generator().manual_seed(4))
+        torch.testing.assert_close(mean_sun_direction(p), mean_sun_direction(37.0 * p))
+
+    @given(shift=st.integers(1, 31), seed=st.integers(0, 2 ** 16))
+    def test_equivariant_to_azimuth_roll(self, shift, seed):
+        """Rolling the azimuth bands by s cells turns the direction by s * 11.25 degrees about z."""
+        p = torch.rand(1, SUN_ROWS, SUN_COLS, generator=torch.Generator().manual_seed(seed), dtype=torch.float64) ** 4
+        d0 = mean_sun_direction(p.flatten(1))
+        d1 = mean_sun_direction(torch.roll(p, shift, dims=2).flatten(1))
+        a = math.radians(shift * CELL_DEG)
+        # azimuth is measured from +y toward +x (SPEC §2.1): a positive turn maps (x, y) -> (x cos + y sin, y cos - x sin)
+        el0, az0 = dir_to_elaz(d0)
+        el1, az1 = dir_to_elaz(d1)
+        assert float(el1) == pytest.approx(float(el0), abs=1e-4)
+        diff = math.remainder(float(az1 - az0) - a, 2 * math.pi)
+        assert abs(diff) < 1e-4 or float(el0) > math.radians(89.99)
+
+    @pytest.mark.parametrize("i", range(8))
+    def test_wrap_at_180(self, i):
+        """Mass split over cells (i, 0) and (i, 31) points at az = +-180 deg, not 0."""
+        p = torch.zeros(1, N_CLASSES)
+        p[0, 32 * i + 0] = 0.5
+        p[0, 32 * i + 31] = 0.5
+        _, az = dir_to_elaz(mean_sun_direction(p))
+        assert abs(math.degrees(float(az))) == pytest.approx(180.0, abs=1e-3)
+
+    def test_hedges_between_distant_modes(self):
+        """Two equal modes 90 degrees apart in azimuth in the bottom band: the estimate lies midway between them
+        (equally far from each, within 45 degrees), where refine_sun commits to one of them."""
+        p = torch.zeros(1, N_CLASSES)
+        a, b = 7 * 32 + 8, 7 * 32 + 16  # bottom band, azimuth centres 90 degrees apart
+        p[0, a] = 0.5
+        p[0, b] = 0.5
+        ca, cb = (elaz_to_dir(*cell_to_elaz(torch.tensor(k))) for k in (a, b))
+        d = mean_sun_direction(p)[0]
+        ang = lambda u, v: math.degrees(math.acos(float((u @ v).clamp(-1, 1))))  # noqa: E731
+        assert ang(d, ca) == pytest.approx(ang(d, cb), abs=1e-4)
+        assert 40.0 < ang(d, ca) < 45.0
+        r = refine_sun(p)[0][0]
+        assert min(ang(r, ca), ang(r, cb)) < 1e-3
+
+    def test_cancelling_mass_falls_back_to_refine(self):
+        """Opposite cells of equal weight cancel horizontally but not vertically (the grid is the upper hemisphere);
+        only an all-zero distribution has no mean: then it is refine_sun's answer, finite."""
+        z = torch.zeros(2, N_CLASSES)
+        d = mean_sun_direction(z)
+        assert torch.isfinite(d).all()
+        torch.testing.assert_close(d, refine_sun(z)[0])
