@@ -91,7 +91,9 @@ class SunCandidate(BaseModel):
 
 
 class SunOut(BaseModel):
-    azimuth_deg: float = Field(description="Refined below the 11.25° cell size, in (−180, 180].")
+    azimuth_deg: float = Field(description="In (−180, 180]: the direction of the probability-weighted mean of the "
+                                           "256 cell centres (continuous, below the 11.25° cell size; between the "
+                                           "candidates when top_k is spread).")
     elevation_deg: float
     direction: list[float] = Field(description="Unit vector toward the sun, lighting frame (SPEC §2.3).")
     top_k: list[SunCandidate] = Field(description="Most probable cells of the 8×32 grid (cell centres).")
