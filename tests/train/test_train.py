@@ -107,15 +107,29 @@ def test_torchrun_two_processes(fake, tmp_path):
     assert log[-1]["step"] == 2
 
 
-def test_time_budget_cuts_steps(fake, home):
+class _FakeClock:
+    """time.time() for the training loop that advances a fixed 250 ms per call: step times independent of load."""
+
+    def __init__(self) -> None:
+        self.t = 1.0e9
+
+    def time(self) -> float:
+        self.t += 0.25
+        return self.t
+
+
+def test_time_budget_cuts_steps(fake, home, monkeypatch):
     """--max-minutes shortens the run to fit the budget and the schedule still ends at its final learning rate."""
+    import model.train.loop as loop
+
+    monkeypatch.setattr(loop, "time", _FakeClock())  # the budget is in the loop's clock, not the machine's load
     assert train_main(["stage1", "--run", "budget", "--preset", "tiny", "--data", str(fake), "--batch", "2",
                        "--steps", "100000", "--max-minutes", "0.2"]) == 0
     run = home / "runs" / "budget"
     log = [json.loads(x) for x in (run / "stage1.jsonl").read_text().splitlines()]
     m = LightingModel.load(run / "model.pt")
     steps = m.meta["stages"]["stage1"]["steps"]
-    # the cut happens after 10 timed steps; a 12 s budget leaves room for more on a loaded machine, so the
-    # schedule really is re-planned (a cut at step 10 itself would end the run before the lr could decay)
-    assert 10 < steps < 100000 and log[-1]["step"] == steps
+    # the cut happens after 10 timed steps; at a few fake 250 ms calls per step the 12 s budget fits more steps than
+    # 10, so the schedule really is re-planned (a cut at step 10 itself would end before the lr could decay)
+    assert 10 < steps < 1000 and log[-1]["step"] == steps
     assert log[-1]["lr"] == pytest.approx(2e-4 * 0.05, rel=1e-6)
