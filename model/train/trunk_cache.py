@@ -22,6 +22,7 @@ import hashlib
 import json
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Callable
 
 import numpy as np
 import torch
@@ -116,6 +117,15 @@ class TrunkCache:
 
 
 @torch.no_grad()
+def _rows(bb, data: PackedDataset, variants: list[Variant], idx: np.ndarray) -> np.ndarray:
+    """The cache rows (len(idx), V, L) float16 of samples ``idx``: each variant's trunk features, flattened."""
+    bb.eval()
+    image = torch.from_numpy(np.ascontiguousarray(data.image[idx])).permute(0, 3, 1, 2).float() / 255.0
+    out = [torch.cat([f.flatten(1) for f in bb.features(_variant_images(image, idx, v))], 1) for v in variants]
+    return torch.stack(out, 1).half().numpy()
+
+
+@torch.no_grad()
 def _fill(bb, data: PackedDataset, variants: list[Variant], feat_path: Path, prog_path: Path, done: int,
           shape: tuple[int, int, int], batch: int, progress: bool) -> None:
     """Compute the trunk features of samples done..N into the memmap, recording progress after each batch."""
@@ -129,10 +139,7 @@ def _fill(bb, data: PackedDataset, variants: list[Variant], feat_path: Path, pro
         bar = tqdm(total=N, initial=done, desc="trunk cache", unit="sample")
     for s in range(done, N, batch):
         idx = np.arange(s, min(N, s + batch))
-        image = torch.from_numpy(np.ascontiguousarray(data.image[idx])).permute(0, 3, 1, 2).float() / 255.0
-        for j, v in enumerate(variants):
-            fs = bb.features(_variant_images(image, idx, v))
-            feats[idx, j] = torch.cat([f.flatten(1) for f in fs], 1).half().numpy()
+        feats[idx] = _rows(bb, data, variants, idx)
         feats.flush()
         prog_path.write_text(json.dumps({"done": int(idx[-1]) + 1, "n": N}))
         if bar is not None:
@@ -142,12 +149,24 @@ def _fill(bb, data: PackedDataset, variants: list[Variant], feat_path: Path, pro
     del feats
 
 
-def _reuse_prefix(root: Path, ident: dict, shape: tuple[int, int, int]) -> int:
-    """Start a new cache from a finished sibling whose samples are a prefix of ours (same trunk and variants):
-    a grown dataset then only computes its new samples. Returns how many rows were copied."""
-    best, best_n = None, 0
-    for other in root.parent.glob("trunk_*"):
-        if other == root or not (other / "meta.json").exists() or not (other / "progress.json").exists():
+def _prefix_candidates(root: Path, data_dir: Path | None) -> list[Path]:
+    """Trunk caches that may hold a prefix of ours: those beside it, and with ``data_dir`` those of the other
+    datasets in it (``data_dir/*/.packed/trunk_*``: e.g. a dataset of symlinks to a growing one's samples)."""
+    found = set(root.parent.glob("trunk_*"))
+    if data_dir is not None:
+        found |= set(data_dir.glob("*/.packed/trunk_*"))
+    return sorted(p for p in found if p.resolve() != root.resolve())
+
+
+def _reuse_prefix(root: Path, ident: dict, shape: tuple[int, int, int],
+                  rows: Callable[[np.ndarray], np.ndarray], data_dir: Path | None = None) -> int:
+    """Start a new cache from a finished one whose samples are a prefix of ours (same trunk and variants):
+    a grown dataset then only computes its new samples. Names alone do not prove the samples are the same, so the
+    first and last copied rows are recomputed with ``rows(idx) -> (len(idx), V, L)`` and must match. Returns how
+    many rows were copied."""
+    ranked = []
+    for other in _prefix_candidates(root, data_dir):
+        if not (other / "meta.json").exists() or not (other / "progress.json").exists():
             continue
         try:
             o = json.loads((other / "meta.json").read_text())
@@ -156,22 +175,26 @@ def _reuse_prefix(root: Path, ident: dict, shape: tuple[int, int, int]) -> int:
             continue
         n = len(o.get("names", []))
         if (o.get("trunk") == ident["trunk"] and o.get("variants") == ident["variants"] and o_done == n
-                and best_n < n <= shape[0] and o["names"] == ident["names"][:n]):
-            best, best_n = other, n
-    if best is None:
-        return 0
-    src = np.load(best / "features.npy", mmap_mode="r")
-    if tuple(src.shape[1:]) != tuple(shape[1:]):
-        return 0
-    dst = np.lib.format.open_memmap(root / "features.npy", mode="w+", dtype=np.float16, shape=shape)
-    for s in range(0, best_n, 64):
-        e = min(best_n, s + 64)
-        dst[s:e] = src[s:e]
-    dst.flush()
-    del dst
-    (root / "progress.json").write_text(json.dumps({"done": best_n, "n": shape[0]}))
-    (root / "meta.json").write_text(json.dumps({**ident, "copied_from": best.name, "copied": best_n}))
-    return best_n
+                and 0 < n <= shape[0] and o["names"] == ident["names"][:n]):
+            ranked.append((n, other))
+    for best_n, best in sorted(ranked, key=lambda t: -t[0]):
+        src = np.load(best / "features.npy", mmap_mode="r")
+        if tuple(src.shape[1:]) != tuple(shape[1:]):
+            continue
+        probe = np.unique([0, best_n - 1])
+        if not np.allclose(rows(probe).astype(np.float32), np.asarray(src[probe]).astype(np.float32),
+                           atol=2e-3, rtol=1e-2):
+            continue  # same names, other photos (or another trunk build): not ours
+        dst = np.lib.format.open_memmap(root / "features.npy", mode="w+", dtype=np.float16, shape=shape)
+        for s in range(0, best_n, 64):
+            e = min(best_n, s + 64)
+            dst[s:e] = src[s:e]
+        dst.flush()
+        del dst
+        (root / "progress.json").write_text(json.dumps({"done": best_n, "n": shape[0]}))
+        (root / "meta.json").write_text(json.dumps({**ident, "copied_from": str(best), "copied": best_n}))
+        return best_n
+    return 0
 
 
 @torch.no_grad()
@@ -191,7 +214,8 @@ def build_trunk_cache(m: LightingModel, data: PackedDataset, variants: list[Vari
     (root / "meta.json").write_text(json.dumps(ident))
     done = json.loads(prog_path.read_text())["done"] if prog_path.exists() and feat_path.exists() else 0
     if done == 0:
-        done = _reuse_prefix(root, ident, (N, V, L))
+        data_dir = Path(data.root).resolve().parent if cache_root is None else None  # default cache place only
+        done = _reuse_prefix(root, ident, (N, V, L), lambda idx: _rows(bb, data, variants, idx), data_dir)
     if done < N:
         _fill(bb, data, variants, feat_path, prog_path, done, (N, V, L), batch, progress)
     codes_path = root / "codes.pt"

@@ -4,8 +4,11 @@ from __future__ import annotations
 
 import json
 import math
+import shutil
+from pathlib import Path
 
 import numpy as np
+from PIL import Image
 import pytest
 import torch
 
@@ -185,7 +188,7 @@ def test_trunk_cache_grown_dataset_reuses_its_prefix(fake, tmp_path):
     assert grown.path != small.path
     prog = json.loads((grown.path / "progress.json").read_text())
     meta = json.loads((grown.path / "meta.json").read_text())
-    assert prog["done"] == len(full) and meta.get("copied_from") == small.path.name
+    assert prog["done"] == len(full) and Path(meta.get("copied_from", "")).name == small.path.name
     assert meta["copied"] == len(full) - 2
     fresh = build_trunk_cache(m, full, variants, sky_clip=50.0, cache_root=tmp_path / "other", progress=False)
     a, b = np.asarray(grown.features), np.asarray(fresh.features)
@@ -226,3 +229,37 @@ class TestExpectedDirectionLoss:
         expected_direction_loss(logits, d, torch.tensor([True])).backward()
         true_cell = int(sun_class(d, torch.tensor([True])))
         assert logits.grad[0, true_cell] < 0  # raising the true cell's logit lowers the loss
+
+
+@pytest.mark.slow
+def test_trunk_cache_prefix_from_another_dataset_of_the_same_samples(fake, tmp_path):
+    """Datasets of symlinks to one store's samples (train_s3 ⊂ train_s4) share the cache work: the grown one copies
+    the smaller one's rows from that dataset's .packed folder; a dataset with the same sample names but other photos
+    is refused by recomputing the first and last rows."""
+    m = LightingModel.build("tiny", estimator={"backbone": "effnet_lite0"})
+    variants = [Variant(False, None), Variant(True, 0)]
+    names = sorted(p.name for p in fake.iterdir() if (p / "meta.json").exists())
+    data_dir = tmp_path / "data"
+    for ds, keep in (("small", names[:-2]), ("grown", names)):
+        (data_dir / ds).mkdir(parents=True)
+        for n in keep:
+            (data_dir / ds / n).symlink_to(fake / n)
+    other = data_dir / "other"  # the same names, different photos
+    shutil.copytree(fake, other, ignore=shutil.ignore_patterns(".packed"))
+    for n in names:
+        img = np.asarray(Image.open(other / n / "image.png"))
+        Image.fromarray(255 - img).save(other / n / "image.png")
+
+    small = build_trunk_cache(m, pack(data_dir / "small", progress=False), variants, sky_clip=50.0, progress=False)
+    grown = build_trunk_cache(m, pack(data_dir / "grown", progress=False), variants, sky_clip=50.0, progress=False)
+    meta = json.loads((grown.path / "meta.json").read_text())
+    assert grown.path.parent == data_dir / "grown" / ".packed"
+    assert Path(meta["copied_from"]) == small.path and meta["copied"] == len(names) - 2
+    a = np.asarray(grown.features)[: len(names) - 2].astype(np.float32)
+    assert np.array_equal(a, np.asarray(small.features).astype(np.float32))
+
+    odata = pack(other, progress=False)
+    o = build_trunk_cache(m, odata, variants, sky_clip=50.0, progress=False)
+    assert "copied_from" not in json.loads((o.path / "meta.json").read_text())
+    fresh = np.asarray(o.features).astype(np.float32)
+    assert not np.allclose(fresh, np.asarray(grown.features).astype(np.float32), atol=2e-3, rtol=1e-2)
