@@ -107,18 +107,20 @@ def cmd_stage1(args, m: LightingModel, run: Path) -> None:
     _save_run_model(m, run, "stage1", summary, {**extra, "done": True})
 
 
-def _codes(m: LightingModel, run: Path, data, stage: str) -> dict:
-    """Code labels for ``data``, cached per (stage weights, dataset)."""
+def _codes(m: LightingModel, run: Path, data, stage: str, local: bool = True) -> dict:
+    """Code labels for ``data``, cached per (stage weights, dataset); without ``local`` only z_sky and z_sun
+    (the global stages: z_local of every probe is most of the cost)."""
     key = f"{data.names[0]}-{data.names[-1]}-{len(data)}"
     path = run / f"codes_{key}.pt"
     stamp = json.dumps(m.meta.get("stages", {}).get(stage, {}).get("steps"))
+    want_local = local and "stage2" in m.meta.get("stages", {})
     if path.exists():
         c = torch.load(path, weights_only=True)
-        if c.get("stamp") == stamp and (stage == "stage1" or "z_local" in c):
+        if c.get("stamp") == stamp and (not want_local or "z_local" in c):
             return c
     sky_clip = m.meta.get("stages", {}).get("stage1", {}).get("config", {}).get("sky_clip", 50.0)
     c = S.extract_global_codes(m, data, sky_clip=sky_clip)
-    if "stage2" in m.meta.get("stages", {}):
+    if want_local:
         local_clip = m.meta["stages"]["stage2"].get("config", {}).get("local_clip", 4.0)
         c["z_local"] = S.extract_local_codes(m, data, local_clip=local_clip)
     c["stamp"] = stamp
@@ -200,7 +202,7 @@ def cmd_stage3g(args, m: LightingModel, run: Path, heads_only: bool = False, par
         raise SystemExit(f"{stage} needs a frozen pretrained trunk (--backbone effnet_lite0 with freeze_backbone)")
     cfg = stage_config(stage, **_overrides(args))
     data = pack(Path(args.data))
-    codes = _codes(m, run, data, "stage2") if part == "global" else None
+    codes = _codes(m, run, data, "stage2", local=False) if part == "global" else None
     sky_clip = m.meta["stages"]["stage1"].get("config", {}).get("sky_clip", 50.0)
     variants = default_variants(cfg.n_shift)
     t0 = time.time()
