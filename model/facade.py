@@ -27,7 +27,7 @@ from model.nets import build_networks
 
 __all__ = ["LightingModel", "ImageFeatures", "GlobalLighting", "LocalLighting", "DomeParts", "DEFAULT_WEIGHTS",
            "ESTIMATOR_PARTS", "DECODER_PARTS", "ENCODER_PARTS", "map_patches", "classify_patches",
-           "prepare_pixels", "empty_local"]
+           "prepare_pixels", "empty_local", "sun_fields"]
 
 DEFAULT_WEIGHTS = Path(__file__).parent / "weights" / "urbanlight-small.pt"
 ENCODER_PARTS = ("sky_encoder", "sun_encoder", "local_encoder")
@@ -226,12 +226,8 @@ class LightingModel(nn.Module):
         """Codes, sun distribution and sun direction (cached on ``f``)."""
         if f.global_ is None:
             z_sky, z_sun, logits = self.estimator.global_codes(f.F_global)
-            probs = torch.softmax(logits.float(), dim=1)
-            d = mean_sun_direction(probs)
-            el, az = dir_to_elaz(d)
-            no_sun = probs[:, NO_SUN]
-            f.global_ = GlobalLighting(z_sky=z_sky.float(), z_sun=z_sun.float(), sun_probs=probs, no_sun_prob=no_sun,
-                                       has_sun=no_sun < NO_SUN_THRESHOLD, sun_dir=d, sun_el=el, sun_az=az)
+            f.global_ = GlobalLighting(z_sky=z_sky.float(), z_sun=z_sun.float(),
+                                       **sun_fields(torch.softmax(logits.float(), dim=1)))
         return f.global_
 
     @torch.no_grad()
@@ -359,6 +355,16 @@ def prepare_pixels(xy_net: Tensor, B: int, device) -> Tensor:
         xy_net = xy_net[None].expand(B, -1, -1)
     check_shape(xy_net, [B, "N", 2], "xy_net")
     return _finite(xy_net.to(device, torch.float32), "xy_net")
+
+
+def sun_fields(probs: Tensor) -> dict[str, Tensor]:
+    """GlobalLighting's sun fields from a sun distribution (B, 257): the probabilities, the no-sun verdict and the
+    direction (:func:`model.lighting.sun.mean_sun_direction`) with its elevation and azimuth."""
+    d = mean_sun_direction(probs)
+    el, az = dir_to_elaz(d)
+    no_sun = probs[:, NO_SUN]
+    return {"sun_probs": probs, "no_sun_prob": no_sun, "has_sun": no_sun < NO_SUN_THRESHOLD, "sun_dir": d,
+            "sun_el": el, "sun_az": az}
 
 
 def empty_local(xy_net: Tensor) -> LocalLighting:

@@ -15,6 +15,7 @@ input_size            160x120 for the backbone           320x240                
 visibility            windows, proxy IN statistics       windows, ~exact stats   full map (exact)
 local_decoder         SH head + D_sil (else renderer)    renderer                renderer
 precision             auto                               auto                    auto
+sun_mirror            no                                 no                      yes (2nd backbone pass)
 ====================  =================================  ======================  ===================
 
 ``precision="auto"`` is bf16 autocast only where :func:`model.runtime.choose_precision` finds it fast (AMX-BF16
@@ -46,10 +47,10 @@ from torch import Tensor
 from model.config import F_GLOBAL_H, F_GLOBAL_W, IMAGE_H, IMAGE_W
 from model.errors import CheckpointError, InputError, check_shape
 from model.facade import (DomeParts, GlobalLighting, ImageFeatures, LightingModel, LocalLighting, classify_patches,
-                          empty_local, map_patches, prepare_pixels)
+                          empty_local, map_patches, prepare_pixels, sun_fields)
 from model.lighting.compose import compose_local, pad_dome
 from model.lighting.sh_order import eval_sh_grid
-from model.lighting.sun import cos_mask
+from model.lighting.sun import cos_mask, mirror_sun_probs
 from model.lighting.tonemap import inverse_tonemap, tonemap
 from model.nets.estimator_net import gather_patches
 from model.nets.fast_vis import FastVisibility
@@ -102,6 +103,11 @@ class QualityMode:
     """Wrap the backbone, hourglass, renderer and silhouette decoder in torch.compile (eager if it fails)."""
     channels_last: bool = False
     """Feed the convolutions channels-last tensors (measured slower on AVX-512-only CPUs; for AMX machines)."""
+    sun_mirror: bool = False
+    """Average the sun distribution with that of the left-right mirrored photo (mirrored back: az -> -az), a
+    second backbone pass for the global estimate. The codes, visibility and local panoramas stay those of the photo
+    itself. Measured on a validation split of training scenes (300 photos, v4 heads): sun E_ang mean 33.5 -> 32.4
+    degrees; the visibility map gained nothing from the same averaging (probe accuracy unchanged)."""
 
     def __post_init__(self) -> None:
         choose_precision(self.precision)  # validates
@@ -131,9 +137,10 @@ MODES: dict[str, QualityMode] = {
                     "(within 2e-3 of the full map). Nearly the accuracy of best at a lower cost.",
         visibility="pixels"),
     "best": QualityMode(
-        "best", "The shipped weights exactly as trained: full resolution, the full visibility map, the full "
-                "renderer, fp32 (bf16 on AMX CPUs).",
-        visibility="map"),
+        "best", "Full resolution, the full visibility map, the full renderer, fp32 (bf16 on AMX CPUs), and the sun "
+                "distribution averaged with the mirrored photo's (a second backbone pass; about 1 degree less sun "
+                "error).",
+        visibility="map", sun_mirror=True),
 }
 """The built-in modes, cheapest first."""
 DEFAULT_MODE = "balanced"
@@ -277,7 +284,8 @@ class ModeRunner:
     def identity(self) -> dict:
         out = dict(self.model.identity)
         out.update(quality=self.mode.name, precision=self.precision, local_decoder=self.local_decoder,
-                   visibility=self.mode.visibility, input_size=list(self.mode.input_size), compiled=self.compiled)
+                   visibility=self.mode.visibility, input_size=list(self.mode.input_size), compiled=self.compiled,
+                   sun_mirror=self.mode.sun_mirror)
         if self.sh_info is not None:
             out["sh_addon_sha256"] = self.sh_info["sha256"]
         if self.note:
@@ -301,6 +309,10 @@ class ModeRunner:
         if not torch.isfinite(image).all():
             raise InputError("image: contains NaN or infinite values")
         image = image.clamp(0.0, 1.0)
+        return ImageFeatures(image=image, F_global=self._features(image))
+
+    def _features(self, image: Tensor) -> Tensor:
+        """F_global (B, C, 30, 40) of photos (B, 3, 240, 320) in [0, 1], the backbone at the mode's input size."""
         x = image
         if tuple(self.mode.input_size) != (IMAGE_H, IMAGE_W):
             x = F.interpolate(x, size=self.mode.input_size, mode="bilinear", align_corners=False, antialias=True)
@@ -308,12 +320,18 @@ class ModeRunner:
             F_global = self._backbone(self._cl(x))
         if tuple(F_global.shape[-2:]) != (F_GLOBAL_H, F_GLOBAL_W):
             F_global = F.interpolate(F_global, size=(F_GLOBAL_H, F_GLOBAL_W), mode="bilinear", align_corners=False)
-        return ImageFeatures(image=image, F_global=F_global)
+        return F_global
 
     @torch.no_grad()
     def global_lighting(self, f: ImageFeatures) -> GlobalLighting:
-        """Codes, sun distribution and direction (the facade's, under the mode's precision; cached on ``f``)."""
+        """Codes, sun distribution and direction (the facade's, under the mode's precision; cached on ``f``); with
+        ``sun_mirror`` the sun distribution is the mean of the photo's and the mirrored photo's (mirrored back)."""
         with self._ctx():
+            if f.global_ is None and self.mode.sun_mirror:
+                g = self.model.global_lighting(f)
+                F_mirror = self._features(f.image.flip(-1))
+                p_mirror = torch.softmax(self.model.estimator.sun_position_head(F_mirror).float(), dim=1)
+                f.global_ = dataclasses.replace(g, **sun_fields(0.5 * (g.sun_probs + mirror_sun_probs(p_mirror))))
             return self.model.global_lighting(f)
 
     @torch.no_grad()

@@ -60,6 +60,8 @@ class ModelIdentity(BaseModel):
     visibility: str | None = Field(None, description="Sun visibility at pixels: 'map' (full map), 'pixels' or "
                                                      "'pixels_proxy' (windows around the pixels).")
     input_size: list[int] | None = Field(None, description="[H, W] the photo was resized to for the backbone.")
+    sun_mirror: bool | None = Field(None, description="Whether the sun distribution was averaged with the mirrored "
+                                                      "photo's (a second backbone pass; the best mode).")
     note: str | None = Field(None, description="A fallback the mode took (e.g. the SH add-on is not installed).")
 
 
@@ -239,6 +241,7 @@ class QualityModeInfo(BaseModel):
     input_size: list[int]
     compile: bool
     channels_last: bool
+    sun_mirror: bool = Field(False, description="The sun distribution averaged with the mirrored photo's.")
     note: str | None = None
 
 

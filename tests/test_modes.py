@@ -48,7 +48,8 @@ class TestModes:
         assert runner.parameters is not None and runner.preset == "tiny"  # delegated to the model
 
     def test_best_is_the_facade(self, tiny_model, tiny_image, ref):
-        r = ModeRunner.create(tiny_model, "best")
+        """best without its mirror averaging of the sun is exactly the facade."""
+        r = ModeRunner(tiny_model, dataclasses.replace(MODES["best"], sun_mirror=False))
         if r.precision != "fp32":
             pytest.skip("bf16 machine")
         out = r.estimate(tiny_image, XY)
@@ -60,7 +61,7 @@ class TestModes:
     def test_render_batches_equal_one_call(self, tiny_model, tiny_image):
         g = torch.Generator().manual_seed(5)
         xy = torch.rand(RENDER_BATCH * 2 + 1, 2, generator=g) * torch.tensor([319.0, 239.0])
-        r = ModeRunner(tiny_model, dataclasses.replace(MODES["best"], precision="fp32"))
+        r = ModeRunner(tiny_model, dataclasses.replace(MODES["best"], precision="fp32", sun_mirror=False))
         P, P_ref = r.estimate(tiny_image, xy)["P_local"], tiny_model.estimate(tiny_image, xy)["P_local"]
         torch.testing.assert_close(P, P_ref, rtol=1e-4, atol=1e-4)
 
@@ -126,3 +127,40 @@ class TestCompileFallback:
         r = ModeRunner(tiny_model, dataclasses.replace(MODES["best"], compile=True))
         out = r.estimate(torch.rand(1, 3, 240, 320), XY[:3])
         assert torch.isfinite(out["P_local"]).all() and r.identity["compiled"]["failed"]
+
+
+class TestSunMirror:
+    """best averages the sun distribution with the mirrored photo's, mirrored back."""
+
+    def test_is_the_mean_with_the_mirrored_photo(self, tiny_model, tiny_image):
+        assert MODES["best"].sun_mirror and not MODES["balanced"].sun_mirror and not MODES["fast"].sun_mirror
+        r = ModeRunner(tiny_model, dataclasses.replace(MODES["best"], precision="fp32"))
+        g = r.global_lighting(r.encode(tiny_image))
+        plain = tiny_model.global_lighting(tiny_model.encode(tiny_image))
+        flipped = tiny_model.global_lighting(tiny_model.encode(tiny_image.flip(-1))).sun_probs
+        # mirror back by hand: column j of each elevation band <- column 31 - j
+        back = torch.cat([flipped[:, :256].view(-1, 8, 32).flip(-1).reshape(-1, 256), flipped[:, 256:]], 1)
+        torch.testing.assert_close(g.sun_probs, 0.5 * (plain.sun_probs + back), rtol=1e-5, atol=1e-6)
+        torch.testing.assert_close(g.z_sky, plain.z_sky)  # codes are the photo's own
+        torch.testing.assert_close(g.z_sun, plain.z_sun)
+        torch.testing.assert_close(g.sun_probs.sum(1), torch.ones(g.sun_probs.shape[0]))
+        assert torch.equal(g.has_sun, g.no_sun_prob < 0.5)
+
+    def test_mirror_equivariant(self, tiny_model, tiny_image):
+        """The mirrored photo gets the mirrored sun: same elevation, negated azimuth (the plain path has no such
+        guarantee)."""
+        r = ModeRunner(tiny_model, dataclasses.replace(MODES["best"], precision="fp32"))
+        a = r.global_lighting(r.encode(tiny_image))
+        b = r.global_lighting(r.encode(tiny_image.flip(-1)))
+        torch.testing.assert_close(b.sun_el, a.sun_el, rtol=0, atol=1e-5)
+        torch.testing.assert_close(b.sun_dir * torch.tensor([-1.0, 1.0, 1.0]), a.sun_dir, rtol=0, atol=1e-5)
+        torch.testing.assert_close(b.no_sun_prob, a.no_sun_prob, rtol=0, atol=1e-6)
+
+    def test_cached_and_second_pass_only_once(self, tiny_model, tiny_image):
+        r = ModeRunner(tiny_model, dataclasses.replace(MODES["best"], precision="fp32"))
+        f = r.encode(tiny_image[:1])
+        calls = []
+        orig = r._features
+        r._features = lambda x: calls.append(1) or orig(x)
+        g = r.global_lighting(f)
+        assert r.global_lighting(f) is g and len(calls) == 1

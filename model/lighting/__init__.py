@@ -20,6 +20,7 @@ from model.lighting.sun import (
     cos_mask,
     elaz_to_cell,
     mean_sun_direction,
+    mirror_sun_probs,
     refine_sun,
     splat_sun,
     sun_mask,
@@ -30,5 +31,5 @@ __all__ = [
     "DOME_H", "PANO_H", "PANO_W", "NO_SUN", "N_CELLS", "SUN_COLS", "SUN_ROWS", "H_MAX", "MU", "T_MAX",
     "elaz_to_dir", "dir_to_elaz", "wrap_azimuth", "pixel_elaz", "pano_directions", "solid_angle",
     "dir_to_pixel", "roll_azimuth", "cell_to_elaz", "elaz_to_cell", "sun_mask", "cos_mask", "refine_sun",
-    "mean_sun_direction", "splat_sun", "tonemap", "inverse_tonemap", "display_tonemap",
+    "mean_sun_direction", "mirror_sun_probs", "splat_sun", "tonemap", "inverse_tonemap", "display_tonemap",
 ]

@@ -11,7 +11,7 @@ from model.lighting.frame import dir_to_elaz, elaz_to_dir
 from model.lighting.panorama import DOME_H, PANO_H, PANO_W, dir_to_pixel, pano_directions, solid_angle
 
 __all__ = ["SUN_ROWS", "SUN_COLS", "N_CELLS", "NO_SUN", "N_CLASSES", "cell_to_elaz", "elaz_to_cell",
-           "sun_class", "sun_mask", "cos_mask", "refine_sun", "mean_sun_direction", "top_k_cells", "splat_sun"]
+           "sun_class", "sun_mask", "cos_mask", "refine_sun", "mean_sun_direction", "mirror_sun_probs", "top_k_cells", "splat_sun"]
 
 SUN_ROWS = 8
 """Elevation bands of the coarse grid (band 0 at the zenith), 11.25 degrees each."""
@@ -157,6 +157,16 @@ def mean_sun_direction(probs: Tensor) -> Tensor:
     n = torch.linalg.vector_norm(d, dim=-1, keepdim=True)
     ok = n > 1e-6 * p.clamp_min(0).sum(1, keepdim=True).clamp_min(1e-30)
     return torch.where(ok, d / n.clamp_min(1e-30), refine_sun(probs)[0])
+
+
+def mirror_sun_probs(probs: Tensor) -> Tensor:
+    """The sun distribution (B, 257) of the left-right mirrored photo: azimuth az -> -az, i.e. cell column
+    j -> 31 - j in every elevation band (cell centres sit at (j + 0.5) * 11.25 - 180 degrees); no-sun unchanged.
+    An involution."""
+    if probs.shape[-1] != N_CLASSES:
+        raise ValueError(f"probs: expected (B, {N_CLASSES}), got {tuple(probs.shape)}")
+    cells = probs[..., :N_CELLS].reshape(*probs.shape[:-1], SUN_ROWS, SUN_COLS).flip(-1)
+    return torch.cat([cells.flatten(-2), probs[..., N_CELLS:]], -1)
 
 
 def top_k_cells(probs: Tensor, k: int = 3) -> tuple[Tensor, Tensor, Tensor]:

@@ -12,7 +12,7 @@ from hypothesis import strategies as st
 from model.lighting.frame import dir_to_elaz, elaz_to_dir
 from model.lighting.panorama import DOME_H, PANO_H, PANO_W, dir_to_pixel, pano_directions, pixel_elaz, solid_angle
 from model.lighting.sun import N_CELLS, N_CLASSES, NO_SUN, SUN_COLS, SUN_ROWS, cell_to_elaz, cos_mask, elaz_to_cell, \
-    mean_sun_direction, refine_sun, splat_sun, sun_class, sun_mask, top_k_cells
+    mean_sun_direction, mirror_sun_probs, refine_sun, splat_sun, sun_class, sun_mask, top_k_cells
 
 CELL_DEG = 11.25
 HALF_CELL_DEG = 5.625
@@ -540,3 +540,24 @@ class TestMeanSunDirection:
         d = mean_sun_direction(z)
         assert torch.isfinite(d).all()
         torch.testing.assert_close(d, refine_sun(z)[0])
+
+
+
+class TestMirrorSunProbs:
+    def test_involution_and_mass(self):
+        p = torch.rand(3, N_CLASSES, generator=torch.Generator().manual_seed(8))
+        torch.testing.assert_close(mirror_sun_probs(mirror_sun_probs(p)), p)
+        torch.testing.assert_close(mirror_sun_probs(p).sum(1), p.sum(1))
+        torch.testing.assert_close(mirror_sun_probs(p)[:, NO_SUN], p[:, NO_SUN])
+
+    @pytest.mark.parametrize("k", [0, 15, 16, 31, 100, 255])
+    def test_cell_maps_to_mirrored_direction(self, k):
+        """A one-hot at cell k goes to the cell whose centre is k's centre with x -> -x (az -> -az)."""
+        q = mirror_sun_probs(_one_hot([k]))
+        (k2,) = q[0, :N_CELLS].nonzero()[0].tolist()
+        c = elaz_to_dir(*cell_to_elaz(torch.tensor([k, k2])))
+        torch.testing.assert_close(c[1], c[0] * torch.tensor([-1.0, 1.0, 1.0]), atol=1e-6, rtol=0)
+
+    def test_exception(self):
+        with pytest.raises(ValueError, match="probs"):
+            mirror_sun_probs(torch.rand(2, N_CELLS))
