@@ -11,7 +11,8 @@ from model.lighting.frame import dir_to_elaz, elaz_to_dir
 from model.lighting.panorama import DOME_H, PANO_H, PANO_W, dir_to_pixel, pano_directions, solid_angle
 
 __all__ = ["SUN_ROWS", "SUN_COLS", "N_CELLS", "NO_SUN", "N_CLASSES", "cell_to_elaz", "elaz_to_cell",
-           "sun_class", "sun_mask", "cos_mask", "refine_sun", "mean_sun_direction", "mirror_sun_probs", "top_k_cells", "splat_sun"]
+           "cell_directions", "sun_class", "sun_mask", "cos_mask", "refine_sun", "mean_sun_direction",
+           "mirror_sun_probs", "top_k_cells", "splat_sun"]
 
 SUN_ROWS = 8
 """Elevation bands of the coarse grid (band 0 at the zenith), 11.25 degrees each."""
@@ -38,6 +39,12 @@ def cell_to_elaz(idx: Tensor) -> tuple[Tensor, Tensor]:
     el = math.pi / 2 - (i.to(torch.float64) + 0.5) * _CELL
     az = (j.to(torch.float64) + 0.5) * _CELL - math.pi
     return el.float(), az.float()
+
+
+def cell_directions(device=None) -> Tensor:
+    """Unit directions (256, 3) float32 of the cell centres, in class order."""
+    el, az = cell_to_elaz(torch.arange(N_CELLS, device=device))
+    return elaz_to_dir(el, az).to(torch.float32)
 
 
 def elaz_to_cell(el: Tensor, az: Tensor) -> Tensor:
@@ -149,14 +156,14 @@ def mean_sun_direction(probs: Tensor) -> Tensor:
     neighbourhood. Where the weights are all zero, or cancel to a vector shorter than 1e-6, it falls back to
     :func:`refine_sun`.
     """
-    p = probs[:, :N_CELLS].to(torch.float32)
+    p = probs[:, :N_CELLS].to(torch.float32).clamp_min(0)
     if p.shape[1] != N_CELLS:
         raise ValueError(f"probs: expected (B, {N_CELLS}) or (B, {N_CLASSES}), got {tuple(probs.shape)}")
-    el, az = cell_to_elaz(torch.arange(N_CELLS, device=p.device))
-    d = p.clamp_min(0) @ elaz_to_dir(el, az).to(torch.float32)
+    d = p @ cell_directions(p.device)
     n = torch.linalg.vector_norm(d, dim=-1, keepdim=True)
-    ok = n > 1e-6 * p.clamp_min(0).sum(1, keepdim=True).clamp_min(1e-30)
-    return torch.where(ok, d / n.clamp_min(1e-30), refine_sun(probs)[0])
+    ok = n > 1e-6 * p.sum(1, keepdim=True).clamp_min(1e-30)
+    d = d / n.clamp_min(1e-30)
+    return d if bool(ok.all()) else torch.where(ok, d, refine_sun(probs)[0])
 
 
 def mirror_sun_probs(probs: Tensor) -> Tensor:

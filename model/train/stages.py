@@ -15,8 +15,7 @@ from torch import Tensor, nn
 
 from model.facade import LightingModel
 from model.lighting.panorama import PANO_W, roll_azimuth
-from model.lighting.frame import elaz_to_dir
-from model.lighting.sun import (N_CELLS, NO_SUN, cell_to_elaz, cos_mask, mean_sun_direction, sun_class,
+from model.lighting.sun import (N_CELLS, NO_SUN, cell_directions, cos_mask, mean_sun_direction, sun_class,
                                sun_mask)
 from model.lighting.tonemap import inverse_tonemap, tonemap
 from model.train.augment import camera_shift, maybe_distort, rotate_dir_z
@@ -207,9 +206,7 @@ def soft_sun_targets(sun_dir: Tensor, sunny: Tensor, sigma_deg: float) -> Tensor
     hard = sun_class(sun_dir, sunny)
     if sigma_deg <= 0:
         return target.scatter_(1, hard[:, None], 1.0)
-    el, az = cell_to_elaz(torch.arange(N_CELLS, device=sun_dir.device))
-    centres = elaz_to_dir(el, az).to(torch.float32)  # (256, 3)
-    cos = (sun_dir.float() @ centres.T).clamp(-1, 1)
+    cos = (sun_dir.float() @ cell_directions(sun_dir.device).T).clamp(-1, 1)
     w = torch.exp((cos - 1) / math.radians(sigma_deg) ** 2)  # ≈ exp(-θ²/2σ²)
     w = w / w.sum(1, keepdim=True)
     target[:, :N_CELLS] = w
@@ -222,9 +219,7 @@ def soft_sun_targets(sun_dir: Tensor, sunny: Tensor, sigma_deg: float) -> Tensor
 def expected_direction_loss(logits: Tensor, sun_dir: Tensor, sunny: Tensor) -> Tensor:
     """Mean over sunny items of 1 − cos(angle) between ``sun_dir`` and the direction of the mean of the 256 cell
     centres under the softmax of the cell logits (the mean's length is ignored: only where it points counts)."""
-    el, az = cell_to_elaz(torch.arange(N_CELLS, device=logits.device))
-    centres = elaz_to_dir(el, az).to(torch.float32)
-    mean = torch.softmax(logits[:, :N_CELLS].float(), 1) @ centres
+    mean = torch.softmax(logits[:, :N_CELLS].float(), 1) @ cell_directions(logits.device)
     cos = F.cosine_similarity(mean, sun_dir.float(), dim=1)
     w = sunny.float()
     return ((1 - cos) * w).sum() / w.sum().clamp_min(1.0)

@@ -131,7 +131,6 @@ def _fill(bb, data: PackedDataset, variants: list[Variant], feat_path: Path, pro
     """Compute the trunk features of samples done..N into the memmap, recording progress after each batch."""
     N = shape[0]
     feats = np.lib.format.open_memmap(feat_path, mode="r+" if done else "w+", dtype=np.float16, shape=shape)
-    bb.eval()
     bar = None
     if progress:
         from tqdm import tqdm
