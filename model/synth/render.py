@@ -50,9 +50,11 @@ DEFAULT_BY_MACHINE = {
     # Intel AVX-512 class, measured (python -m model.synth bench, 2 cores, idle): image 16 spp + probes 32 spp
     # took 1.6 s per sample, over the <= 1.0 s budget; the render is ~90 % of it and linear in spp, so halve both.
     "avx512": Quality(8, 16, 3),
-    # AVX2-only class (the rendering notes: the same render 10-16x slower; not measured here, no such machine was
-    # lent): a quarter of the paths and one bounce fewer (depth 3 -> 2 cut the image render by 42 % on Intel).
-    "avx2": Quality(4, 8, 2),
+    # AVX2-only class, measured on a 2-core AMD EPYC (python -m model.synth bench, median of 6, idle): 8/16 spp at
+    # depth 3 took 2.64 s per sample, inside the <= 3 s budget (4/8 spp at depth 3: 1.77 s; 4/8 at depth 2: 1.35 s;
+    # 16/32 at depth 3: 4.35 s). The same settings as the Intel class keep the two classes' data alike: fewer spp
+    # would only add noise, but depth 2 drops the one indirect bounce that lights the shadows (a bias).
+    "avx2": Quality(8, 16, 3),
 }
 
 

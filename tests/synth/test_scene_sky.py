@@ -160,9 +160,10 @@ class TestQualityPresets:
         for cls in ("avx512", "avx2"):
             monkeypatch.setattr(render, "machine_class", lambda c=cls: c)
             assert render.get_quality("default") == render.DEFAULT_BY_MACHINE[cls]
-        # the slower class renders fewer paths per sample
-        a, b = render.DEFAULT_BY_MACHINE["avx512"], render.DEFAULT_BY_MACHINE["avx2"]
-        assert b.image_spp * b.max_depth < a.image_spp * a.max_depth and b.probe_spp < a.probe_spp
+        # every class keeps the indirect bounce (depth >= 3) that lights the shadows: a class may render fewer
+        # paths (noise) but never a biased image, so data from both classes can be trained on together
+        for q in render.DEFAULT_BY_MACHINE.values():
+            assert q.max_depth >= 3 and q.probe_spp >= q.image_spp
 
     def test_named_presets_and_refusal(self):
         from model.synth import render
