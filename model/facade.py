@@ -8,6 +8,7 @@ runs only for images with a sun; every pixel of a call goes through the renderer
 
 from __future__ import annotations
 
+import itertools
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -24,6 +25,7 @@ from model.lighting.panorama import DOME_H, solid_angle
 from model.lighting.sun import NO_SUN, cos_mask, mean_sun_direction, sun_mask, top_k_cells
 from model.lighting.tonemap import inverse_tonemap
 from model.nets import build_networks
+from model.nets.fold import count_batchnorm, fold_batchnorm
 
 __all__ = ["LightingModel", "ImageFeatures", "GlobalLighting", "LocalLighting", "DomeParts", "DEFAULT_WEIGHTS",
            "ESTIMATOR_PARTS", "DECODER_PARTS", "ENCODER_PARTS", "map_patches", "classify_patches",
@@ -125,6 +127,7 @@ class LightingModel(nn.Module):
         self.estimator = nets["estimator"]
         self.meta = dict(meta or {})
         self.sha256 = sha256
+        self._inference_cache: dict = {}  # a plain dict: its modules are not submodules (nor in the state dict)
         self.eval()
         for p in self.parameters():
             p.requires_grad_(False)
@@ -210,6 +213,19 @@ class LightingModel(nn.Module):
     @property
     def device(self) -> torch.device:
         return next(self.parameters()).device
+
+    def inference_backbone(self) -> nn.Module:
+        """The estimator's backbone with its BatchNorms folded into the convolutions (:mod:`model.nets.fold`: the
+        same function, one pass per activation map fewer), for inference; rebuilt whenever the backbone's tensors
+        change (a checkpoint load, an optimiser step, a device move: their storage or version counter moves). The
+        backbone itself where it has no BatchNorm."""
+        bb = self.estimator.backbone
+        key = tuple((t.data_ptr(), t._version) for t in itertools.chain(bb.parameters(), bb.buffers()))
+        hit = self._inference_cache.get("backbone")
+        if hit is None or hit[0] != key:
+            hit = (key, fold_batchnorm(bb) if count_batchnorm(bb) else bb)
+            self._inference_cache["backbone"] = hit
+        return hit[1]
 
     # ---------------------------------------------------------------- estimation
     @torch.no_grad()

@@ -232,7 +232,9 @@ class ModeRunner:
             self.note = None
         est = model.estimator
         on = bool(mode.compile)
-        self._backbone = _MaybeCompiled(est.backbone, on, "backbone")
+        # BatchNorms folded into the convs (exact); compiled, the folded copy of now (a compiled graph is fixed)
+        self._backbone = _MaybeCompiled(model.inference_backbone() if on else
+                                        (lambda x: model.inference_backbone()(x)), on, "backbone")
         self._hourglass = _MaybeCompiled(est.local_feature, on, "hourglass")
         self._renderer = _MaybeCompiled(model.appearance_renderer, on, "appearance_renderer")
         self._silhouette = _MaybeCompiled(model.silhouette_decoder, on, "silhouette_decoder")

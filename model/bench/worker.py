@@ -250,6 +250,16 @@ def savings(v: Variant, repeats: int, with_compile: bool = False) -> list[dict]:
     out.append(_pair("backbone on the photo resized to 160x120 (fast mode)", "320x240", "160x120",
                      lambda: r.global_lighting(r.encode(image)), lambda: small.global_lighting(small.encode(image)),
                      repeats, "global estimate (codes + sun position)"))
+    from model.nets.fold import count_batchnorm
+
+    if count_batchnorm(est.backbone):
+        x_small = torch.nn.functional.interpolate(image, size=MODES["fast"].input_size, mode="bilinear",
+                                                  align_corners=False, antialias=True)
+        folded = m.inference_backbone()
+        out.append(_pair("BatchNorm folded into the backbone's convolutions (exact; every mode)", "BatchNorm",
+                         "folded", lambda: est.backbone(x_small), lambda: folded(x_small), repeats,
+                         f"backbone alone at {MODES['fast'].input_size[1]}x{MODES['fast'].input_size[0]}; "
+                         f"{count_batchnorm(est.backbone)} BatchNorms folded"))
     out.append(_pair("the whole pipeline vs the reference path (same weights, 4 pixels)", "reference path",
                      "balanced", lambda: reference_request(m, image, xy4), lambda: request(xy4), max(2, repeats // 2)))
     z1 = torch.randn(4, 64)
