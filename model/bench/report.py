@@ -48,8 +48,9 @@ def format_table(res: dict) -> str:
                      f"{_f(st.get('speedup_vs_reference_same_model'), 2, 'x')} |")
     if res.get("accuracy"):
         n = next(iter(res["accuracy"].values())).get("n_samples")
+        dn = next((d.get("n_samples") for d in res.get("drift", {}).values()), n)
         lines += ["", f"Accuracy on the first {n} held-out samples (model.eval's metrics) and the relative change "
-                  "with bf16 instead of fp32:", "",
+                  f"with bf16 instead of fp32{'' if dn == n else f' (on the first {dn})'}:", "",
                   "| mode | sun E_ang mean ° | no-sun acc. | local log MAE | local RMSE (linear) "
                   "| local RMSE w/o sun |"
                   " diffuse relight RMSE | probe lit/shadow acc. | bf16 drift: sun E_ang | bf16 drift: local RMSE |",

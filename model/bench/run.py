@@ -215,11 +215,15 @@ def run_bench(a: argparse.Namespace) -> dict:
                 w = workers[f"{m}/shipped"]
                 auto = w.ask(cmd="accuracy", data=data, limit=a.limit, precision=None)
                 other = "bf16" if auto["precision"] == "fp32" else "fp32"
-                alt = w.ask(cmd="accuracy", data=data, limit=a.limit, precision=other)
                 accuracy[m] = {**auto["metrics"], "precision": auto["precision"], "n_samples": a.limit,
                                "wall_s": auto["wall_s"]}
-                fp32, bf16 = (auto, alt) if auto["precision"] == "fp32" else (alt, auto)
-                drift_out[m] = drift(fp32["metrics"], bf16["metrics"])
+                dl = min(a.limit, a.drift_limit or a.limit)
+                if dl > 0:  # the drift compares both precisions on the same samples
+                    base = auto if dl == a.limit else w.ask(cmd="accuracy", data=data, limit=dl,
+                                                            precision=auto["precision"])
+                    alt = w.ask(cmd="accuracy", data=data, limit=dl, precision=other)
+                    fp32, bf16 = (base, alt) if auto["precision"] == "fp32" else (alt, base)
+                    drift_out[m] = {**drift(fp32["metrics"], bf16["metrics"]), "n_samples": dl}
                 print(f"bench: accuracy {m} done ({time.perf_counter() - t_start:.0f} s)", file=sys.stderr,
                       flush=True)
         savings = {}
@@ -263,7 +267,7 @@ def run_bench(a: argparse.Namespace) -> dict:
         "machine": machine,
         "settings": {"repeats": a.repeats, "paper_repeats": a.paper_repeats, "cases": cases, "paper_cases": paper_cases,
                      "limit": a.limit, "data": data, "weights": weights, "reference_preset": a.reference_preset,
-                     "quick": a.quick, "compile": a.compile, "interleaved": True, "warmup_calls": 1},
+                     "quick": a.quick, "drift_limit": a.drift_limit, "compile": a.compile, "interleaved": True, "warmup_calls": 1},
         "variants": {n: {"spec": {k: v for k, v in specs[n].items() if k != "data"},
                          "identity": ready[n]["identity"], "parameters": ready[n]["parameters"],
                          "load_s": ready[n]["load_s"]} for n in workers},
@@ -287,6 +291,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--data", type=Path, default=None, help="held-out data for the accuracy columns (default: "
                    "$URBANLIGHT_HOME/data/heldout)")
     p.add_argument("--limit", type=int, default=40, help="held-out samples per accuracy run")
+    p.add_argument("--drift-limit", type=int, default=None, help="held-out samples for the fp32-vs-bf16 drift "
+                   "(default: --limit; 0 skips it). Where bf16 is not the chosen precision it can run 20-50x slower "
+                   "than fp32 (AVX2-only CPUs): a few samples keep the run short")
     p.add_argument("--modes", default=",".join(MODES))
     p.add_argument("--cases", default="global,px1,px4,px16")
     p.add_argument("--paper-cases", default="global,px1,px4", help="cases of the paper-width variants (px16 there "

@@ -20,7 +20,8 @@ def bench(tmp_path_factory):
     data = make_fake_dataset(root / "data", scenes=2, lightings=1, probes=4)
     out = root / "out"
     rc = main(["--weights", "random:tiny", "--reference-preset", "tiny", "--data", str(data), "--quick",
-               "--modes", "fast,best", "--cases", "global,px4", "--repeats", "2", "--limit", "2", "--out", str(out),
+               "--modes", "fast,best", "--cases", "global,px4", "--repeats", "2", "--limit", "2", "--drift-limit", "1",
+               "--out", str(out),
                "--threads", "1"])
     assert rc == 0
     return json.loads((out / "bench.json").read_text()), out
@@ -71,8 +72,9 @@ def test_accuracy_drift_savings_targets(bench):
         assert a["n_samples"] == 2 and a["precision"] in ("fp32", "bf16")
         for k in ("sun_E_ang_mean_deg", "no_sun_accuracy", "local_log_mae", "diffuse_relight_rmse"):
             assert isinstance(a[k], float) and math.isfinite(a[k]), (k, a)
-    for d in res["drift"].values():
-        assert d["local_rmse_linear"] is not None and d["local_rmse_linear"] >= 0
+    for d in res["drift"].values():  # on --drift-limit's samples, both precisions on the same ones
+        assert d["local_rmse_linear"] is not None and d["local_rmse_linear"] >= 0 and d["n_samples"] == 1
+    assert "fp32 (on the first 1)" in (bench[1] / "bench.md").read_text()
     rules = [s["saving"] for s in res["savings"]["shipped"]]
     assert len(rules) >= 10 and any("no-sun" in r for r in rules) and any("one batch" in r for r in rules)
     for s in res["savings"]["shipped"]:
