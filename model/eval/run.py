@@ -490,11 +490,44 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+HELDOUT_SEEDS = (1_000_000, 1_000_500)
+"""The held-out scenes of SPEC §4 (one lighting each); the model cards' figures are on all 500."""
+HELDOUT_COMMAND = ("python -m model.synth generate --out {dir} --seeds {a}:{b} --lightings 1 --quality standard")
+
+
+def heldout_check(data: Path, limit: int | None = None) -> tuple[str | None, str | None]:
+    """(error, warning) about a dataset given to the evaluation: an error when it holds no sample (with the command
+    that renders the held-out set), a warning when it is the held-out set of SPEC §4 but incomplete (the figures are
+    then not comparable with a model card's: the generator resumes where it stopped)."""
+    a, b = HELDOUT_SEEDS
+    cmd = HELDOUT_COMMAND.format(dir=data, a=a, b=b)
+    n = len(list_samples(data)) if data.is_dir() else 0
+    if n == 0:
+        what = "does not exist" if not data.exists() else "holds no samples (directories with a meta.json)"
+        return f"{data} {what}; render the held-out set of SPEC §4 (≈ 30 min on 2 cores) with:\n  {cmd}", None
+    try:
+        runs = json.loads((data / "manifest.json").read_text()).get("runs", [])
+        seeds = {tuple(r.get("seeds", ())) for r in runs}
+    except (OSError, ValueError, AttributeError):
+        seeds = set()
+    want = b - a
+    if (a, b) in seeds and n < want and (limit is None or limit > n):
+        return None, (f"only {n} of the {want} held-out samples of SPEC §4 are in {data}: the figures are not "
+                      f"comparable with a model card's; finish them with: {cmd}")
+    return None, None
+
+
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     if args.threads:
         torch.set_num_threads(args.threads)
-    data = args.data or data_dir("heldout")
+    data = Path(args.data or data_dir("heldout"))
+    err, warn = heldout_check(data, args.limit)
+    if err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
+    if warn:
+        print(f"warning: {warn}", file=sys.stderr)
     model = resolve_model(args.weights, args.device)
     baseline, note = None, None
     if not args.no_baseline:
@@ -510,8 +543,9 @@ def main(argv: list[str] | None = None) -> int:
                    sheet_rows=args.sheet_rows if args.contact_sheet else 0, progress=not args.no_progress)
     sheet = res.pop("_sheet")
     res["command"] = ["python", "-m", "model.eval", *(sys.argv[1:] if argv is None else argv)]
-    if note:
-        res.setdefault("warnings", []).append(note)
+    for w in (note, warn):
+        if w:
+            res.setdefault("warnings", []).append(w)
     if args.contact_sheet:
         write_contact_sheet(args.contact_sheet, sheet)
         res["contact_sheet"] = str(args.contact_sheet)

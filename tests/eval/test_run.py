@@ -166,3 +166,30 @@ class TestLoadSample:
         (d / "meta.json").write_text(json.dumps(meta))
         s = load_sample(d)
         assert torch.allclose(s["xy_net"][0], torch.tensor([319.25, -0.25]))
+
+
+class TestHeldoutCheck:
+    """The command refuses a missing or empty dataset with the command that renders the held-out set, and warns
+    when the held-out set of SPEC §4 is incomplete (figures then not comparable with a model card's)."""
+
+    def test_missing_and_empty_data_are_refused_with_the_command(self, tmp_path, tiny_checkpoint, capsys):
+        from model.eval.run import heldout_check
+
+        for d in (tmp_path / "nowhere", tmp_path):
+            err, warn = heldout_check(d)
+            assert warn is None and "--seeds 1000000:1000500 --lightings 1 --quality standard" in err
+            assert str(d) in err
+        rc = main(["--data", str(tmp_path / "nowhere"), "--weights", str(tiny_checkpoint), "--no-baseline"])
+        assert rc == 2 and "python -m model.synth generate --out" in capsys.readouterr().err
+
+    def test_incomplete_heldout_set_warns(self, tmp_path):
+        from model.eval.run import heldout_check
+
+        d = make_fake_dataset(tmp_path / "heldout", scenes=3, lightings=1)
+        assert heldout_check(d) == (None, None)  # no manifest: any dataset, nothing to compare with
+        (d / "manifest.json").write_text(json.dumps({"runs": [{"seeds": [1000000, 1000500]}]}))
+        err, warn = heldout_check(d)
+        assert err is None and "only 3 of the 500 held-out samples" in warn
+        assert heldout_check(d, limit=2) == (None, None)  # a --limit within what is there: as asked
+        (d / "manifest.json").write_text(json.dumps({"runs": [{"seeds": [0, 3]}]}))
+        assert heldout_check(d) == (None, None)  # another dataset, complete as far as anyone knows
