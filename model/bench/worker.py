@@ -145,14 +145,26 @@ class Variant:
                 "precision": r.precision}
 
 
+SLOW_RATIO, SLOW_S = 20.0, 2.0
+"""A variant whose warm-up call took SLOW_RATIO x the fastest's and over SLOW_S seconds is timed once (bf16 on a
+CPU without AMX: 20-50x slower, minutes a call at paper width): its ratio is plain, more repeats add no news."""
+
+
 def _interleaved(fns: dict, repeats: int) -> dict[str, float]:
-    """p50 ms of each function, alternating them (after one warm-up call each)."""
-    for fn in fns.values():
+    """p50 ms of each function, alternating them (after one warm-up call each; see SLOW_RATIO)."""
+    warm = {}
+    for k, fn in fns.items():
+        t0 = time.perf_counter()
         fn()
+        warm[k] = time.perf_counter() - t0
+    fastest = min(warm.values())
+    reps = {k: 1 if w > SLOW_RATIO * fastest and w > SLOW_S else repeats for k, w in warm.items()}
     ts: dict[str, list[float]] = {k: [] for k in fns}
     keys = list(fns)
     for r in range(repeats):
         for k in keys[r % len(keys):] + keys[:r % len(keys)]:
+            if r >= reps[k]:
+                continue
             t0 = time.perf_counter()
             fns[k]()
             ts[k].append((time.perf_counter() - t0) * 1e3)

@@ -82,3 +82,27 @@ def test_accuracy_drift_savings_targets(bench):
     t = res["targets"]
     assert {"best_path_paper_speedup_1img_4px", "fastest_mode_global_ms", "paper_width_peak_rss_mb",
             "bf16_drift_max"} <= set(t)
+
+
+def test_a_far_slower_variant_is_timed_once(monkeypatch):
+    import time
+
+    from model.bench import worker
+
+    monkeypatch.setattr(worker, "SLOW_S", 0.01)
+    calls = {"fast": 0, "slow": 0}
+
+    def fast():
+        calls["fast"] += 1
+
+    def slow():
+        calls["slow"] += 1
+        time.sleep(0.05)
+
+    t = worker._interleaved({"fast": fast, "slow": slow}, repeats=5)
+    assert calls == {"fast": 6, "slow": 2}  # a warm-up call each, then 5 timings and 1
+    assert t["slow"] >= 50 > t["fast"]
+    calls.update(fast=0, slow=0)
+    monkeypatch.setattr(worker, "SLOW_S", 10.0)  # not slow enough in absolute terms: timed like the others
+    worker._interleaved({"fast": fast, "slow": slow}, repeats=3)
+    assert calls == {"fast": 4, "slow": 4}
