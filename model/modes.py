@@ -4,7 +4,7 @@ A :class:`QualityMode` says *how* a :class:`~model.facade.LightingModel` is run;
 Every mode computes only what a call needs (the facade's rules: the backbone once per image, the global heads
 only for the global estimate, the hourglass only when pixels are asked for, the sun decoder only for images with
 a sun, a shadowed pixel's panorama without the sun, the pixels of a call through the renderer in batches (of
-RENDER_BATCH: larger batches were slower on the measured CPU), every
+up to RENDER_BATCH, fewer for wide renderers: larger batches were slower on the measured CPUs), every
 per-image intermediate cached on :class:`~model.facade.ImageFeatures`), and every mode evaluates the M_vis head
 in an exact polyphase form (:mod:`model.nets.fast_vis`, ~2.6x fewer multiply-adds). They differ in:
 
@@ -42,9 +42,9 @@ from pathlib import Path
 
 import torch
 import torch.nn.functional as F
-from torch import Tensor
+from torch import Tensor, nn
 
-from model.config import F_GLOBAL_H, F_GLOBAL_W, IMAGE_H, IMAGE_W
+from model.config import F_GLOBAL_H, F_GLOBAL_W, IMAGE_H, IMAGE_W, PANO_H, PANO_W
 from model.errors import CheckpointError, InputError, check_shape
 from model.facade import (DomeParts, GlobalLighting, ImageFeatures, LightingModel, LocalLighting, classify_patches,
                           empty_local, map_patches, prepare_pixels, sun_fields)
@@ -58,14 +58,27 @@ from model.nets.sh_head import SKY_CLIP, SHHead
 from model.runtime import autocast, choose_precision
 
 __all__ = ["QualityMode", "MODES", "DEFAULT_MODE", "ModeRunner", "sh_panoramas", "fast_visibility",
-           "WINDOW_MAX_PIXELS", "RENDER_BATCH"]
+           "WINDOW_MAX_PIXELS", "RENDER_BATCH", "render_batch_size"]
 
 log = logging.getLogger("urbanlight.modes")
 RENDER_BATCH = 4
-"""Pixels per renderer call. Measured (Xeon, 1 thread, interleaved): 16 shipped-model panoramas take 1130 ms one by
-one, 991 in pairs, 1040 by 4, 1227 in one batch of 16; at paper width a batch of 16 was 0.73x the speed of one by
-one (its activations, 16 x 128 x 64 x 128 floats per layer, leave the caches). With torch.compile the batches are
-padded to 1 or 4, so at most two shapes compile."""
+"""Most pixels per renderer call. Measured (Xeon, 1 thread, interleaved): 16 shipped-model panoramas take 1130 ms one
+by one, 991 in pairs, 1040 by 4, 1227 in one batch of 16; on a 2-core AMD EPYC (2 threads) 4 in one batch were
+1.59x faster than one by one. At paper width batches of 4 were slower on both (4 in one batch 0.92x on the Xeon,
+0.96x on the EPYC; 16 by 4 0.91x), pairs a little faster: see :func:`render_batch_size`. With torch.compile the batches are padded to 1 or 4, so
+at most two shapes compile."""
+RENDER_CACHE_BYTES = 16 << 20
+"""The renderer's batch is as large as keeps one full-resolution conv's input and output (fp32) within this many
+bytes: the shipped width (32 channels at 64x128, 2.1 MB a pixel) batches 4, the paper width (128, 8.4 MB) 2 (on
+the EPYC, 4 paper-width panoramas took 1978 ms one by one, 1864 in pairs, 1980 in one batch)."""
+
+
+def render_batch_size(renderer: nn.Module) -> int:
+    """Pixels per renderer call for ``renderer`` (an R_app): the most, up to RENDER_BATCH, whose widest
+    full-resolution hidden activations (input + output of one conv) fit RENDER_CACHE_BYTES."""
+    ch = max((m.out_channels for m in renderer.shading.modules() if isinstance(m, nn.Conv2d)), default=1)
+    per_pixel = 2 * ch * PANO_H * PANO_W * 4
+    return int(max(1, min(RENDER_BATCH, RENDER_CACHE_BYTES // per_pixel)))
 _T_SKY_CLIP = float(tonemap(torch.tensor(SKY_CLIP)))
 """The SH head's targets never exceed tonemap(SKY_CLIP) (~2.36): its reconstruction is clamped there."""
 
@@ -238,6 +251,7 @@ class ModeRunner:
         self._hourglass = _MaybeCompiled(est.local_feature, on, "hourglass")
         self._renderer = _MaybeCompiled(model.appearance_renderer, on, "appearance_renderer")
         self._silhouette = _MaybeCompiled(model.silhouette_decoder, on, "silhouette_decoder")
+        self.render_batch = render_batch_size(model.appearance_renderer)
 
     @classmethod
     def create(cls, model: LightingModel, mode: QualityMode | str, sh_path: str | Path | None = None,
@@ -390,14 +404,15 @@ class ModeRunner:
                      has_sun: Tensor | None = None, sun_on: Tensor | None = None,
                      dome: DomeParts | None = None) -> tuple[Tensor, Tensor]:
         """The facade's ``render_local`` (D_sil and R_app) under the mode's precision / compile, in batches of at
-        most RENDER_BATCH pixels. Same arguments and results as :meth:`LightingModel.render_local`."""
+        most ``self.render_batch`` pixels. Same arguments and results as :meth:`LightingModel.render_local`."""
         N = z_local.shape[0]
-        if N > RENDER_BATCH:
+        B = self.render_batch
+        if N > B:
             if dome is None:
                 dome = self.decode_dome(z_sky, z_sun, sun_dir, has_sun)
             parts = []
-            for s in range(0, N, RENDER_BATCH):
-                sl = slice(s, s + RENDER_BATCH)
+            for s in range(0, N, B):
+                sl = slice(s, s + B)
                 parts.append(self.render_local(
                     z_local[sl], z_sky[sl], z_sun[sl], None if sun_dir is None else sun_dir[sl],
                     None if has_sun is None else has_sun[sl], None if sun_on is None else sun_on[sl],

@@ -164,3 +164,37 @@ class TestSunMirror:
         r._features = lambda x: calls.append(1) or orig(x)
         g = r.global_lighting(f)
         assert r.global_lighting(f) is g and len(calls) == 1
+
+
+class TestRenderBatch:
+    """Pixels per renderer call follow the renderer's width (measured: the shipped width gains from batches of 4,
+    the paper width loses, its activations leaving the caches)."""
+
+    @pytest.mark.parametrize("preset,want", [("small", 4), ("paper", 2)])
+    def test_batch_size_by_width(self, preset, want):
+        from model.config import get_config
+        from model.modes import render_batch_size
+        from model.nets.local_ae import LocalRenderer
+
+        r = LocalRenderer(get_config(preset).local_ae, device="meta")
+        assert render_batch_size(r) == want
+
+    def test_runner_uses_it_and_batches_stay_exact(self, tiny_model, tiny_image, monkeypatch):
+        import model.modes as modes
+
+        r = ModeRunner(tiny_model, dataclasses.replace(MODES["best"], precision="fp32", sun_mirror=False))
+        assert r.render_batch == modes.render_batch_size(tiny_model.appearance_renderer)
+        calls = []
+        real = tiny_model.render_local
+
+        def spy(z, *a, **k):
+            calls.append(z.shape[0])
+            return real(z, *a, **k)
+
+        monkeypatch.setattr(tiny_model, "render_local", spy)
+        r.render_batch = 2
+        xy = torch.rand(5, 2, generator=torch.Generator().manual_seed(1)) * torch.tensor([319.0, 239.0])
+        P = r.estimate(tiny_image, xy)["P_local"]
+        assert calls[:3] == [2, 2, 1] and max(calls) == 2  # (one call per panorama set the request needs)
+        monkeypatch.setattr(tiny_model, "render_local", real)
+        torch.testing.assert_close(P, tiny_model.estimate(tiny_image, xy)["P_local"], rtol=1e-3, atol=1e-4)

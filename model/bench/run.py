@@ -232,7 +232,8 @@ def run_bench(a: argparse.Namespace) -> dict:
                 n = f"balanced/{model}" if f"balanced/{model}" in workers else next(
                     k for k in workers if k.endswith(f"/{model}") and not k.startswith("reference"))
                 reps = a.repeats if model == "shipped" else max(2, a.paper_repeats)
-                savings[model] = workers[n].ask(cmd="savings", repeats=reps, compile=a.compile)["savings"]
+                savings[model] = workers[n].ask(cmd="savings", repeats=reps, compile=a.compile,
+                                                skip_bf16=_bf16_hopeless(savings.get("shipped")))["savings"]
                 print(f"bench: savings {model} done ({time.perf_counter() - t_start:.0f} s)", file=sys.stderr,
                       flush=True)
     finally:
@@ -309,6 +310,18 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-savings", action="store_true")
     p.add_argument("--out", type=Path, default=None, help="output directory (default: $URBANLIGHT_HOME/bench/TIME)")
     return p
+
+
+def _bf16_hopeless(rows: list[dict] | None) -> str | None:
+    """Why the wide model's bf16 rows need no timing: the shipped model's bf16 renderer already ran SLOW_RATIO x
+    slower than fp32 on this CPU (bf16 on AVX2 took ~6 min a call at paper width, 160x fp32). None otherwise."""
+    from model.bench.worker import SLOW_RATIO
+
+    for r in rows or []:
+        if r["saving"].startswith("bf16 autocast") and r.get("speedup") and r["speedup"] < 1 / SLOW_RATIO:
+            return (f"bf16 ran {1 / r['speedup']:.0f}x slower than fp32 on the shipped model's "
+                    f"{r['saving'].split('(')[-1].rstrip(')')} on this CPU")
+    return None
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -6,7 +6,7 @@
   (the worker times the call itself, so the pipe is not in the number; ``flops`` also counts FLOPs once)
 - ``{"cmd": "rss"}`` → ``{"peak_rss_mb", "rss_mb"}``
 - ``{"cmd": "accuracy", "limit": n, "precision": "fp32" | "bf16" | null}`` → ``{"metrics": {...}, "wall_s"}``
-- ``{"cmd": "savings", "repeats": r, "compile": false}`` → the measured savings of issue 6 (see :func:`savings`)
+- ``{"cmd": "savings", "repeats": r, "compile": false, "skip_bf16": null}`` → the measured savings of issue 6 (see :func:`savings`)
 - ``{"cmd": "quit"}``
 
 Nothing else is written to stdout.
@@ -178,8 +178,9 @@ def _pair(name: str, a: str, b: str, fa, fb, repeats: int, note: str = "") -> di
 
 
 @torch.no_grad()
-def savings(v: Variant, repeats: int, with_compile: bool = False) -> list[dict]:
-    """What each compute rule of issue 6 saves, measured on this variant's model (interleaved, p50)."""
+def savings(v: Variant, repeats: int, with_compile: bool = False, skip_bf16: str | None = None) -> list[dict]:
+    """What each compute rule of issue 6 saves, measured on this variant's model (interleaved, p50); with
+    ``skip_bf16`` (the reason) the bf16 rows are listed untimed."""
     from model.bench.reference import reference_request
     from model.facade import DomeParts
     from model.modes import MODES, RENDER_BATCH, ModeRunner
@@ -240,13 +241,15 @@ def savings(v: Variant, repeats: int, with_compile: bool = False) -> list[dict]:
                                                                                 dome.P_global))))
         out.append(_pair(f"{n} pixels through the renderer as one batch", "one by one", "one batch", one_by_one,
                          batched, max(2, repeats // 2)))
-        if n > RENDER_BATCH:
+        if 1 < r.render_batch < n:
             chunked = lambda z=z, loc=loc: r.render_local(  # noqa: E731
                 z, rep(g0.z_sky, z.shape[0]), rep(g0.z_sun, z.shape[0]), rep(g0.sun_dir, z.shape[0]),
                 rep(g0.has_sun, z.shape[0]), loc.sun_on[0],
                 dome=DomeParts(*(rep(t, z.shape[0]) for t in (dome.P_sky, dome.P_sun, dome.M_sun, dome.P_global))))
-            out.append(_pair(f"{n} pixels through the renderer in batches of {RENDER_BATCH} (the modes)",
-                             "one by one", f"batches of {RENDER_BATCH}", one_by_one, chunked, max(2, repeats // 2)))
+            out.append(_pair(f"{n} pixels through the renderer in batches of {r.render_batch} (the modes)",
+                             "one by one", f"batches of {r.render_batch}", one_by_one, chunked, max(2, repeats // 2),
+                             f"batch size from the renderer's width (model.modes.render_batch_size; at most "
+                             f"{RENDER_BATCH})"))
 
     def cached():
         f = f0  # the per-image features of an earlier request on the same photo
@@ -285,11 +288,16 @@ def savings(v: Variant, repeats: int, with_compile: bool = False) -> list[dict]:
         return run
 
     rend = lambda: m.appearance_renderer(z1, zs, zu, Mc)  # noqa: E731
-    out.append(_pair("bf16 autocast on this CPU (renderer, 4 pixels)", "fp32", "bf16", rend, bf16(rend),
-                     max(2, repeats // 2), "choose_precision uses bf16 only where it is faster (AMX, CUDA)"))
     vis = lambda: fv.full(F_global)  # noqa: E731
-    out.append(_pair("bf16 autocast on this CPU (visibility map)", "fp32", "bf16", vis, bf16(vis),
-                     max(2, repeats // 2)))
+    bf16_rows = (("bf16 autocast on this CPU (renderer, 4 pixels)", rend,
+                  "choose_precision uses bf16 only where it is faster (AMX, CUDA)"),
+                 ("bf16 autocast on this CPU (visibility map)", vis, ""))
+    for name, fn, note in bf16_rows:
+        if skip_bf16:
+            out.append({"saving": name, "without": "fp32", "with": "bf16", "without_ms": None, "with_ms": None,
+                        "speedup": None, "note": f"not timed: {skip_bf16}"})
+        else:
+            out.append(_pair(name, "fp32", "bf16", fn, bf16(fn), max(2, repeats // 2), note))
     Mcl = Mc.contiguous(memory_format=torch.channels_last)
     out.append(_pair("channels_last inputs (renderer, 4 pixels)", "contiguous", "channels_last", rend,
                      lambda: m.appearance_renderer(z1, zs, zu, Mcl), max(2, repeats // 2)))
@@ -346,7 +354,8 @@ def main(argv: list[str] | None = None) -> int:
             elif c == "accuracy":
                 reply(v.accuracy(cmd["data"], int(cmd["limit"]), cmd.get("precision")))
             elif c == "savings":
-                reply({"savings": savings(v, int(cmd.get("repeats", 5)), bool(cmd.get("compile")))})
+                reply({"savings": savings(v, int(cmd.get("repeats", 5)), bool(cmd.get("compile")),
+                                          cmd.get("skip_bf16"))})
             else:
                 reply({"error": f"unknown command {c!r}"})
         except Exception as e:  # report, keep serving

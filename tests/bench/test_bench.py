@@ -106,3 +106,12 @@ def test_a_far_slower_variant_is_timed_once(monkeypatch):
     monkeypatch.setattr(worker, "SLOW_S", 10.0)  # not slow enough in absolute terms: timed like the others
     worker._interleaved({"fast": fast, "slow": slow}, repeats=3)
     assert calls == {"fast": 4, "slow": 4}
+
+
+def test_bf16_rows_of_the_wide_model_skipped_only_when_hopeless():
+    from model.bench.run import _bf16_hopeless
+
+    row = lambda s: {"saving": "bf16 autocast on this CPU (renderer, 4 pixels)", "speedup": s}  # noqa: E731
+    assert "58x slower" in _bf16_hopeless([row(1 / 58)]) and "renderer, 4 pixels" in _bf16_hopeless([row(1 / 58)])
+    assert _bf16_hopeless([row(0.7)]) is None and _bf16_hopeless([row(None)]) is None
+    assert _bf16_hopeless(None) is None and _bf16_hopeless([]) is None
