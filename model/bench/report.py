@@ -30,7 +30,10 @@ def format_table(res: dict) -> str:
     flags = ", ".join(k for k in ("amx_bf16", "avx512f", "avx512_bf16", "avx2") if m.get(k)) or "none"
     lines = [f"Machine: {m['cpu']}, {m['cores']} cores ({flags}; class {m['isa_class']}), torch {m['torch']}, "
              f"{m['threads']} threads; load average {m.get('loadavg_start')} at the start, "
-             f"{m.get('loadavg_end')} at the end. Bench wall time {res.get('wall_s', 0):.0f} s.", ""]
+             f"{m.get('loadavg_end')} at the end" + (
+                 f"; other processes used {100 * m['others_cpu_fraction']:.1f} % of the CPU time during the run"
+                 if m.get("others_cpu_fraction") is not None else "") +
+             f". Bench wall time {res.get('wall_s', 0):.0f} s.", ""]
     if m.get("warning"):
         lines[0:0] = [f"**Warning: {m['warning']}.**", ""]
     cases = ["global", "px1", "px4", "px16"]

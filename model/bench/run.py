@@ -28,6 +28,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import resource
 import subprocess
 import sys
 import time
@@ -103,6 +104,7 @@ class Worker:
             self.p.wait(timeout=30)
         except Exception:
             self.p.kill()
+            self.p.wait(timeout=10)
 
 
 def _mode_spec(name: str, compile_: bool = False) -> dict:
@@ -149,8 +151,39 @@ def _targets(res: dict) -> dict:
     return t
 
 
+OTHERS_BUSY = 0.10
+"""Other processes' share of the CPU time during a run above which the bench warns that it ran on a busy machine."""
+
+
+def _cpu_busy_s() -> float | None:
+    """CPU seconds all processes have spent busy since boot (/proc/stat; None where it cannot be read)."""
+    try:
+        with open("/proc/stat") as f:
+            v = [int(x) for x in f.readline().split()[1:]]
+    except (OSError, ValueError):
+        return None
+    idle = v[3] + (v[4] if len(v) > 4 else 0)  # idle + iowait
+    return (sum(v[:8]) - idle) / os.sysconf("SC_CLK_TCK")
+
+
+def _own_cpu_s() -> float:
+    """CPU seconds of this process and its waited-for children (the bench's workers, once they have exited)."""
+    s, c = resource.getrusage(resource.RUSAGE_SELF), resource.getrusage(resource.RUSAGE_CHILDREN)
+    return s.ru_utime + s.ru_stime + c.ru_utime + c.ru_stime
+
+
+def others_cpu_fraction(busy0: float | None, own0: float, wall_s: float, cores: int) -> float | None:
+    """Share of the machine's CPU time that other processes used during the bench: (all busy CPU time - the
+    bench's own) / (wall x cores). The load average, which remembers the last 15 minutes, is not that."""
+    busy1 = _cpu_busy_s()
+    if busy0 is None or busy1 is None or wall_s <= 0:
+        return None
+    return max(0.0, (busy1 - busy0) - (_own_cpu_s() - own0)) / (wall_s * max(1, cores))
+
+
 def run_bench(a: argparse.Namespace) -> dict:
     t_start = time.perf_counter()
+    busy0, own0 = _cpu_busy_s(), _own_cpu_s()
     try:
         load_start = list(os.getloadavg())
     except OSError:
@@ -255,10 +288,15 @@ def run_bench(a: argparse.Namespace) -> dict:
             st["speedup_vs_reference_same_model"] = ref_m / st["p50_ms"] if ref_m and st["p50_ms"] else None
     machine = machine_info(threads)
     machine["loadavg_start"], machine["loadavg_end"] = load_start, machine.pop("loadavg_start")
-    busy = max(load_start or [0.0]) > 0.5 * (machine["cores"] or 1)
+    others = others_cpu_fraction(busy0, own0, time.perf_counter() - t_start, machine["cores"] or 1)
+    machine["others_cpu_fraction"] = others
+    # other processes' CPU use during the run decides; the load average only where /proc/stat is not readable
+    busy = others > OTHERS_BUSY if others is not None else max(load_start or [0.0]) > 0.5 * (machine["cores"] or 1)
     machine["busy"] = busy
     if busy:
-        machine["warning"] = (f"the machine was busy (load average {load_start} on {machine['cores']} cores): "
+        what = (f"other processes used {100 * others:.0f} % of its CPU time during the run" if others is not None
+                else f"load average {load_start} on {machine['cores']} cores")
+        machine["warning"] = (f"the machine was busy ({what}): "
                               "latencies are inflated and noisy (more so with several threads per worker: use "
                               "--threads 1 on a shared machine); rerun on a quiet machine for numbers to publish")
     res = {

@@ -43,6 +43,22 @@ def test_machine(bench):
     m = bench[0]["machine"]
     assert m["cpu"] and m["cores"] >= 1 and m["threads"] == 1 and m["torch"]
     assert m["isa_class"] in ("amx", "avx512", "avx2", "other") and isinstance(m["amx_bf16"], bool)
+    f = m["others_cpu_fraction"]  # Linux: other processes' share of the CPU time during the run
+    assert f is None or 0.0 <= f <= 1.0
+    assert m["busy"] == (f > 0.10) if f is not None else isinstance(m["busy"], bool)
+
+
+def test_others_cpu_fraction_subtracts_the_bench_itself(monkeypatch):
+    from model.bench import run
+
+    monkeypatch.setattr(run, "_cpu_busy_s", lambda: 110.0)
+    monkeypatch.setattr(run, "_own_cpu_s", lambda: 54.0)
+    # 10 CPU-s busy in all over 10 s on 2 cores, 4 of them the bench's own: others 6 / 20
+    assert run.others_cpu_fraction(100.0, 50.0, 10.0, 2) == pytest.approx(0.3)
+    assert run.others_cpu_fraction(100.0, 40.0, 10.0, 2) == 0.0  # never negative (children counted late)
+    assert run.others_cpu_fraction(None, 50.0, 10.0, 2) is None
+    monkeypatch.setattr(run, "_cpu_busy_s", lambda: None)
+    assert run.others_cpu_fraction(100.0, 50.0, 10.0, 2) is None
 
 
 def test_variants_and_latency(bench):
