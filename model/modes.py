@@ -65,8 +65,8 @@ RENDER_BATCH = 4
 """Most pixels per renderer call. Measured (Xeon, 1 thread, interleaved): 16 shipped-model panoramas take 1130 ms one
 by one, 991 in pairs, 1040 by 4, 1227 in one batch of 16; on a 2-core AMD EPYC (2 threads) 4 in one batch were
 1.59x faster than one by one. At paper width batches of 4 were slower on both (4 in one batch 0.92x on the Xeon,
-0.96x on the EPYC; 16 by 4 0.91x), pairs a little faster: see :func:`render_batch_size`. With torch.compile the batches are padded to 1 or 4, so
-at most two shapes compile."""
+0.96x on the EPYC; 16 by 4 0.91x), pairs a little faster: see :func:`render_batch_size`. With torch.compile the
+batches are padded to 1, 4 or the runner's batch size, whichever is smaller, so at most two shapes compile."""
 RENDER_CACHE_BYTES = 16 << 20
 """The renderer's batch is as large as keeps one full-resolution conv's input and output (fp32) within this many
 bytes: the shipped width (32 channels at 64x128, 2.1 MB a pixel) batches 4, the paper width (128, 8.4 MB) 2 (on
@@ -79,6 +79,8 @@ def render_batch_size(renderer: nn.Module) -> int:
     ch = max((m.out_channels for m in renderer.shading.modules() if isinstance(m, nn.Conv2d)), default=1)
     per_pixel = 2 * ch * PANO_H * PANO_W * 4
     return int(max(1, min(RENDER_BATCH, RENDER_CACHE_BYTES // per_pixel)))
+
+
 _T_SKY_CLIP = float(tonemap(torch.tensor(SKY_CLIP)))
 """The SH head's targets never exceed tonemap(SKY_CLIP) (~2.36): its reconstruction is clamped there."""
 
@@ -434,7 +436,7 @@ class ModeRunner:
         if sun_dir is None:
             sun_dir = torch.zeros(N, 3, device=m.device)
         M_cos = cos_mask(sun_dir.to(m.device, torch.float32), present=has)
-        n = _bucket(N)
+        n = min(_bucket(N), self.render_batch)  # N <= render_batch here: a pair is not padded to 4
         pad = (lambda t: torch.cat([t, t[-1:].expand(n - N, *t.shape[1:])])) if n > N else (lambda t: t)  # noqa: E731
         with self._ctx():
             P_app = inverse_tonemap(self._renderer(pad(z_local), pad(z_sky), pad(z_sun), pad(M_cos))[:N].float())

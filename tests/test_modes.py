@@ -198,3 +198,18 @@ class TestRenderBatch:
         assert calls[:3] == [2, 2, 1] and max(calls) == 2  # (one call per panorama set the request needs)
         monkeypatch.setattr(tiny_model, "render_local", real)
         torch.testing.assert_close(P, tiny_model.estimate(tiny_image, xy)["P_local"], rtol=1e-3, atol=1e-4)
+
+    def test_compiled_path_pads_to_the_batch_not_past_it(self, tiny_model, tiny_image, monkeypatch):
+        # torch.compile refused: the compiled path runs eagerly, with the padding it would compile for
+        monkeypatch.setattr(torch, "compile", lambda fn, **kw: (_ for _ in ()).throw(RuntimeError("unsupported")))
+        r = ModeRunner(tiny_model, dataclasses.replace(MODES["best"], precision="fp32", sun_mirror=False, compile=True))
+        r.render_batch = 2
+        seen = []
+        h = tiny_model.appearance_renderer.register_forward_pre_hook(lambda mod, args: seen.append(args[0].shape[0]))
+        try:
+            xy = torch.rand(5, 2, generator=torch.Generator().manual_seed(2)) * torch.tensor([319.0, 239.0])
+            P = r.estimate(tiny_image, xy)["P_local"]
+        finally:
+            h.remove()
+        assert seen[:3] == [2, 2, 1] and max(seen) == 2  # a pair stays a pair (it was padded to 4)
+        torch.testing.assert_close(P, tiny_model.estimate(tiny_image, xy)["P_local"], rtol=1e-3, atol=1e-4)
