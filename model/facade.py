@@ -218,14 +218,18 @@ class LightingModel(nn.Module):
         """The estimator's backbone with its BatchNorms folded into the convolutions (:mod:`model.nets.fold`: the
         same function, one pass per activation map fewer), for inference; rebuilt whenever the backbone's tensors
         change (a checkpoint load, an optimiser step, a device move: their storage or version counter moves). The
-        backbone itself where it has no BatchNorm."""
+        backbone itself where it has no BatchNorm. The check walks the tensors listed when the copy was made (walking
+        the module tree took ~1 ms a call, 2 % of ``fast``'s global estimate on a 2-core AMD EPYC): a parameter
+        *replaced* by another object (``load_state_dict(assign=True)``, which this project never does) goes unseen."""
+        hit = self._inference_cache.get("backbone")  # (tensors, their key, the folded copy)
+        if hit is not None and hit[1] == tuple((t.data_ptr(), t._version) for t in hit[0]):
+            return hit[2]
         bb = self.estimator.backbone
-        key = tuple((t.data_ptr(), t._version) for t in itertools.chain(bb.parameters(), bb.buffers()))
-        hit = self._inference_cache.get("backbone")
-        if hit is None or hit[0] != key:
-            hit = (key, fold_batchnorm(bb) if count_batchnorm(bb) else bb)
-            self._inference_cache["backbone"] = hit
-        return hit[1]
+        tensors = list(itertools.chain(bb.parameters(), bb.buffers()))
+        hit = (tensors, tuple((t.data_ptr(), t._version) for t in tensors),
+               fold_batchnorm(bb) if count_batchnorm(bb) else bb)
+        self._inference_cache["backbone"] = hit
+        return hit[2]
 
     # ---------------------------------------------------------------- estimation
     @torch.no_grad()

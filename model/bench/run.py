@@ -306,7 +306,8 @@ def run_bench(a: argparse.Namespace) -> dict:
         "machine": machine,
         "settings": {"repeats": a.repeats, "paper_repeats": a.paper_repeats, "cases": cases, "paper_cases": paper_cases,
                      "limit": a.limit, "data": data, "weights": weights, "reference_preset": a.reference_preset,
-                     "quick": a.quick, "drift_limit": a.drift_limit, "compile": a.compile, "interleaved": True, "warmup_calls": 1},
+                     "quick": a.quick, "drift_limit": a.drift_limit, "compile": a.compile, "interleaved": True,
+                     "warmup_calls": 1},
         "variants": {n: {"spec": {k: v for k, v in specs[n].items() if k != "data"},
                          "identity": ready[n]["identity"], "parameters": ready[n]["parameters"],
                          "load_s": ready[n]["load_s"]} for n in workers},
@@ -356,9 +357,9 @@ def _bf16_hopeless(rows: list[dict] | None) -> str | None:
     from model.bench.worker import SLOW_RATIO
 
     for r in rows or []:
-        if r["saving"].startswith("bf16 autocast") and r.get("speedup") and r["speedup"] < 1 / SLOW_RATIO:
-            return (f"bf16 ran {1 / r['speedup']:.0f}x slower than fp32 on the shipped model's "
-                    f"{r['saving'].split('(')[-1].rstrip(')')} on this CPU")
+        pair = (r.get("without"), r.get("with"))
+        if pair == ("fp32", "bf16") and r.get("speedup") and r["speedup"] < 1 / SLOW_RATIO:
+            return f"bf16 ran {1 / r['speedup']:.0f}x slower than fp32 on the shipped model ({r['saving']})"
     return None
 
 

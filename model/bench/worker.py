@@ -6,7 +6,8 @@
   (the worker times the call itself, so the pipe is not in the number; ``flops`` also counts FLOPs once)
 - ``{"cmd": "rss"}`` → ``{"peak_rss_mb", "rss_mb"}``
 - ``{"cmd": "accuracy", "limit": n, "precision": "fp32" | "bf16" | null}`` → ``{"metrics": {...}, "wall_s"}``
-- ``{"cmd": "savings", "repeats": r, "compile": false, "skip_bf16": null}`` → the measured savings of issue 6 (see :func:`savings`)
+- ``{"cmd": "savings", "repeats": r, "compile": false, "skip_bf16": null}`` → the measured savings of issue 6
+  (see :func:`savings`)
 - ``{"cmd": "quit"}``
 
 Nothing else is written to stdout.
@@ -267,14 +268,15 @@ def savings(v: Variant, repeats: int, with_compile: bool = False, skip_bf16: str
                      repeats, "global estimate (codes + sun position)"))
     from model.nets.fold import count_batchnorm
 
-    if count_batchnorm(est.backbone):
+    n_bn = count_batchnorm(est.backbone)
+    if n_bn:
         x_small = torch.nn.functional.interpolate(image, size=MODES["fast"].input_size, mode="bilinear",
                                                   align_corners=False, antialias=True)
         folded = m.inference_backbone()
         out.append(_pair("BatchNorm folded into the backbone's convolutions (exact; every mode)", "BatchNorm",
                          "folded", lambda: est.backbone(x_small), lambda: folded(x_small), repeats,
                          f"backbone alone at {MODES['fast'].input_size[1]}x{MODES['fast'].input_size[0]}; "
-                         f"{count_batchnorm(est.backbone)} BatchNorms folded"))
+                         f"{n_bn} BatchNorms folded"))
     out.append(_pair("the whole pipeline vs the reference path (same weights, 4 pixels)", "reference path",
                      "balanced", lambda: reference_request(m, image, xy4), lambda: request(xy4), max(2, repeats // 2)))
     z1 = torch.randn(4, 64)

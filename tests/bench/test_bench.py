@@ -127,7 +127,11 @@ def test_a_far_slower_variant_is_timed_once(monkeypatch):
 def test_bf16_rows_of_the_wide_model_skipped_only_when_hopeless():
     from model.bench.run import _bf16_hopeless
 
-    row = lambda s: {"saving": "bf16 autocast on this CPU (renderer, 4 pixels)", "speedup": s}  # noqa: E731
+    def row(speedup):
+        return {"saving": "bf16 autocast on this CPU (renderer, 4 pixels)", "without": "fp32", "with": "bf16",
+                "speedup": speedup}
+
     assert "58x slower" in _bf16_hopeless([row(1 / 58)]) and "renderer, 4 pixels" in _bf16_hopeless([row(1 / 58)])
+    assert _bf16_hopeless([{**row(1 / 58), "with": "channels_last"}]) is None  # only fp32-vs-bf16 rows count
     assert _bf16_hopeless([row(0.7)]) is None and _bf16_hopeless([row(None)]) is None
     assert _bf16_hopeless(None) is None and _bf16_hopeless([]) is None

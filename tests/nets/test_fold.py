@@ -109,4 +109,4 @@ def test_mode_runner_features_use_the_folded_backbone(effnet_model):
         want = m.estimator.forward_features(img)
     got = r.encode(img).F_global
     assert torch.allclose(got, want, rtol=1e-3, atol=1e-4), (got - want).abs().max()
-    assert m.inference_backbone() is m._inference_cache["backbone"][1]
+    assert m.inference_backbone() is m._inference_cache["backbone"][-1]
