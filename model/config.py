@@ -142,6 +142,10 @@ class GlobalAEConfig:
 
     width: float = 1.0
     """Multiplier on the paper's channel lists; channels = make_divisible(c * width, 8)."""
+    sun_solid_angle_norm: bool = False
+    """D_sun's patch is radiance times Omega(sun's row) / Omega(reference row) (model.lighting.sun.sun_patch_scale):
+    the decoded sun then carries the same irradiance wherever it is placed, as a delta light does. The paper's
+    decoder outputs radiance (False)."""
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "width", _check_width("GlobalAEConfig", self.width))

@@ -22,7 +22,7 @@ from model.errors import CheckpointError, InputError, check_shape
 from model.lighting.compose import compose_local, pad_dome
 from model.lighting.frame import dir_to_elaz
 from model.lighting.panorama import DOME_H, solid_angle
-from model.lighting.sun import NO_SUN, cos_mask, mean_sun_direction, sun_mask, top_k_cells
+from model.lighting.sun import NO_SUN, cos_mask, mean_sun_direction, sun_mask, sun_radiance, top_k_cells
 from model.lighting.tonemap import inverse_tonemap
 from model.nets import build_networks
 from model.nets.fold import count_batchnorm, fold_batchnorm
@@ -302,7 +302,8 @@ class LightingModel(nn.Module):
             if idx.numel():
                 M = sun_mask(sun_dir[idx])
                 M_sun[idx] = M
-                P_sun[idx] = inverse_tonemap(self.sun_decoder(z_sun[idx], M).float())
+                P_sun[idx] = sun_radiance(self.sun_decoder(z_sun[idx], M), sun_dir[idx],
+                                          self.cfg.global_ae.sun_solid_angle_norm)
         return DomeParts(P_sky=P_sky, P_sun=P_sun, M_sun=M_sun, P_global=P_sky * (1.0 - M_sun) + P_sun)
 
     @torch.no_grad()

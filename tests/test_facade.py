@@ -12,6 +12,7 @@ import math
 import pytest
 import torch
 
+from model import LightingModel
 from model.errors import CheckpointError, InputError, ShapeError
 from model.lighting.frame import dir_to_elaz, elaz_to_dir
 from model.lighting.panorama import solid_angle
@@ -629,3 +630,22 @@ class TestSunVerdict:
         assert loc.visibility_class == [["shadowed", "shadowed"]] and not loc.sun_on.any()
         assert (loc.sun_visibility <= 1e-3 + 1e-6).all()
         assert _finite(out["P_local"]) and out["P_local"].shape == (1, 2, 3, 64, 128)
+
+
+def test_solid_angle_normalised_sun_decoding_and_checkpoint(tmp_path):
+    """With GlobalAEConfig.sun_solid_angle_norm the decoded sun patch is scaled by sun_patch_scale (same weights), the
+    sky is unchanged, and the setting survives a save/load."""
+    from model.lighting.sun import sun_patch_scale
+
+    m = LightingModel.build("tiny", seed=0)
+    d = elaz_to_dir(torch.tensor([0.2, 1.3]), torch.tensor([0.5, -2.0])).float()
+    z_sky, z_sun = torch.randn(2, 16), torch.randn(2, 45)
+    raw = m.decode_dome(z_sky, z_sun, d)
+    m.cfg = dataclasses.replace(m.cfg, global_ae=dataclasses.replace(m.cfg.global_ae, sun_solid_angle_norm=True))
+    norm = m.decode_dome(z_sky, z_sun, d)
+    assert torch.allclose(norm.P_sun, raw.P_sun * sun_patch_scale(d).view(2, 1, 1, 1), rtol=1e-5)
+    assert torch.equal(norm.P_sky, raw.P_sky) and not torch.allclose(norm.P_sun, raw.P_sun)
+    m.save(tmp_path / "n.pt")
+    m2 = LightingModel.load(tmp_path / "n.pt")
+    assert m2.cfg.global_ae.sun_solid_angle_norm
+    assert torch.equal(m2.decode_dome(z_sky, z_sun, d).P_global, norm.P_global)

@@ -9,10 +9,12 @@ from torch import Tensor
 
 from model.lighting.frame import dir_to_elaz, elaz_to_dir
 from model.lighting.panorama import DOME_H, PANO_H, PANO_W, dir_to_pixel, pano_directions, solid_angle
+from model.lighting.tonemap import inverse_tonemap
 
 __all__ = ["SUN_ROWS", "SUN_COLS", "N_CELLS", "NO_SUN", "N_CLASSES", "cell_to_elaz", "elaz_to_cell",
            "cell_directions", "sun_class", "sun_mask", "cos_mask", "refine_sun", "mean_sun_direction",
-           "mirror_sun_probs", "top_k_cells", "splat_sun"]
+           "mirror_sun_probs", "top_k_cells", "splat_sun", "SUN_REF_ROW", "sun_patch_scale", "sun_radiance",
+           "sun_patch_target"]
 
 SUN_ROWS = 8
 """Elevation bands of the coarse grid (band 0 at the zenith), 11.25 degrees each."""
@@ -164,6 +166,32 @@ def mean_sun_direction(probs: Tensor) -> Tensor:
     ok = n > 1e-6 * p.sum(1, keepdim=True).clamp_min(1e-30)
     d = d / n.clamp_min(1e-30)
     return d if bool(ok.all()) else torch.where(ok, d, refine_sun(probs)[0])
+
+
+SUN_REF_ROW = 16
+"""Dome row (elevation about 44 degrees) whose pixel solid angle the solid-angle-normalised sun patch refers to."""
+
+
+def sun_patch_scale(sun_dir: Tensor) -> Tensor:
+    """Omega(reference row) / Omega(the sun's dome row), (B,): the factor from a solid-angle-normalised sun patch to
+    radiance. A patch of the same values then integrates to the same irradiance at every elevation (the pixels' solid
+    angle shrinks as cos(elevation) toward the zenith, so the radiance of a sun of given irradiance grows as 1/cos)."""
+    row, _ = dir_to_pixel(sun_dir, DOME_H)
+    om = solid_angle(DOME_H, device=sun_dir.device, dtype=torch.float32)[:, 0]
+    return om[SUN_REF_ROW] / om[row]
+
+
+def sun_radiance(u: Tensor, sun_dir: Tensor, normalised: bool) -> Tensor:
+    """Linear sun dome (B, 3, H, 128) from D_sun's log-space output ``u``: inverse tonemap, then, for a
+    solid-angle-normalised decoder, times :func:`sun_patch_scale`."""
+    P = inverse_tonemap(u.float())
+    return P * sun_patch_scale(sun_dir).view(-1, 1, 1, 1) if normalised else P
+
+
+def sun_patch_target(H: Tensor, sun_dir: Tensor, normalised: bool) -> Tensor:
+    """The linear dome that D_sun's patch reproduces: H itself, or H / :func:`sun_patch_scale` for a
+    solid-angle-normalised decoder (tone-map it for a log-space loss)."""
+    return H / sun_patch_scale(sun_dir).view(-1, 1, 1, 1) if normalised else H
 
 
 def mirror_sun_probs(probs: Tensor) -> Tensor:

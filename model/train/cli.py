@@ -1,11 +1,13 @@
 """``python -m model.train``: the three-stage pipeline, resumable, one run directory under $URBANLIGHT_HOME/runs.
 
     python -m model.train stage1 --run small-v1 --preset small --domes DIR [--data DIR] [--steps N]
+    python -m model.train stage1d --run small-v1 --domes DIR [--data DIR]   (D_sun alone, for the measured sun energy)
     python -m model.train stage2 --run small-v1 --data DIR
     python -m model.train stage3g --run small-v1 --data DIR   (frozen pretrained trunk only: global heads on cached features)
     python -m model.train stage3 --run small-v1 --data DIR
     python -m model.train stage3h --run small-v1 --data DIR   (after stage3: global heads only, on cached F_global)
     python -m model.train stage3s --run small-v1 --data DIR   (a fresh "compact" sun-position head alone, on cached F_global)
+    python -m model.train stage3e --run small-v1 --data DIR   (the sun-code head alone, with the measured sun energy)
     python -m model.train stage3v --run small-v1 --data DIR   (the visibility head alone, on cached F_global)
     python -m model.train all    --run small-v1 --preset small --domes DIR --data DIR
     python -m model.train export --run small-v1 --out model/weights/urbanlight-small.pt
@@ -107,6 +109,31 @@ def cmd_stage1(args, m: LightingModel, run: Path) -> None:
     _save_run_model(m, run, "stage1", summary, {**extra, "done": True})
 
 
+def cmd_stage1d(args, m: LightingModel, run: Path) -> None:
+    """D_sun alone, refitted for the measured sun energy (see ``Stage1SunDecoder``); needs stage 1's networks."""
+    if "stage1" not in m.meta.get("stages", {}):
+        raise SystemExit("stage1d refits the stage-1 sun decoder: run stage1 first")
+    cfg = stage_config("stage1d", **_overrides(args))
+    packed = pack(Path(args.data)) if args.data else None
+    domes = DomeSource(Path(args.domes) if args.domes else None, packed)
+    m.eval()
+    for p in m.parameters():
+        p.requires_grad_(False)
+    if cfg.solid_angle_norm and not m.cfg.global_ae.sun_solid_angle_norm:
+        import dataclasses
+
+        m.cfg = dataclasses.replace(m.cfg, global_ae=dataclasses.replace(m.cfg.global_ae, sun_solid_angle_norm=True))
+    mod = S.Stage1SunDecoder(m, cfg)
+    mod.sun_decoder.requires_grad_(True)
+    extra = {"config": to_dict(cfg), "domes": len(domes), "generator_domes": domes.n_generator,
+             "dome_dir": args.domes, "data": _data_seeds(packed) if packed is not None else None}
+    summary = train_loop("stage1d", mod, [{"params": list(mod.sun_decoder.parameters())}],
+                         lambda g: S.stage1d_batch(domes, cfg, g, domes.n_generator), cfg, run, args.device,
+                         on_checkpoint=lambda step, s: _save_run_model(m, run, "stage1d", s, extra),
+                         max_minutes=args.max_minutes)
+    _save_run_model(m, run, "stage1d", summary, {**extra, "done": True})
+
+
 def _codes(m: LightingModel, run: Path, data, stage: str, local: bool = True) -> dict:
     """Code labels for ``data``, cached per (stage weights, dataset); without ``local`` only z_sky and z_sun
     (the global stages: z_local of every probe is most of the cost)."""
@@ -190,10 +217,10 @@ def cmd_stage3g(args, m: LightingModel, run: Path, heads_only: bool = False, par
     """The global heads and the fusion on cached frozen-trunk features (before the full stage 3); with
     ``heads_only`` (stage 3h, after it) the fusion is frozen too and its output is cached, so only the global heads
     train, several times faster per sample. ``part`` "sun" (stage 3s) or "vis" (stage 3v) trains that one head
-    alone on the cached F_global."""
+    alone on the cached F_global; "suncode" (stage 3e) the sun-code head alone, with the sun-energy term."""
     from model.train.trunk_cache import build_fused_cache, build_trunk_cache, default_variants
 
-    stage = {"sun": "stage3s", "vis": "stage3v"}.get(part) or ("stage3h" if heads_only else "stage3g")
+    stage = {"sun": "stage3s", "vis": "stage3v", "suncode": "stage3e"}.get(part) or ("stage3h" if heads_only else "stage3g")
     heads_only = heads_only or part != "global"
 
     if "stage2" not in m.meta.get("stages", {}):
@@ -202,7 +229,7 @@ def cmd_stage3g(args, m: LightingModel, run: Path, heads_only: bool = False, par
         raise SystemExit(f"{stage} needs a frozen pretrained trunk (--backbone effnet_lite0 with freeze_backbone)")
     cfg = stage_config(stage, **_overrides(args))
     data = pack(Path(args.data))
-    codes = _codes(m, run, data, "stage2", local=False) if part == "global" else None
+    codes = _codes(m, run, data, "stage2", local=False) if part in ("global", "suncode") else None
     sky_clip = m.meta["stages"]["stage1"].get("config", {}).get("sky_clip", 50.0)
     variants = default_variants(cfg.n_shift)
     t0 = time.time()
@@ -222,6 +249,8 @@ def cmd_stage3g(args, m: LightingModel, run: Path, heads_only: bool = False, par
         p.requires_grad_(part == "global")
     if part == "sun":
         mod.sun_position_head.requires_grad_(True)
+    if part == "suncode":
+        mod.sun_code_head.requires_grad_(True)
     if part == "vis":
         mod.visibility_head.requires_grad_(True)
     if heads_only and part == "global":
@@ -280,7 +309,7 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m model.train", description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = ap.add_subparsers(dest="cmd", required=True)
-    for name in ("stage1", "stage2", "stage3g", "stage3", "stage3h", "stage3s", "stage3v", "all", "export"):
+    for name in ("stage1", "stage1d", "stage2", "stage3g", "stage3", "stage3h", "stage3s", "stage3e", "stage3v", "all", "export"):
         p = sub.add_parser(name)
         p.add_argument("--run", "--name", dest="run", required=True,
                        help="run name under $URBANLIGHT_HOME/runs, or a path (--name: the same, for torchrun)")
@@ -325,10 +354,11 @@ def main(argv: list[str] | None = None) -> int:
     for stage in todo:
         if args.cmd == "all" and _stage_done(m, stage, stage_config(stage, **_overrides(args)).steps):
             continue
-        {"stage1": cmd_stage1, "stage2": cmd_stage2, "stage3g": cmd_stage3g, "stage3": cmd_stage3,
+        {"stage1": cmd_stage1, "stage1d": cmd_stage1d, "stage2": cmd_stage2, "stage3g": cmd_stage3g, "stage3": cmd_stage3,
          "stage3h": lambda a, mm, r: cmd_stage3g(a, mm, r, heads_only=True),
          "stage3s": lambda a, mm, r: cmd_stage3g(a, mm, r, part="sun"),
-         "stage3v": lambda a, mm, r: cmd_stage3g(a, mm, r, part="vis")}[stage](argparse.Namespace(**{**vars(args), "cmd": stage}), m, run)
+         "stage3v": lambda a, mm, r: cmd_stage3g(a, mm, r, part="vis"),
+         "stage3e": lambda a, mm, r: cmd_stage3g(a, mm, r, part="suncode")}[stage](argparse.Namespace(**{**vars(args), "cmd": stage}), m, run)
         m = LightingModel.load(run / "model.pt") if (run / "model.pt").exists() else m
     return 0
 

@@ -5,7 +5,7 @@ from __future__ import annotations
 
 from dataclasses import asdict, dataclass, fields, replace
 
-__all__ = ["Stage1Config", "Stage2Config", "Stage3Config", "STAGE_CONFIGS", "stage_config"]
+__all__ = ["Stage1Config", "Stage1SunDecoderConfig", "Stage2Config", "Stage3Config", "STAGE_CONFIGS", "stage_config"]
 
 
 @dataclass(frozen=True)
@@ -50,6 +50,36 @@ class Stage1Config(_Common):
     """L2 of D_sun outside the sun mask (the paper's L_sun)."""
     w_info: float = 0.1
     """L2 code consistency through the info encoders (each of sky and sun)."""
+
+
+@dataclass(frozen=True)
+class Stage1SunDecoderConfig(_Common):
+    """Stage 1d: D_sun alone refitted on sky domes, every other network frozen (E_sun's codes keep their meaning, so
+    the estimator's code heads and the appearance renderer that take z_sun stay valid).
+
+    Stage 1's energy term compares the sun mask's raw sum with the decoder's; the evaluation (and a user) measures
+    the sun as the 9x9 window's excess over the ring just outside it on the composed dome (model.eval.metrics
+    sun_energy). This stage trains D_sun for that quantity, in log ratio, on a mix of generator domes and the sky
+    domes of scene samples (whose exposure spans a wider range than the generator's).
+    """
+
+    steps: int = 1500
+    batch: int = 32
+    lr: float = 2e-4
+    distort_p: float = 0.5
+    sky_clip: float = 50.0
+    scene_fraction: float = 0.5
+    """Share of each batch drawn from the scene samples' sky domes (when --data is given)."""
+    w_energy: float = 1.0
+    """|ln((E_pred + eps) / (E_true + eps))| per channel, E measured as the evaluation does."""
+    energy_eps: float = 1e-2
+    w_sun: float = 10.0
+    w_hdr: float = 10.0
+    w_sun_out: float = 1.0
+    solid_angle_norm: bool = False
+    """Switch the model's D_sun to the solid-angle-normalised patch (GlobalAEConfig.sun_solid_angle_norm) before
+    refitting it: the decoded sun's energy then no longer falls with the elevation it is decoded at, so an
+    elevation error (or a user moving the sun) does not change the sun's irradiance."""
 
 
 @dataclass(frozen=True)
@@ -125,6 +155,10 @@ class Stage3GlobalConfig(_Common):
     w_sun_cos: float = 0.0
     """Weight of 1 − cos(angle) between the true sun and the probability-weighted mean of the cell centres (sunny
     samples): a dense signal that neighbouring cells share, beside the cross-entropy."""
+    w_sun_energy: float = 0.0
+    """Weight of the sun-energy term: |ln((E_pred + eps)/(E_true + eps))| per channel, E the sun's energy in the dome
+    decoded from the predicted codes at the true sun, measured as the evaluation does (0: not computed)."""
+    energy_eps: float = 1e-2
 
 
 @dataclass(frozen=True)
@@ -147,6 +181,20 @@ class Stage3SunConfig(Stage3GlobalConfig):
 
 
 @dataclass(frozen=True)
+class Stage3SunCodeConfig(Stage3GlobalConfig):
+    """Stage 3e: only the sun-code head, on cached F_global, with the measured sun energy as a loss beside the code
+    and patch terms (the code's 45 numbers weigh alike in L2, the sun's energy hangs on a few of them)."""
+
+    steps: int = 600
+    batch: int = 32
+    lr: float = 2e-4
+    w_pos: float = 0.0
+    w_sky_code: float = 0.0
+    w_pano_sky: float = 0.0
+    w_sun_energy: float = 1.0
+
+
+@dataclass(frozen=True)
 class Stage3VisConfig(_Common):
     """Stage 3v: only the sun-visibility head M_vis, on cached F_global (after stage 3; everything else frozen).
 
@@ -163,8 +211,8 @@ class Stage3VisConfig(_Common):
     """Camera-shifted variants per photo in the cache (as stage 3g/3h: the same cache is reused)."""
 
 
-STAGE_CONFIGS = {"stage1": Stage1Config, "stage2": Stage2Config, "stage3": Stage3Config,
-                 "stage3g": Stage3GlobalConfig, "stage3h": Stage3GlobalConfig, "stage3s": Stage3SunConfig, "stage3v": Stage3VisConfig}
+STAGE_CONFIGS = {"stage1": Stage1Config, "stage1d": Stage1SunDecoderConfig, "stage2": Stage2Config, "stage3": Stage3Config,
+                 "stage3g": Stage3GlobalConfig, "stage3h": Stage3GlobalConfig, "stage3s": Stage3SunConfig, "stage3e": Stage3SunCodeConfig, "stage3v": Stage3VisConfig}
 
 
 def stage_config(stage: str, **overrides) -> _Common:

@@ -174,6 +174,7 @@ class DomeSource:
                 domes.append(_f16(z["dome"]))
                 dirs.append(z["sun_dir"].astype(np.float32))
                 sunny.append(z["sunny"].astype(bool))
+        self.n_generator = sum(len(x) for x in domes)  # the first domes are the generator's, the scene samples' follow
         if packed is not None:
             domes.append(np.ascontiguousarray(packed.sky).transpose(0, 3, 1, 2))
             dirs.append(packed.sun_dir)

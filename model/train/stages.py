@@ -16,14 +16,14 @@ from torch import Tensor, nn
 from model.facade import LightingModel
 from model.lighting.panorama import PANO_W, roll_azimuth
 from model.lighting.sun import (N_CELLS, NO_SUN, cell_directions, cos_mask, mean_sun_direction, sun_class,
-                               sun_mask)
+                               sun_mask, sun_patch_target, sun_radiance)
 from model.lighting.tonemap import inverse_tonemap, tonemap
 from model.train.augment import camera_shift, maybe_distort, rotate_dir_z
 from model.train.config import Stage1Config, Stage2Config, Stage3Config, Stage3GlobalConfig
 from model.train.data import PackedDataset
 from model.train.losses import code_l2, log_energy_loss, masked_l1, masked_l2, sun_energy, sun_position_ce
 
-__all__ = ["Stage1", "Stage2", "Stage3", "Stage3Global", "Stage3Vis", "stage3g_batch", "stage3v_batch", "soft_sun_targets", "expected_direction_loss", "extract_global_codes", "extract_local_codes", "clip_local"]
+__all__ = ["Stage1", "Stage1SunDecoder", "measured_energy_loss", "stage1d_batch", "Stage2", "Stage3", "Stage3Global", "Stage3Vis", "stage3g_batch", "stage3v_batch", "soft_sun_targets", "expected_direction_loss", "extract_global_codes", "extract_local_codes", "clip_local"]
 
 
 def clip_local(L: Tensor, S: Tensor, clip: float) -> Tensor:
@@ -40,6 +40,7 @@ class Stage1(nn.Module):
         self.sky_encoder, self.sun_encoder = m.sky_encoder, m.sun_encoder
         self.sky_decoder, self.sun_decoder = m.sky_decoder, m.sun_decoder
         self.sky_info, self.sun_info = info["sky_info_encoder"], info["sun_info_encoder"]
+        self.sun_norm = m.cfg.global_ae.sun_solid_angle_norm
 
     def forward(self, H: Tensor, sun_dir: Tensor, sunny: Tensor) -> dict[str, Tensor]:
         c = self.cfg
@@ -48,14 +49,14 @@ class Stage1(nn.Module):
         T_sky = tonemap(H.clamp_max(c.sky_clip))
         z_sky, z_sun = self.sky_encoder(T_sky), self.sun_encoder(T)
         s, u = self.sky_decoder(z_sky), self.sun_decoder(z_sun, M)
-        P_sky, P_sun = inverse_tonemap(s), inverse_tonemap(u)
+        P_sky, P_sun = inverse_tonemap(s), sun_radiance(u, sun_dir, self.sun_norm).to(s.dtype)
         H_hat = P_sky * (1 - M) + P_sun
         w = sunny.float()
         E_true = sun_energy(H, M, background=None)
         E_pred = sun_energy(P_sun, M)
         losses = {
             "sky": c.w_sky * masked_l1(s, T_sky, 1 - M),
-            "sun": c.w_sun * masked_l1(u, T, M),
+            "sun": c.w_sun * masked_l1(u, tonemap(sun_patch_target(H, sun_dir, self.sun_norm)), M),
             "hdr": c.w_hdr * masked_l1(tonemap(H_hat), T),
             "energy": c.w_energy * log_energy_loss(E_pred, E_true, w),
             "sun_out": c.w_sun_out * masked_l2(u, torch.zeros_like(u), 1 - M),
@@ -70,6 +71,74 @@ def stage1_batch(batch: dict, cfg: Stage1Config, g: torch.Generator) -> tuple[Te
     H = batch["dome"].clamp_min(0)
     (H,) = maybe_distort([H], cfg.distort_p, g)
     return H, batch["sun_dir"], batch["sunny"]
+
+
+def measured_energy_loss(H_hat: Tensor, H: Tensor, sun_dir: Tensor, sunny: Tensor, eps: float
+                         ) -> tuple[Tensor, Tensor, Tensor]:
+    """Mean over sunny items of |ln((E_pred + eps) / (E_true + eps))| per channel, E the sun's energy in a dome as
+    the evaluation measures it (:func:`model.eval.metrics.sun_energy` at the true sun: the 9x9 window's excess over
+    the median of the ring outside it, times the solid angle), of the composed prediction ``H_hat`` and the true
+    dome ``H``. Returns (loss, E_pred (B, 3) float64, E_true)."""
+    from model.eval.metrics import sun_energy as measured_energy
+
+    E_pred = measured_energy(H_hat, sun_dir, sunny).double()
+    E_true = measured_energy(H, sun_dir, sunny).double()
+    d = (torch.log(E_pred + eps) - torch.log(E_true + eps)).abs().mean(-1).float()
+    w = sunny.float()
+    return torch.where(sunny.bool(), d, 0.0).sum() / w.sum().clamp_min(1.0), E_pred, E_true  # (sunless: log 0 - log 0)
+
+
+class Stage1SunDecoder(nn.Module):
+    """Stage 1d: D_sun refitted with the sun energy measured as the evaluation measures it; E_sky, E_sun, D_sky frozen.
+
+    The decoded dome is composed as at inference (P_sky (1 - M_sun) + P_sun), the sun's energy taken from it with
+    :func:`model.eval.metrics.sun_energy` (the 9x9 window's excess over the median of the ring outside it, times the
+    solid angle) at the true sun, and compared in log ratio per channel with the same estimator on the true dome.
+    Stage 1's L1 terms keep the patch's shape and D_sun's output outside the mask at zero.
+    """
+
+    def __init__(self, m: LightingModel, cfg):
+        super().__init__()
+        self.cfg = cfg
+        self.sun_decoder = m.sun_decoder
+        self.sun_norm = m.cfg.global_ae.sun_solid_angle_norm
+        self._frozen = {"sky_encoder": m.sky_encoder, "sun_encoder": m.sun_encoder, "sky_decoder": m.sky_decoder}
+
+    def forward(self, H: Tensor, sun_dir: Tensor, sunny: Tensor) -> dict[str, Tensor]:
+        c, fz = self.cfg, self._frozen
+        M = sun_mask(sun_dir, present=sunny)
+        T = tonemap(H)
+        with torch.no_grad():
+            z_sky = fz["sky_encoder"](tonemap(H.clamp_max(c.sky_clip)))
+            z_sun = fz["sun_encoder"](T)
+            P_sky = inverse_tonemap(fz["sky_decoder"](z_sky).float())
+        u = self.sun_decoder(z_sun, M)
+        H_hat = P_sky * (1 - M) + sun_radiance(u, sun_dir, self.sun_norm)
+        energy, E_pred, E_true = measured_energy_loss(H_hat, H, sun_dir, sunny, c.energy_eps)
+        losses = {
+            "energy": c.w_energy * energy,
+            "sun": c.w_sun * masked_l1(u, tonemap(sun_patch_target(H, sun_dir, self.sun_norm)), M),
+            "hdr": c.w_hdr * masked_l1(tonemap(H_hat), T),
+            "sun_out": c.w_sun_out * masked_l2(u, torch.zeros_like(u), 1 - M),
+        }
+        losses["total"] = sum(losses.values())
+        with torch.no_grad():  # logged: the evaluation's |log ratio| of the mean-RGB energy, median over the batch
+            lr = torch.log((E_pred.mean(-1) + 1e-6) / (E_true.mean(-1) + 1e-6))[sunny.bool()]
+            losses["abs_log_ratio_median"] = lr.abs().median().float() if lr.numel() else torch.zeros(())
+        return losses
+
+
+def stage1d_batch(domes, cfg, g: torch.Generator, n_generator: int) -> tuple[Tensor, Tensor, Tensor]:
+    """Domes for stage 1d: ``scene_fraction`` of the batch from the scene samples' sky domes (indices from
+    ``n_generator`` on in ``domes``), the rest from the generator's shards; radiometric distortion as stage 1."""
+    n_scene = len(domes) - n_generator
+    k = int(round(cfg.batch * cfg.scene_fraction)) if n_scene and n_generator else (cfg.batch if n_scene else 0)
+    idx = torch.cat([torch.randint(n_generator, (cfg.batch - k,), generator=g) if cfg.batch - k else torch.zeros(0, dtype=torch.long),
+                     n_generator + torch.randint(n_scene, (k,), generator=g) if k else torch.zeros(0, dtype=torch.long)])
+    b = domes.batch(idx.numpy())
+    H = b["dome"].clamp_min(0)
+    (H,) = maybe_distort([H], cfg.distort_p, g)
+    return H, b["sun_dir"], b["sunny"]
 
 
 class Stage2(nn.Module):
@@ -137,6 +206,7 @@ class Stage3(nn.Module):
         self.estimator = m.estimator
         self._frozen = {"sky": m.sky_decoder, "sun": m.sun_decoder, "app": m.appearance_renderer,
                         "sil": m.silhouette_decoder}
+        self.sun_norm = m.cfg.global_ae.sun_solid_angle_norm
 
     def forward(self, b: dict[str, Tensor], g_pred_mask: Tensor) -> dict[str, Tensor]:
         c, est, fz = self.cfg, self.estimator, self._frozen
@@ -161,7 +231,8 @@ class Stage3(nn.Module):
         G = b["sky"]
         M = sun_mask(sun_dir, present=sunny)
         losses["pano_sky"] = c.w_pano_sky * masked_l1(fz["sky"](z_sky), tonemap(G.clamp_max(self.sky_clip)), 1 - M)
-        losses["pano_sun"] = c.w_pano_sun * masked_l1(fz["sun"](z_sun, M), tonemap(G), M)
+        losses["pano_sun"] = c.w_pano_sun * masked_l1(fz["sun"](z_sun, M),
+                                                      tonemap(sun_patch_target(G, sun_dir, self.sun_norm)), M)
         n = min(c.pano_probes, P)
         zl = z_local[:, :n].reshape(B * n, -1)
         rep = lambda t: t.repeat_interleave(n, dim=0)  # noqa: E731
@@ -237,6 +308,7 @@ class Stage3Global(nn.Module):
         self.sky_code_head, self.sun_code_head = est.sky_code_head, est.sun_code_head
         self.sun_position_head = est.sun_position_head
         self._frozen = {"sky": m.sky_decoder, "sun": m.sun_decoder}
+        self.sun_norm = m.cfg.global_ae.sun_solid_angle_norm
 
     def forward(self, *args) -> dict[str, Tensor]:
         """``(f8, f16, f32, batch)``: trunk features through the fusion, or ``(F_global, batch)`` (stage 3h)."""
@@ -257,14 +329,27 @@ class Stage3Global(nn.Module):
             losses.update({
                 "sky_code": c.w_sky_code * code_l2(z_sky, b["z_sky"]),
                 "sun_code": c.w_sun_code * code_l2(z_sun, b["z_sun"], sunny.float()),
-                "pano_sky": c.w_pano_sky * masked_l1(fz["sky"](z_sky), tonemap(G.clamp_max(self.sky_clip)), 1 - M),
-                "pano_sun": c.w_pano_sun * masked_l1(fz["sun"](z_sun, M), tonemap(G), M),
             })
+            s_sky = fz["sky"](z_sky) if (c.w_pano_sky or c.w_sun_energy) else None
+            u_sun = fz["sun"](z_sun, M)
+            if c.w_pano_sky:
+                losses["pano_sky"] = c.w_pano_sky * masked_l1(s_sky, tonemap(G.clamp_max(self.sky_clip)), 1 - M)
+            losses["pano_sun"] = c.w_pano_sun * masked_l1(u_sun, tonemap(sun_patch_target(G, sun_dir, self.sun_norm)), M)
+            if c.w_sun_energy:
+                losses["sun_energy"] = c.w_sun_energy * self._energy_term(s_sky, u_sun, M, G, sun_dir, sunny)
         with torch.no_grad():  # logged, not optimised: top-1 class accuracy of the batch
             acc = (logits.argmax(1) == sun_class(sun_dir, sunny)).float().mean()
         losses["total"] = sum(losses.values())
         losses["acc_top1"] = acc
         return losses
+
+
+    def _energy_term(self, s_sky: Tensor, u_sun: Tensor, M: Tensor, G: Tensor, sun_dir: Tensor, sunny: Tensor) -> Tensor:
+        """|ln((E_pred + eps) / (E_true + eps))| per channel over sunny items: the sun's energy in the dome decoded from
+        the predicted codes at the true sun, measured as the evaluation does (model.eval.metrics.sun_energy), against
+        the same estimator on the true dome. Gradients reach the sun code through the frozen D_sun."""
+        H_hat = inverse_tonemap(s_sky.detach().float()) * (1 - M) + sun_radiance(u_sun, sun_dir, self.sun_norm)
+        return measured_energy_loss(H_hat, G, sun_dir, sunny, self.cfg.energy_eps)[0]
 
 
 class Stage3Vis(nn.Module):

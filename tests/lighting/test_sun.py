@@ -561,3 +561,48 @@ class TestMirrorSunProbs:
     def test_exception(self):
         with pytest.raises(ValueError, match="probs"):
             mirror_sun_probs(torch.rand(2, N_CELLS))
+
+
+class TestSolidAngleNormalisedSun:
+    """sun_patch_scale / sun_radiance / sun_patch_target: the solid-angle-normalised D_sun convention."""
+
+    @staticmethod
+    def _dirs(el_deg):
+        el = torch.tensor([math.radians(e) for e in el_deg])
+        return elaz_to_dir(el, torch.full_like(el, 0.3)).float()
+
+    def test_scale_is_the_solid_angle_ratio_and_one_at_the_reference_row(self):
+        from model.lighting.sun import SUN_REF_ROW, sun_patch_scale
+
+        d = self._dirs([2.0, 30.0, 43.6, 70.0, 89.0])
+        row, _ = dir_to_pixel(d, DOME_H)
+        om = solid_angle(DOME_H)[:, 0]
+        assert torch.allclose(sun_patch_scale(d), om[SUN_REF_ROW] / om[row])
+        assert int(row[2]) == SUN_REF_ROW and float(sun_patch_scale(d)[2]) == pytest.approx(1.0)
+        s = sun_patch_scale(d)
+        assert bool((s[1:] > s[:-1]).all())  # grows toward the zenith, where pixels are smallest
+
+    def test_same_patch_same_irradiance_at_every_elevation(self):
+        """A given decoder patch integrates to (nearly) the same energy wherever the sun is, once normalised; raw
+        radiance falls with the pixels' solid angle (about cos(elevation))."""
+        from model.eval.metrics import sun_energy
+        from model.lighting.sun import sun_radiance
+        from model.lighting.tonemap import tonemap
+
+        d = self._dirs([10.0, 35.0, 60.0, 80.0])
+        M = sun_mask(d)
+        u = tonemap(torch.full((4, 3, DOME_H, PANO_W), 400.0)) * M  # the same values in every patch
+        E_norm = sun_energy(sun_radiance(u, d, True), d).mean(1)
+        E_raw = sun_energy(sun_radiance(u, d, False), d).mean(1)
+        assert float(E_norm.max() / E_norm.min()) < 1.15
+        assert float(E_raw[0] / E_raw[3]) > 4.0  # cos 10 / cos 80 = 5.7 (the patch spans 8 rows)
+
+    def test_target_inverts_radiance(self):
+        from model.lighting.sun import sun_patch_target, sun_radiance
+        from model.lighting.tonemap import tonemap
+
+        d = self._dirs([5.0, 50.0, 85.0])
+        H = torch.rand(3, 3, DOME_H, PANO_W) * 100
+        for norm in (False, True):
+            back = sun_radiance(tonemap(sun_patch_target(H, d, norm)), d, norm)
+            assert torch.allclose(back, H, rtol=1e-4, atol=1e-4)

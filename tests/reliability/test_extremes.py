@@ -39,6 +39,17 @@ SUNS_DEG = [(0.0, 0.0), (90.0, 0.0), (45.0, 180.0), (45.0, -180.0), (0.0, 180.0)
 P_BOUND = 2 * H_MAX
 """Decoded radiance is at most 2 H_max: P_global = P_sky (1 - M_sun) + P_sun, each clamped to H_max."""
 
+
+def p_bound(m: LightingModel) -> float:
+    """P_BOUND, times the largest sun-patch scale (Omega(row 16) / Omega(row 0), about 29.5) for a model whose D_sun
+    patch is solid-angle-normalised: a sun of the clamped patch value near the zenith is that much brighter per pixel
+    (the same irradiance over a smaller pixel), as the ground-truth splat is (SPEC §2.2)."""
+    if not m.cfg.global_ae.sun_solid_angle_norm:
+        return P_BOUND
+    from model.lighting.sun import sun_patch_scale
+
+    return P_BOUND * float(sun_patch_scale(dir_of(90.0, 0.0)).max())
+
 BF16_TOLERANCE = {
     # model: (mean |dT|, 99th percentile |dT|) between bf16 autocast and float32 decoders/estimate, in the network's
     # log space T = ln(1 + 16 H)/ln 17 (T = 1 at H = 1, T_max = 4.5). Measured on an AVX512-BF16 Xeon: shipped
@@ -160,12 +171,15 @@ def decode_all(m: LightingModel, z_sky, z_sun, z_local, d) -> tuple[DomeParts, t
     return dome, P, M_sil, E
 
 
-def assert_sensible(dome: DomeParts, P: torch.Tensor, M_sil: torch.Tensor, E: torch.Tensor | None = None) -> None:
-    """Finite, non-negative, radiance below 2 H_max, silhouettes in [0, 1], masks of zeros and ones, E >= 0."""
+def assert_sensible(dome: DomeParts, P: torch.Tensor, M_sil: torch.Tensor, E: torch.Tensor | None = None,
+                    bound: float = P_BOUND) -> None:
+    """Finite, non-negative, radiance below ``bound`` (2 H_max; see p_bound), silhouettes in [0, 1], masks of zeros
+    and ones, E >= 0. The sky alone stays below 2 H_max in any case."""
     E = torch.zeros(1, 3) if E is None else E
     assert finite(dome.P_sky, dome.P_sun, dome.P_global, P, M_sil, E)
-    for t in (dome.P_sky, dome.P_sun, dome.P_global, P):
-        assert t.min().item() >= 0.0 and t.max().item() <= P_BOUND * (1 + 1e-6)
+    assert dome.P_sky.min().item() >= 0.0 and dome.P_sky.max().item() <= P_BOUND * (1 + 1e-6)
+    for t in (dome.P_sun, dome.P_global, P):
+        assert t.min().item() >= 0.0 and t.max().item() <= bound * (1 + 1e-6)
     assert 0.0 <= M_sil.min().item() and M_sil.max().item() <= 1.0
     assert set(dome.M_sun.unique().tolist()) <= {0.0, 1.0}
     assert (E >= 0).all()
@@ -179,7 +193,7 @@ def test_codes_of_any_magnitude(model, value):
     for k in range(3):
         z[k][k] = value  # row k: only that code is extreme
         z[k][3] = value  # row 3: all of them
-    assert_sensible(*decode_all(model, *z, d))
+    assert_sensible(*decode_all(model, *z, d), bound=p_bound(model))
 
 
 def test_huge_codes_are_clamped(model):
@@ -202,7 +216,7 @@ def test_sun_positions(model, el, az):
     g = torch.Generator().manual_seed(3)
     z = [torch.randn(1, n, generator=g) for n in (16, 45, 64)]
     parts = decode_all(model, *z, dir_of(el, az))
-    assert_sensible(*parts)
+    assert_sensible(*parts, bound=p_bound(model))
     mask = parts[0].M_sun[0, 0]
     cols = mask.sum(0).nonzero().flatten().tolist()
     assert len(cols) == 8 and len(mask.sum(1).nonzero()) >= 4
@@ -215,7 +229,7 @@ def test_no_sun_and_set_sun(model):
     z = [torch.zeros(2, n) for n in (16, 45, 64)]
     for d in (None, torch.cat([dir_of(-5.0, 0.0), dir_of(-90.0, 180.0)])):
         dome, P, M_sil, E = decode_all(model, *z, d)
-        assert_sensible(dome, P, M_sil, E)
+        assert_sensible(dome, P, M_sil, E, bound=p_bound(model))
         assert dome.M_sun.sum().item() == 0 and E.abs().max().item() == 0.0
 
 
@@ -260,10 +274,11 @@ def test_estimate_global(estimates):
     assert ((0 <= g.no_sun_prob) & (g.no_sun_prob <= 1)).all()
 
 
-def test_estimate_panoramas(estimates):
+def test_estimate_panoramas(model, estimates):
     B, N = estimates["P_local"].shape[:2]
     assert (B, N) == (6, CORNERS_NET.shape[0])
-    assert_sensible(estimates["dome"], estimates["P_local"].flatten(0, 1), estimates["M_sil"].flatten(0, 1))
+    assert_sensible(estimates["dome"], estimates["P_local"].flatten(0, 1), estimates["M_sil"].flatten(0, 1),
+                    bound=p_bound(model))
 
 
 def test_estimate_pixels(estimates):

@@ -135,6 +135,16 @@ def test_stage3g_pipeline(fake, home):
     assert changed == {"visibility_head"}, changed
     log = [json.loads(x) for x in (run / "stage3v.jsonl").read_text().splitlines()]
     assert math.isfinite(log[-1]["loss/vis"]) and 0 <= log[-1]["loss/acc_sunny"] <= 1
+    # stage 3e: the sun-code head alone, with the measured sun-energy term; nothing else moves
+    assert train_main(["stage3e", "--run", "g", "--data", str(fake), "--batch", "4", "--steps", "2",
+                       "--set", "n_shift=1"]) == 0
+    e3 = LightingModel.load(run / "model.pt")
+    sd_e3 = e3.state_dict()
+    sd_all = v3.state_dict()
+    changed = {".".join(k.split(".")[:2]) for k in sd_all if not torch.equal(sd_all[k], sd_e3[k])}
+    assert changed == {"estimator.sun_code_head"}, changed
+    log = [json.loads(x) for x in (run / "stage3e.jsonl").read_text().splitlines()]
+    assert "loss/sun_energy" in log[-1] and "loss/pano_sky" not in log[-1] and math.isfinite(log[-1]["loss/sun_energy"])
 
 
 @pytest.mark.slow
