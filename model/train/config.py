@@ -63,8 +63,9 @@ class Stage1SunDecoderConfig(_Common):
     domes of scene samples (whose exposure spans a wider range than the generator's).
     """
 
-    steps: int = 1500
-    batch: int = 32
+    steps: int = 1200
+    batch: int = 16
+    """v5's D_sun: 1,200 x 16 (640 s on a 2-core AMD EPYC, 30 samples/s)."""
     lr: float = 2e-4
     distort_p: float = 0.5
     sky_clip: float = 50.0
