@@ -128,7 +128,7 @@ def cmd_stage1d(args, m: LightingModel, run: Path) -> None:
     extra = {"config": to_dict(cfg), "domes": len(domes), "generator_domes": domes.n_generator,
              "dome_dir": args.domes, "data": _data_seeds(packed) if packed is not None else None}
     summary = train_loop("stage1d", mod, [{"params": list(mod.sun_decoder.parameters())}],
-                         lambda g: S.stage1d_batch(domes, cfg, g, domes.n_generator), cfg, run, args.device,
+                         lambda g: S.stage1d_batch(domes, cfg, g), cfg, run, args.device,
                          on_checkpoint=lambda step, s: _save_run_model(m, run, "stage1d", s, extra),
                          max_minutes=args.max_minutes)
     _save_run_model(m, run, "stage1d", summary, {**extra, "done": True})

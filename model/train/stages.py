@@ -13,6 +13,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from model.eval.metrics import sun_energy as measured_energy
 from model.facade import LightingModel
 from model.lighting.panorama import PANO_W, roll_azimuth
 from model.lighting.sun import (N_CELLS, NO_SUN, cell_directions, cos_mask, mean_sun_direction, sun_class,
@@ -79,8 +80,6 @@ def measured_energy_loss(H_hat: Tensor, H: Tensor, sun_dir: Tensor, sunny: Tenso
     the evaluation measures it (:func:`model.eval.metrics.sun_energy` at the true sun: the 9x9 window's excess over
     the median of the ring outside it, times the solid angle), of the composed prediction ``H_hat`` and the true
     dome ``H``. Returns (loss, E_pred (B, 3) float64, E_true)."""
-    from model.eval.metrics import sun_energy as measured_energy
-
     E_pred = measured_energy(H_hat, sun_dir, sunny).double()
     E_true = measured_energy(H, sun_dir, sunny).double()
     d = (torch.log(E_pred + eps) - torch.log(E_true + eps)).abs().mean(-1).float()
@@ -128,17 +127,19 @@ class Stage1SunDecoder(nn.Module):
         return losses
 
 
-def stage1d_batch(domes, cfg, g: torch.Generator, n_generator: int) -> tuple[Tensor, Tensor, Tensor]:
-    """Domes for stage 1d: ``scene_fraction`` of the batch from the scene samples' sky domes (indices from
-    ``n_generator`` on in ``domes``), the rest from the generator's shards; radiometric distortion as stage 1."""
-    n_scene = len(domes) - n_generator
-    k = int(round(cfg.batch * cfg.scene_fraction)) if n_scene and n_generator else (cfg.batch if n_scene else 0)
-    idx = torch.cat([torch.randint(n_generator, (cfg.batch - k,), generator=g) if cfg.batch - k else torch.zeros(0, dtype=torch.long),
-                     n_generator + torch.randint(n_scene, (k,), generator=g) if k else torch.zeros(0, dtype=torch.long)])
-    b = domes.batch(idx.numpy())
-    H = b["dome"].clamp_min(0)
-    (H,) = maybe_distort([H], cfg.distort_p, g)
-    return H, b["sun_dir"], b["sunny"]
+def stage1d_batch(domes, cfg, g: torch.Generator) -> tuple[Tensor, Tensor, Tensor]:
+    """Domes for stage 1d: ``scene_fraction`` of the batch from the scene samples' sky domes (those after
+    ``domes.n_generator``), the rest from the generator's shards (all from whichever kind is there alone); then as
+    stage 1 (:func:`stage1_batch`)."""
+    n_gen = domes.n_generator
+    n_scene = len(domes) - n_gen
+    k = cfg.batch if not n_gen else int(round(cfg.batch * cfg.scene_fraction)) if n_scene else 0
+
+    def draw(start: int, n: int, size: int) -> Tensor:
+        return start + torch.randint(n, (size,), generator=g) if size else torch.zeros(0, dtype=torch.long)
+
+    idx = torch.cat([draw(0, n_gen, cfg.batch - k), draw(n_gen, n_scene, k)])
+    return stage1_batch(domes.batch(idx.numpy()), cfg, g)
 
 
 class Stage2(nn.Module):

@@ -24,7 +24,7 @@ from model.facade import CODE_LIMIT, DomeParts, LightingModel
 from model.lighting.frame import elaz_to_dir
 from model.lighting.panorama import DOME_H, PANO_H, PANO_W
 from model.lighting.sh import project_sh, sh_irradiance, sh_to_threejs
-from model.lighting.sun import splat_sun, sun_mask
+from model.lighting.sun import splat_sun, sun_mask, sun_patch_scale
 from model.lighting.tonemap import H_MAX, T_MAX, display_tonemap, inverse_tonemap, tonemap
 from model.runtime import autocast
 from service.encoding import exr_of
@@ -46,8 +46,6 @@ def p_bound(m: LightingModel) -> float:
     (the same irradiance over a smaller pixel), as the ground-truth splat is (SPEC §2.2)."""
     if not m.cfg.global_ae.sun_solid_angle_norm:
         return P_BOUND
-    from model.lighting.sun import sun_patch_scale
-
     return P_BOUND * float(sun_patch_scale(dir_of(90.0, 0.0)).max())
 
 BF16_TOLERANCE = {

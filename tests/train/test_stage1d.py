@@ -90,13 +90,13 @@ class TestStage1SunDecoder:
         domes = DomeSource(shards, packed)
         assert domes.n_generator == 10 and len(domes) == 10 + len(packed)
         cfg = stage_config("stage1d", batch=8, scene_fraction=0.25, distort_p=0.0)
-        Hb, db, sb = S.stage1d_batch(domes, cfg, torch.Generator().manual_seed(0), domes.n_generator)
+        Hb, db, sb = S.stage1d_batch(domes, cfg, torch.Generator().manual_seed(0))
         # 6 generator domes (the one-pixel suns above), 2 scene domes
         gen = torch.from_numpy(domes.dome[:10].astype(np.float32))
         is_gen = [(Hb[i][None] == gen).flatten(1).all(1).any().item() for i in range(8)]
         assert is_gen == [True] * 6 + [False] * 2
         only_scene = DomeSource(None, packed)
-        Hs, _, _ = S.stage1d_batch(only_scene, cfg, torch.Generator().manual_seed(0), only_scene.n_generator)
+        Hs, _, _ = S.stage1d_batch(only_scene, cfg, torch.Generator().manual_seed(0))
         assert only_scene.n_generator == 0 and Hs.shape[0] == 8
 
 
