@@ -34,7 +34,7 @@ from model.exr import read_exr, read_mask_png
 from model.facade import LightingModel
 from model.imaging import NET_H, NET_W, load_image_tensor
 from model.train.augment import camera_shift
-from model.train.data import list_samples, read_meta, sun_dir_from_meta
+from model.train.data import HELDOUT_SCENES, list_samples, read_meta, sun_dir_from_meta
 from model.train.paths import data_dir, home
 
 __all__ = [
@@ -490,7 +490,7 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
-HELDOUT_SEEDS = (1_000_000, 1_000_500)
+HELDOUT_SEEDS = HELDOUT_SCENES
 """The held-out scenes of SPEC §4 (one lighting each); the model cards' figures are on all 500."""
 HELDOUT_COMMAND = ("python -m model.synth generate --out {dir} --seeds {a}:{b} --lightings 1 --quality standard")
 

@@ -22,11 +22,35 @@ from model.exr import read_exr
 from model.lighting.frame import elaz_to_dir
 from model.lighting.tonemap import H_MAX
 
-__all__ = ["list_samples", "read_meta", "PackedDataset", "pack", "DomeSource", "N_PROBES"]
+__all__ = ["list_samples", "read_meta", "PackedDataset", "pack", "DomeSource", "N_PROBES", "HELDOUT_SCENES",
+           "VALIDATION_SCENES", "reserved_split", "scene_of"]
 
 N_PROBES = 4
 """Probes per sample used in training (the generator writes at least 4)."""
 F16_MAX = min(H_MAX, 65000.0)
+
+HELDOUT_SCENES = (1_000_000, 1_000_500)
+"""Scene seeds [a, b) of the held-out set (SPEC §4): evaluated once per release, never trained on."""
+VALIDATION_SCENES = (1576, 1826)
+"""Scene seeds [a, b) kept for model selection: val_s5 (1576-1725, default quality) and val_std (1726-1825,
+standard quality) are rendered from them; no training set may hold them, or the choices made on them are biased."""
+
+
+def scene_of(name: str) -> int | None:
+    """Scene seed from a sample directory name ``{seed:07d}_{lighting}``; None for other names."""
+    head = str(name).split("_", 1)[0]
+    return int(head) if head.isdigit() else None
+
+
+def reserved_split(name: str) -> str | None:
+    """"held-out" or "validation" when the sample's scene is reserved for evaluation, else None."""
+    s = scene_of(name)
+    if s is None:
+        return None
+    for split, (a, b) in (("held-out", HELDOUT_SCENES), ("validation", VALIDATION_SCENES)):
+        if a <= s < b:
+            return split
+    return None
 
 
 def read_meta(d: Path) -> dict:
@@ -110,10 +134,23 @@ def _pack_key(names: list[str]) -> str:
     return hashlib.sha256("\n".join(names).encode()).hexdigest()[:16]
 
 
-def pack(root: Path, cache: Path | None = None, limit: int | None = None, progress: bool = True) -> PackedDataset:
-    """Pack the finished samples of ``root`` into ``cache`` (default ``root/.packed``) and memory-map them."""
+def pack(root: Path, cache: Path | None = None, limit: int | None = None, progress: bool = True,
+         allow_reserved: bool = False) -> PackedDataset:
+    """Pack the finished samples of ``root`` into ``cache`` (default ``root/.packed``) and memory-map them.
+
+    Samples of the scenes reserved for evaluation (:data:`HELDOUT_SCENES`, :data:`VALIDATION_SCENES`) are left out
+    with a warning, unless ``allow_reserved`` (a dataset that is not ours, whose names only look like seeds)."""
     root = Path(root)
     dirs = list_samples(root)
+    if not allow_reserved:
+        kept = [d for d in dirs if reserved_split(d.name) is None]
+        if len(kept) < len(dirs):
+            import warnings
+
+            warnings.warn(f"{root}: {len(dirs) - len(kept)} samples of scenes reserved for evaluation "
+                          f"(held-out {HELDOUT_SCENES}, validation {VALIDATION_SCENES}) left out of training",
+                          stacklevel=2)
+        dirs = kept
     if limit:
         dirs = dirs[:limit]
     if not dirs:

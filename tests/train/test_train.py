@@ -36,6 +36,23 @@ class TestPack:
         assert float(b["sky"].max()) > 1000  # the sun pixel survives float16 packing
         assert sorted(len(g) for g in d.pair_groups()) == [2, 2]
 
+    def test_reserved_scenes_left_out(self, fake, tmp_path):
+        import shutil
+
+        from model.train.data import HELDOUT_SCENES, VALIDATION_SCENES, reserved_split
+
+        root = tmp_path / "mixed"
+        shutil.copytree(fake, root)
+        for scene in (VALIDATION_SCENES[0], HELDOUT_SCENES[1] - 1):  # a validation and a held-out scene
+            shutil.copytree(fake / "0000000_0", root / f"{scene:07d}_0")
+        assert reserved_split(f"{VALIDATION_SCENES[0]:07d}_0") == "validation"
+        assert reserved_split(f"{HELDOUT_SCENES[0]:07d}_1") == "held-out"
+        assert reserved_split(f"{VALIDATION_SCENES[1]:07d}_0") is None and reserved_split("photo_3") is None
+        with pytest.warns(UserWarning, match="2 samples of scenes reserved"):
+            d = pack(root, cache=tmp_path / "c", progress=False)
+        assert len(d) == 4 and all(reserved_split(n) is None for n in d.names)
+        assert len(pack(root, cache=tmp_path / "c2", progress=False, allow_reserved=True)) == 6
+
     def test_order_preserved(self, fake, tmp_path):
         d = pack(fake, cache=tmp_path / "c", progress=False)
         a, b = d.batch([2, 1]), d.batch([1, 2])
