@@ -273,7 +273,7 @@ def compose(p: SkyParams, dirs: np.ndarray, hw: np.ndarray, sun_irr_hw: np.ndarr
     s = sun_vector(p.sun_el, p.sun_az)
     up = dirs[..., 2] > 0
     cos_g = np.clip((dirs * s).sum(-1), -1, 1)
-    sky = hw.astype(np.float64).copy()
+    sky = np.clip(hw.astype(np.float64), 0.0, None)  # the RGB fit of the spectral model dips below 0 near the horizon
     sky[~up] = 0
     w_up = solid * up
     mean_lum = float((_lum(sky) * w_up).sum() / max(w_up.sum(), 1e-9))
@@ -291,7 +291,9 @@ def compose(p: SkyParams, dirs: np.ndarray, hw: np.ndarray, sun_irr_hw: np.ndarr
         sky += hz
     sky *= np.asarray(p.sky_gain)[None, None, :]
     sky[~up] = 0
-    sun_e = np.asarray(sun_irr_hw, np.float64) * p.sun_gain
+    # a sun a few degrees above the horizon is so red that its RGB irradiance has a negative blue (measured: -0.4 % of
+    # red at 2.2 deg); light cannot be negative, and a negative sun darkens the renders' shadows below 0
+    sun_e = np.clip(np.asarray(sun_irr_hw, np.float64), 0.0, None) * p.sun_gain
     e_sky_h = float((_lum(sky) * dirs[..., 2].clip(0) * solid).sum())
     e_sun_h = float(_lum(sun_e) * max(s[2], 0.0))
     # clouds

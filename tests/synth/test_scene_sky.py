@@ -127,6 +127,18 @@ class TestSky:
             if out["sunny"]:
                 assert out["sun_irradiance"].min() > 0
 
+    def test_compose_clips_negative_model_rgb(self):
+        # near the horizon the Hosek-Wilkie sun's RGB has a negative blue (seen in 4 of 1,324 rendered samples,
+        # suns at 2.2 deg); the composed sky and the sun light must stay >= 0
+        dirs = sky.envmap_directions(64, 128)
+        p = sky.sample_sky(3, 0, "clear")
+        s = sky.sun_vector(p.sun_el, p.sun_az)
+        hw = self._fake_hw(dirs, s)
+        hw[10, 5] = [2.0, 1.0, -0.5]
+        out = sky.compose(p, dirs, hw, np.array([25841.0, 8046.0, -41.8]))
+        assert out["sunny"] and out["sun_irradiance"].min() == 0 and out["sun_irradiance"][0] > 0
+        assert out["env"].min() >= 0
+
     def test_envmap_lookup_texel_centres(self):
         env = np.random.default_rng(0).random((16, 32, 3)).astype(np.float32)
         d = sky.envmap_directions(16, 32)
