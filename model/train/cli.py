@@ -305,10 +305,45 @@ def cmd_export(args, run: Path) -> None:
     print(f"wrote {out} ({out.stat().st_size / 1e6:.1f} MB) and {out.with_suffix('.json')}")
 
 
+def cmd_calibrate(args) -> None:
+    from model.train.calibrate import DEFAULT_BIASES, calibrate_visibility
+
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    m = LightingModel.load(None if args.weights in (None, "default") else args.weights)
+    biases = tuple(float(x) for x in args.biases.split(",")) if args.biases else DEFAULT_BIASES
+    rec = calibrate_visibility(m, [Path(d) for d in args.data], biases=biases, camera_shift=args.camera_shift,
+                               limit=args.limit, progress=not args.no_progress)
+    print(f"{'bias':>6} {'probe acc':>9} {'lit rec':>8} {'shadow rec':>10} {'map acc':>8}")
+    for r in rec["sweep"]:
+        mark = "  <- chosen" if r["bias"] == rec["visibility_logit_bias"] else ""
+        print(f"{r['bias']:+6.2f} {r['probe_accuracy']:9.4f} {r['lit_recall']:8.3f} {r['shadowed_recall']:10.3f} "
+              f"{r.get('map_accuracy', float('nan')):8.4f}{mark}")
+    out = Path(args.out)
+    m.save(out, fp16_parts=tuple(m.meta.get("stored_fp16") or ()))
+    if args.json:
+        Path(args.json).write_text(json.dumps(rec, indent=1) + "\n")
+    print(f"visibility logit bias {rec['visibility_logit_bias']:+.2f} (total {rec['visibility_logit_bias_total']:+.2f}) "
+          f"-> {out}")
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m model.train", description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = ap.add_subparsers(dest="cmd", required=True)
+    p = sub.add_parser("calibrate", help="fit the visibility head's logit bias on a validation split "
+                                         "(model.train.calibrate) and write the calibrated weights")
+    p.add_argument("--weights", default="default", help="checkpoint to calibrate ('default' = the shipped weights)")
+    p.add_argument("--data", action="append", required=True,
+                   help="validation dataset (scenes no network trained on); repeatable")
+    p.add_argument("--out", required=True, help="calibrated checkpoint to write")
+    p.add_argument("--biases", help="comma-separated logit offsets to try (default: -1 .. 3 by 0.5)")
+    p.add_argument("--camera-shift", action="store_true", dest="camera_shift",
+                   help="score the photos passed through the evaluation's camera perturbation too")
+    p.add_argument("--limit", type=int, help="only the first N photos")
+    p.add_argument("--json", help="also write the sweep as JSON here")
+    p.add_argument("--threads", type=int)
+    p.add_argument("--no-progress", action="store_true", dest="no_progress")
     for name in ("stage1", "stage1d", "stage2", "stage3g", "stage3", "stage3h", "stage3s", "stage3e", "stage3v", "all", "export"):
         p = sub.add_parser(name)
         p.add_argument("--run", "--name", dest="run", required=True,
@@ -340,6 +375,9 @@ def main(argv: list[str] | None = None) -> int:
         p.add_argument("--set", action="append", help="stage setting KEY=JSON_VALUE, e.g. --set w_pos=2.0")
         p.add_argument("--dry-run", action="store_true", help="2 steps, to check a single pass")
     args = ap.parse_args(argv)
+    if args.cmd == "calibrate":
+        cmd_calibrate(args)
+        return 0
     run = Path(args.run) if ("/" in args.run) else runs_dir(args.run)
     if args.cmd == "export":
         cmd_export(args, run)
