@@ -10,7 +10,8 @@ composed panoramas) sees the same calibrated visibility with no code of its own.
 
 The bias is chosen by the lit / shadowed accuracy at the probe pixels as the evaluation scores it (the facade's
 patch rule, "uncertain" decided by the soft visibility >= 0.5), optionally over the photos passed through the
-evaluation's camera-pipeline perturbation too; ties go to the smaller |b|. The whole sweep, with the recalls and
+evaluation's camera-pipeline perturbation too; ties go to the smaller |b|, and the weights as trained stay unless
+the best bias adds :data:`DEFAULT_MIN_GAIN` (noise otherwise). The whole sweep, with the recalls and
 the visibility map's pixel accuracy, is kept in the checkpoint's meta for the model card.
 """
 
@@ -25,10 +26,15 @@ from torch import Tensor
 
 from model.facade import LightingModel, classify_patches, map_patches
 
-__all__ = ["DEFAULT_BIASES", "collect", "sweep", "choose", "apply_visibility_bias", "calibrate_visibility"]
+__all__ = ["DEFAULT_BIASES", "DEFAULT_MIN_GAIN", "collect", "sweep", "choose", "apply_visibility_bias", "calibrate_visibility"]
 
 DEFAULT_BIASES = (-1.0, -0.5, 0.0, 0.5, 1.0, 1.5, 2.0, 2.5, 3.0)
 """Logit offsets tried by default (0 = the weights as trained)."""
+DEFAULT_MIN_GAIN = 0.005
+"""Probe accuracy a bias must add over the weights as trained to be applied: about one standard error of the
+accuracy on ~4,000 probes of 500 photos. Measured why (v5, val_s5 + val_std, clean and shifted): the best bias
+(+0.5) added 0.0018, and on the full evaluation it lowered glossy relighting on both splits and the probe accuracy
+on val_std: a gain that small is noise, and the weights stay as they are."""
 
 
 @torch.no_grad()
@@ -106,13 +112,18 @@ def sweep(data: dict, biases=DEFAULT_BIASES) -> list[dict]:
     return rows
 
 
-def choose(rows: list[dict]) -> dict:
-    """The row of the highest probe accuracy; among equal ones (within 1e-9) the smallest |bias|."""
+def choose(rows: list[dict], min_gain: float = 0.0) -> dict:
+    """The row of the highest probe accuracy; among equal ones (within 1e-9) the smallest |bias|. With
+    ``min_gain``, the weights as trained (bias 0, when swept) stay unless the best beats them by that much."""
     ok = [r for r in rows if not math.isnan(r["probe_accuracy"])]
     if not ok:
         raise ValueError("no probe pixels to calibrate on")
     best = max(r["probe_accuracy"] for r in ok)
-    return min((r for r in ok if r["probe_accuracy"] >= best - 1e-9), key=lambda r: abs(r["bias"]))
+    pick = min((r for r in ok if r["probe_accuracy"] >= best - 1e-9), key=lambda r: abs(r["bias"]))
+    zero = [r for r in ok if r["bias"] == 0.0]
+    if zero and pick["probe_accuracy"] - zero[0]["probe_accuracy"] < min_gain:
+        return zero[0]
+    return pick
 
 
 @torch.no_grad()
@@ -125,13 +136,14 @@ def apply_visibility_bias(m: LightingModel, bias: float) -> None:
 
 
 def calibrate_visibility(m: LightingModel, data_dirs: list[Path], biases=DEFAULT_BIASES, camera_shift: bool = False,
-                         limit: int | None = None, progress: bool = True) -> dict:
+                         limit: int | None = None, progress: bool = True, min_gain: float = DEFAULT_MIN_GAIN) -> dict:
     """Sweep, choose and apply a visibility bias on ``m``; returns the record kept in ``m.meta["calibration"]``."""
     rows = sweep(collect(m, data_dirs, camera_shift=camera_shift, limit=limit, progress=progress), biases)
-    best = choose(rows)
+    best = choose(rows, min_gain=min_gain)
     apply_visibility_bias(m, best["bias"])
     rec = {"visibility_logit_bias": best["bias"], "data": [str(d) for d in data_dirs], "camera_shift": camera_shift,
-           "chosen_by": "probe lit/shadowed accuracy (the evaluation's rule); ties: smallest |bias|",
+           "chosen_by": "probe lit/shadowed accuracy (the evaluation's rule); ties: smallest |bias|; bias 0 unless "
+                        f"the best adds >= {min_gain}", "min_gain": min_gain,
            "sweep": rows}
     cal = dict(m.meta.get("calibration") or {})
     prev = [*cal.get("history", []), *([{k: v for k, v in cal.items() if k != "history"}] if cal else [])]

@@ -306,14 +306,15 @@ def cmd_export(args, run: Path) -> None:
 
 
 def cmd_calibrate(args) -> None:
-    from model.train.calibrate import DEFAULT_BIASES, calibrate_visibility
+    from model.train.calibrate import DEFAULT_BIASES, DEFAULT_MIN_GAIN, calibrate_visibility
 
     if args.threads:
         torch.set_num_threads(args.threads)
     m = LightingModel.load(None if args.weights in (None, "default") else args.weights)
     biases = tuple(float(x) for x in args.biases.split(",")) if args.biases else DEFAULT_BIASES
     rec = calibrate_visibility(m, [Path(d) for d in args.data], biases=biases, camera_shift=args.camera_shift,
-                               limit=args.limit, progress=not args.no_progress)
+                               limit=args.limit, progress=not args.no_progress,
+                               min_gain=DEFAULT_MIN_GAIN if args.min_gain is None else args.min_gain)
     print(f"{'bias':>6} {'probe acc':>9} {'lit rec':>8} {'shadow rec':>10} {'map acc':>8}")
     for r in rec["sweep"]:
         mark = "  <- chosen" if r["bias"] == rec["visibility_logit_bias"] else ""
@@ -341,6 +342,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--camera-shift", action="store_true", dest="camera_shift",
                    help="score the photos passed through the evaluation's camera perturbation too")
     p.add_argument("--limit", type=int, help="only the first N photos")
+    p.add_argument("--min-gain", type=float, dest="min_gain",
+                   help="probe accuracy a bias must add over bias 0 to be applied (default 0.005)")
     p.add_argument("--json", help="also write the sweep as JSON here")
     p.add_argument("--threads", type=int)
     p.add_argument("--no-progress", action="store_true", dest="no_progress")

@@ -92,12 +92,20 @@ class TestSweep:
         with pytest.raises(ValueError):
             choose([{"bias": 0.0, "probe_accuracy": float("nan")}])
 
+    def test_min_gain_keeps_the_trained_weights(self):
+        rows = [{"bias": 0.0, "probe_accuracy": 0.884}, {"bias": 0.5, "probe_accuracy": 0.886},
+                {"bias": 2.0, "probe_accuracy": 0.880}]
+        assert choose(rows)["bias"] == 0.5
+        assert choose(rows, min_gain=0.005)["bias"] == 0.0
+        assert choose(rows, min_gain=0.001)["bias"] == 0.5
+        assert choose([r for r in rows if r["bias"]], min_gain=0.5)["bias"] == 0.5  # no bias 0 swept: the best
+
 
 class TestCalibrate:
     def test_records_and_accumulates(self, fake):
         m = LightingModel.build("tiny", seed=0).eval()
         b0 = m.estimator.visibility_head.layers.out.conv.bias.detach().clone()
-        r1 = calibrate_visibility(m, [fake], biases=(0.0, 3.0), progress=False)
+        r1 = calibrate_visibility(m, [fake], biases=(0.0, 3.0), progress=False, min_gain=0.0)
         r2 = calibrate_visibility(m, [fake], biases=(-3.0, 1.0), progress=False)
         b1 = m.estimator.visibility_head.layers.out.conv.bias.detach()
         total = r1["visibility_logit_bias"] + r2["visibility_logit_bias"]
@@ -109,7 +117,7 @@ class TestCalibrate:
         src, out, js = tmp_path / "w.pt", tmp_path / "cal.pt", tmp_path / "cal.json"
         LightingModel.build("tiny", seed=0).save(src, fp16_parts=("visibility_head",))
         assert train_main(["calibrate", "--weights", str(src), "--data", str(fake), "--out", str(out),
-                           "--biases", "0,1.5", "--camera-shift", "--json", str(js), "--no-progress"]) == 0
+                           "--biases", "0,1.5", "--min-gain", "0", "--camera-shift", "--json", str(js), "--no-progress"]) == 0
         a, b = LightingModel.load(src), LightingModel.load(out)
         rec = json.loads(js.read_text())
         assert rec["camera_shift"] and [r["bias"] for r in rec["sweep"]] == [0.0, 1.5]
