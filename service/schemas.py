@@ -13,7 +13,7 @@ from __future__ import annotations
 import datetime as dt
 from typing import Annotated, Literal
 
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, BeforeValidator, ConfigDict, Field
 
 from model.config import Z_LOCAL, Z_SKY, Z_SUN
 
@@ -25,8 +25,27 @@ __all__ = [
     "InferenceStatus",
 ]
 
-FiniteFloat = Annotated[float, Field(allow_inf_nan=False)]
-"""A float that must be finite (NaN and ±inf are a 422)."""
+def _not_of(kinds: tuple[type, ...], what: str):
+    """A before-validator refusing values pydantic's lax mode would coerce (true -> 1.0, "2" -> 2.0, 0 -> false,
+    a number -> a datetime): the JSON schema says which type a field takes, and a request of another is a 422."""
+    def check(v):
+        if isinstance(v, kinds):
+            raise ValueError(f"expected {what}, got {type(v).__name__} {v!r}")
+        return v
+    return BeforeValidator(check)
+
+
+FiniteFloat = Annotated[float, _not_of((bool, str, bytes), "a number"), Field(allow_inf_nan=False)]
+"""A float that must be a JSON number (not a boolean or a string) and finite (NaN and ±inf are a 422)."""
+def _only_bool(v):
+    if not isinstance(v, bool):
+        raise ValueError(f"expected true or false, got {type(v).__name__} {v!r}")
+    return v
+
+
+JsonBool = Annotated[bool, BeforeValidator(_only_bool)]
+"""A boolean that must be a JSON boolean (lax mode would take 0, 1, "yes", "off")."""
+JsonDatetime = Annotated[dt.datetime, _not_of((bool, int, float), "an ISO 8601 date-time string")]
 Encoding = Literal["exr", "exr-half"]
 """Panorama encoding in JSON: base64 OpenEXR, float32 ("exr", exact) or float16 clamped to ±65504 ("exr-half")."""
 FitMethod = Literal["resize", "crop", "pad"]
@@ -185,12 +204,12 @@ class RenderRequest(BaseModel):
     sky_code: list[FiniteFloat] = Field(min_length=Z_SKY, max_length=Z_SKY)
     sun_code: list[FiniteFloat] = Field(min_length=Z_SUN, max_length=Z_SUN)
     sun: SunPosition | None = Field(None, description="Null = no sun. Give either 'sun' or 'datetime' (+ place).")
-    datetime: dt.datetime | None = Field(None, description="Timezone-aware ISO 8601; the sun from pvlib.")
+    datetime: JsonDatetime | None = Field(None, description="Timezone-aware ISO 8601; the sun from pvlib.")
     latitude: FiniteFloat | None = Field(None, ge=-90.0, le=90.0)
     longitude: FiniteFloat | None = Field(None, ge=-180.0, le=180.0)
     heading_deg: FiniteFloat | None = Field(None, description="Compass bearing of camera-forward, 0 = N, 90 = E.")
     local_codes: list[Annotated[list[FiniteFloat], Field(min_length=Z_LOCAL, max_length=Z_LOCAL)]] | None = None
-    sun_visible: list[bool] | None = Field(None, description="Per local code; false drops the direct sun "
+    sun_visible: list[JsonBool] | None = Field(None, description="Per local code; false drops the direct sun "
                                                              "(a shadowed point). Default: all true.")
     outputs: list[RenderOutput] = Field(default_factory=lambda: ["sky_dome", "panoramas", "sun_light"])
     encoding: Encoding = "exr"

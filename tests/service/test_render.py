@@ -117,6 +117,13 @@ class TestRenderErrors:
         ({"datetime": "2024-06-21T12:00:00Z"}, "not both"),
         ({"latitude": 10.0}, "only used with 'datetime'"),
         ({"unknown_field": 1}, "unknown_field"),
+        # values of another JSON type that pydantic's lax mode would coerce (the schema fuzzer found true -> 1.0)
+        ({"sun": {"azimuth_deg": 0, "elevation_deg": True}}, "expected a number, got bool"),
+        ({"sun": {"azimuth_deg": "12", "elevation_deg": 10}}, "expected a number, got str"),
+        ({"sky_code": [False] + [0.0] * 15}, "sky_code.0"),
+        ({"local_codes": [[0.0] * 64], "sun_visible": [0]}, "expected true or false, got int"),
+        ({"local_codes": [[0.0] * 64], "sun_visible": ["yes"]}, "sun_visible.0"),
+        ({"sun": None, "datetime": 1718971200, "latitude": 0.0, "longitude": 0.0}, "expected an ISO 8601"),
     ])
     def test_bad_body(self, client, codes, change, needle):
         r = client.post("/v1/render", json=body(codes, **change))
