@@ -83,6 +83,15 @@ def cmd_generate(a) -> int:
     seeds = parse_seeds(a.seeds)
     k, n = parse_shard(a.shard)
     mine = [s for s in seeds if s % n == k]
+    if out.name.startswith("train"):  # a training set: the scenes kept for evaluation would only be left out
+        from model.splits import HELDOUT_SCENES, VALIDATION_SCENES, reserved_seed
+
+        kept = [s for s in mine if reserved_seed(s) is None]
+        if len(kept) < len(mine):
+            print(f"warning: {len(mine) - len(kept)} scenes reserved for evaluation (validation {VALIDATION_SCENES}, "
+                  f"held-out {HELDOUT_SCENES}, half-open) skipped: training packs leave them out; render them into "
+                  "a directory not named train*", flush=True)
+        mine = kept
     w, h = (int(v) for v in a.size.lower().split("x"))
     cfg = GenConfig(quality=a.quality, lightings=a.lightings, n_pixels=a.pixels, width=w, height=h)
     _write_manifest(out, "samples", cfg.to_json(), seeds, {"shard": f"{k}/{n}"})

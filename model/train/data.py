@@ -21,6 +21,7 @@ from PIL import Image
 from model.exr import read_exr
 from model.lighting.frame import elaz_to_dir
 from model.lighting.tonemap import H_MAX
+from model.splits import HELDOUT_SCENES, VALIDATION_SCENES, reserved_split, scene_of
 
 __all__ = ["list_samples", "read_meta", "PackedDataset", "pack", "DomeSource", "N_PROBES", "HELDOUT_SCENES",
            "VALIDATION_SCENES", "reserved_split", "scene_of"]
@@ -28,29 +29,6 @@ __all__ = ["list_samples", "read_meta", "PackedDataset", "pack", "DomeSource", "
 N_PROBES = 4
 """Probes per sample used in training (the generator writes at least 4)."""
 F16_MAX = min(H_MAX, 65000.0)
-
-HELDOUT_SCENES = (1_000_000, 1_000_500)
-"""Scene seeds [a, b) of the held-out set (SPEC §4): evaluated once per release, never trained on."""
-VALIDATION_SCENES = (1576, 1826)
-"""Scene seeds [a, b) kept for model selection: val_s5 (1576-1725, default quality) and val_std (1726-1825,
-standard quality) are rendered from them; no training set may hold them, or the choices made on them are biased."""
-
-
-def scene_of(name: str) -> int | None:
-    """Scene seed from a sample directory name ``{seed:07d}_{lighting}``; None for other names."""
-    head = str(name).split("_", 1)[0]
-    return int(head) if head.isdigit() else None
-
-
-def reserved_split(name: str) -> str | None:
-    """"held-out" or "validation" when the sample's scene is reserved for evaluation, else None."""
-    s = scene_of(name)
-    if s is None:
-        return None
-    for split, (a, b) in (("held-out", HELDOUT_SCENES), ("validation", VALIDATION_SCENES)):
-        if a <= s < b:
-            return split
-    return None
 
 
 def read_meta(d: Path) -> dict:

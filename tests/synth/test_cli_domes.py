@@ -39,6 +39,20 @@ def test_generate_pairs_resume_check(renderer, tmp_path, capsys):
     assert "2 samples from 1 scenes" in text and "errors: 0" in text
 
 
+def test_generate_skips_reserved_scenes_in_a_training_set(renderer, tmp_path, capsys):
+    from model.splits import VALIDATION_SCENES
+    from model.synth.cli import main
+
+    last = VALIDATION_SCENES[1] - 1  # the last validation scene, then the first free one after it
+    args = ["generate", "--seeds", f"{last}:{last + 2}", "--lightings", "1", "--quality", "test", "--size", "40x30",
+            "--threads", "2"]
+    assert main([*args, "--out", str(tmp_path / "train_x")]) == 0
+    assert "1 scenes reserved for evaluation" in capsys.readouterr().out
+    assert sorted(p.name for p in (tmp_path / "train_x").iterdir() if p.is_dir()) == [f"{last + 1:07d}_0"]
+    assert main([*args[:2], f"{last}:{last + 1}", *args[3:], "--out", str(tmp_path / "val_x")]) == 0  # asked for
+    assert "reserved for evaluation" not in capsys.readouterr().out and (tmp_path / "val_x" / f"{last:07d}_0" / "meta.json").is_file()
+
+
 def test_check_reports_missing_files(tmp_path, capsys):
     from model.synth.cli import main
 

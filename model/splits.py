@@ -1,0 +1,35 @@
+"""Scene seeds reserved for evaluation, shared by the data generator, training and evaluation (no torch import).
+
+Held-out (SPEC §4) and validation scenes are rendered into their own directories; training packs leave them out
+(:func:`model.train.data.pack`) and ``python -m model.synth generate`` skips them when it writes a training set.
+"""
+
+from __future__ import annotations
+
+__all__ = ["HELDOUT_SCENES", "VALIDATION_SCENES", "scene_of", "reserved_split", "reserved_seed"]
+
+HELDOUT_SCENES = (1_000_000, 1_000_500)
+"""Scene seeds [a, b) of the held-out set (SPEC §4): evaluated once per release, never trained on."""
+VALIDATION_SCENES = (1576, 1826)
+"""Scene seeds [a, b) kept for model selection: val_s5 (1576-1725, default quality) and val_std (1726-1825,
+standard quality) are rendered from them; no training set may hold them, or the choices made on them are biased."""
+
+
+def reserved_seed(seed: int) -> str | None:
+    """"held-out" or "validation" when scene ``seed`` is reserved for evaluation, else None."""
+    for split, (a, b) in (("held-out", HELDOUT_SCENES), ("validation", VALIDATION_SCENES)):
+        if a <= int(seed) < b:
+            return split
+    return None
+
+
+def scene_of(name: str) -> int | None:
+    """Scene seed from a sample directory name ``{seed:07d}_{lighting}``; None for other names."""
+    head = str(name).split("_", 1)[0]
+    return int(head) if head.isdigit() else None
+
+
+def reserved_split(name: str) -> str | None:
+    """"held-out" or "validation" when the sample's scene is reserved for evaluation, else None."""
+    s = scene_of(name)
+    return None if s is None else reserved_seed(s)
