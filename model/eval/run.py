@@ -33,8 +33,8 @@ from model.eval.sheet import write_contact_sheet
 from model.exr import read_exr, read_mask_png
 from model.facade import LightingModel
 from model.imaging import NET_H, NET_W, load_image_tensor
-from model.train.augment import camera_shift
 from model.splits import HELDOUT_SCENES
+from model.train.augment import camera_shift
 from model.train.data import list_samples, read_meta, sun_dir_from_meta
 from model.train.paths import data_dir, home
 
