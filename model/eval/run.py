@@ -41,6 +41,7 @@ from model.train.paths import data_dir, home
 __all__ = [
     "CAMERA_SHIFT_SEED",
     "EVAL_FORMAT",
+    "camera_shifted",
     "Scorer",
     "build_parser",
     "collate",
@@ -56,6 +57,12 @@ EVAL_FORMAT = "urbanlight-eval"
 EVAL_FORMAT_VERSION = 1
 CAMERA_SHIFT_SEED = 20_240_601
 """Sample k of a dataset is perturbed with ``torch.Generator().manual_seed(CAMERA_SHIFT_SEED + k)``."""
+
+
+def camera_shifted(image: Tensor, start: int) -> Tensor:
+    """Photos (B, 3, H, W) of samples ``start`` .. ``start + B - 1`` through the evaluation's fixed camera shift."""
+    return torch.cat([camera_shift(image[i:i + 1], torch.Generator().manual_seed(CAMERA_SHIFT_SEED + start + i))
+                      for i in range(image.shape[0])])
 _VIS_CODE = {"lit": M.LIT, "shadowed": M.SHADOWED, "uncertain": M.UNCERTAIN}
 
 
@@ -322,9 +329,7 @@ def evaluate(data: Path, model: LightingModel, baseline: MeanLighting | None = N
         preds = {"model": predict_model(model, b["image"], b["xy_net"])}
         t_model += time.perf_counter() - t
         if shift:
-            img = torch.cat([camera_shift(b["image"][i:i + 1], torch.Generator().manual_seed(CAMERA_SHIFT_SEED + start + i))
-                             for i in range(B)])
-            preds["model_camera_shift"] = predict_model(model, img, b["xy_net"])
+            preds["model_camera_shift"] = predict_model(model, camera_shifted(b["image"], start), b["xy_net"])
         if baseline is not None:
             preds["baseline"] = baseline.predict(B, N)
         for k, p in preds.items():

@@ -24,12 +24,14 @@ from types import SimpleNamespace
 import torch
 from torch import Tensor
 
+from model.eval.metrics import LIT, SHADOWED, UNCERTAIN, visibility_accuracy
 from model.facade import LightingModel, classify_patches, map_patches
 
 __all__ = ["DEFAULT_BIASES", "DEFAULT_MIN_GAIN", "collect", "sweep", "choose", "apply_visibility_bias", "calibrate_visibility"]
 
 DEFAULT_BIASES = (-1.0, -0.5, 0.0, 0.5, 1.0, 1.5, 2.0, 2.5, 3.0)
 """Logit offsets tried by default (0 = the weights as trained)."""
+_CODE = {"lit": LIT, "shadowed": SHADOWED, "uncertain": UNCERTAIN}
 DEFAULT_MIN_GAIN = 0.005
 """Probe accuracy a bias must add over the weights as trained to be applied: about one standard error of the
 accuracy on ~4,000 probes of 500 photos. Measured why (v5, val_s5 + val_std, clean and shifted): the best bias
@@ -44,8 +46,7 @@ def collect(m: LightingModel, data_dirs: list[Path], camera_shift: bool = False,
 
     Returns a dict of ``logit`` (P, 1, 240, 320) float16, ``p_sun`` (P,), ``has_sun`` (P,) bool, ``xy`` (P, N, 2),
     ``pixel_vis`` (P, N) bool, ``valid`` (P, N) bool, ``vis`` (P, 240, 320) (-1 where a photo has no map)."""
-    from model.eval.run import CAMERA_SHIFT_SEED, collate, load_sample
-    from model.train.augment import camera_shift as shift_fn
+    from model.eval.run import camera_shifted, collate, load_sample
     from model.train.data import list_samples
 
     dirs = [d for root in data_dirs for d in list_samples(Path(root))][:limit]
@@ -60,10 +61,7 @@ def collect(m: LightingModel, data_dirs: list[Path], camera_shift: bool = False,
     n_max = 0
     for start in it:
         b = collate([load_sample(d) for d in dirs[start:start + batch]])
-        images = [b["image"]]
-        if camera_shift:
-            images.append(torch.cat([shift_fn(b["image"][i:i + 1], torch.Generator().manual_seed(CAMERA_SHIFT_SEED + start + i))
-                                     for i in range(b["image"].shape[0])]))
+        images = [b["image"], camera_shifted(b["image"], start)] if camera_shift else [b["image"]]
         for img in images:
             f = m.encode(img.to(m.device))
             g = m.global_lighting(f)
@@ -95,16 +93,11 @@ def sweep(data: dict, biases=DEFAULT_BIASES) -> list[dict]:
     for b in biases:
         M = torch.sigmoid(data["logit"].float() + float(b))
         vis, cls = classify_patches(map_patches(M, data["xy"]), g)
-        lit = torch.tensor([[c == "lit" for c in row] for row in cls], dtype=torch.bool).reshape(vis.shape)
-        unc = torch.tensor([[c == "uncertain" for c in row] for row in cls], dtype=torch.bool).reshape(vis.shape)
-        pred = torch.where(unc, vis >= 0.5, lit)
-        ok = (pred == gt)[valid]
-        g_v = gt[valid]
-        row = {"bias": float(b), "probe_accuracy": float(ok.float().mean()) if ok.numel() else math.nan,
-               "lit_recall": float(ok[g_v].float().mean()) if g_v.any() else math.nan,
-               "shadowed_recall": float(ok[~g_v].float().mean()) if (~g_v).any() else math.nan,
-               "uncertain_fraction": float(unc[valid].float().mean()) if ok.numel() else math.nan,
-               "n_probes": int(ok.numel())}
+        code = torch.tensor([[_CODE[c] for c in row] for row in cls], dtype=torch.long).reshape(vis.shape)
+        acc = visibility_accuracy(code[valid], gt[valid], vis[valid])  # the evaluation's probe score
+        row = {"bias": float(b), "probe_accuracy": acc["accuracy"], "lit_recall": acc["lit_recall"],
+               "shadowed_recall": acc["shadowed_recall"], "uncertain_fraction": acc["uncertain_fraction"],
+               "n_probes": acc["n"]}
         if has_map.any():
             Mm = M[has_map, 0] * data["p_sun"][has_map, None, None]
             row["map_accuracy"] = float(((Mm >= 0.5) == (data["vis"][has_map] > 0.5)).float().mean())

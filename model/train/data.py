@@ -21,10 +21,9 @@ from PIL import Image
 from model.exr import read_exr
 from model.lighting.frame import elaz_to_dir
 from model.lighting.tonemap import H_MAX
-from model.splits import HELDOUT_SCENES, VALIDATION_SCENES, reserved_split, scene_of
+from model.splits import HELDOUT_SCENES, VALIDATION_SCENES, reserved_split
 
-__all__ = ["list_samples", "read_meta", "PackedDataset", "pack", "DomeSource", "N_PROBES", "HELDOUT_SCENES",
-           "VALIDATION_SCENES", "reserved_split", "scene_of"]
+__all__ = ["list_samples", "read_meta", "PackedDataset", "pack", "DomeSource", "N_PROBES"]
 
 N_PROBES = 4
 """Probes per sample used in training (the generator writes at least 4)."""

@@ -39,7 +39,7 @@ class TestPack:
     def test_reserved_scenes_left_out(self, fake, tmp_path):
         import shutil
 
-        from model.train.data import HELDOUT_SCENES, VALIDATION_SCENES, reserved_split
+        from model.splits import HELDOUT_SCENES, VALIDATION_SCENES, reserved_split
 
         root = tmp_path / "mixed"
         shutil.copytree(fake, root)
