@@ -160,6 +160,10 @@ class Stage3GlobalConfig(_Common):
     """Weight of the sun-energy term: |ln((E_pred + eps)/(E_true + eps))| per channel, E the sun's energy in the dome
     decoded from the predicted codes at the true sun, measured as the evaluation does (0: not computed)."""
     energy_eps: float = 1e-2
+    energy_dir: str = "true"
+    """Where the energy term decodes and measures the predicted sun: "true" (the true sun) or "reported" (where the
+    model's own, frozen sun-position head puts it, as the evaluation and every user see it: D_sun's patch depends on
+    the position, and a code learnt at the true sun comes out weaker at the hedged, higher reported one)."""
 
 
 @dataclass(frozen=True)

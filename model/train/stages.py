@@ -74,13 +74,14 @@ def stage1_batch(batch: dict, cfg: Stage1Config, g: torch.Generator) -> tuple[Te
     return H, batch["sun_dir"], batch["sunny"]
 
 
-def measured_energy_loss(H_hat: Tensor, H: Tensor, sun_dir: Tensor, sunny: Tensor, eps: float
-                         ) -> tuple[Tensor, Tensor, Tensor]:
+def measured_energy_loss(H_hat: Tensor, H: Tensor, sun_dir: Tensor, sunny: Tensor, eps: float,
+                         pred_dir: Tensor | None = None) -> tuple[Tensor, Tensor, Tensor]:
     """Mean over sunny items of |ln((E_pred + eps) / (E_true + eps))| per channel, E the sun's energy in a dome as
     the evaluation measures it (:func:`model.eval.metrics.sun_energy` at the true sun: the 9x9 window's excess over
     the median of the ring outside it, times the solid angle), of the composed prediction ``H_hat`` and the true
-    dome ``H``. Returns (loss, E_pred (B, 3) float64, E_true)."""
-    E_pred = measured_energy(H_hat, sun_dir, sunny).double()
+    dome ``H``. With ``pred_dir``, ``H_hat``'s sun is measured there instead (a prediction decoded at the sun the
+    model reports, as the evaluation measures it). Returns (loss, E_pred (B, 3) float64, E_true)."""
+    E_pred = measured_energy(H_hat, sun_dir if pred_dir is None else pred_dir, sunny).double()
     E_true = measured_energy(H, sun_dir, sunny).double()
     d = (torch.log(E_pred + eps) - torch.log(E_true + eps)).abs().mean(-1).float()
     w = sunny.float()
@@ -310,6 +311,8 @@ class Stage3Global(nn.Module):
         self.sun_position_head = est.sun_position_head
         self._frozen = {"sky": m.sky_decoder, "sun": m.sun_decoder}
         self.sun_norm = m.cfg.global_ae.sun_solid_angle_norm
+        if getattr(cfg, "energy_dir", "true") not in ("true", "reported"):
+            raise ValueError(f"energy_dir must be 'true' or 'reported', got {cfg.energy_dir!r}")
 
     def forward(self, *args) -> dict[str, Tensor]:
         """``(f8, f16, f32, batch)``: trunk features through the fusion, or ``(F_global, batch)`` (stage 3h)."""
@@ -337,7 +340,13 @@ class Stage3Global(nn.Module):
                 losses["pano_sky"] = c.w_pano_sky * masked_l1(s_sky, tonemap(G.clamp_max(self.sky_clip)), 1 - M)
             losses["pano_sun"] = c.w_pano_sun * masked_l1(u_sun, tonemap(sun_patch_target(G, sun_dir, self.sun_norm)), M)
             if c.w_sun_energy:
-                losses["sun_energy"] = c.w_sun_energy * self._energy_term(s_sky, u_sun, M, G, sun_dir, sunny)
+                if c.energy_dir == "reported":  # decoded and measured where the frozen position head puts the sun
+                    d_rep = mean_sun_direction(torch.softmax(logits.detach().float(), 1))
+                    M_rep = sun_mask(d_rep, present=sunny)
+                    term = self._energy_term(s_sky, fz["sun"](z_sun, M_rep), M_rep, G, sun_dir, sunny, d_rep)
+                else:
+                    term = self._energy_term(s_sky, u_sun, M, G, sun_dir, sunny)
+                losses["sun_energy"] = c.w_sun_energy * term
         with torch.no_grad():  # logged, not optimised: top-1 class accuracy of the batch
             acc = (logits.argmax(1) == sun_class(sun_dir, sunny)).float().mean()
         losses["total"] = sum(losses.values())
@@ -345,12 +354,15 @@ class Stage3Global(nn.Module):
         return losses
 
 
-    def _energy_term(self, s_sky: Tensor, u_sun: Tensor, M: Tensor, G: Tensor, sun_dir: Tensor, sunny: Tensor) -> Tensor:
+    def _energy_term(self, s_sky: Tensor, u_sun: Tensor, M: Tensor, G: Tensor, sun_dir: Tensor, sunny: Tensor,
+                     pred_dir: Tensor | None = None) -> Tensor:
         """|ln((E_pred + eps) / (E_true + eps))| per channel over sunny items: the sun's energy in the dome decoded from
-        the predicted codes at the true sun, measured as the evaluation does (model.eval.metrics.sun_energy), against
-        the same estimator on the true dome. Gradients reach the sun code through the frozen D_sun."""
-        H_hat = inverse_tonemap(s_sky.detach().float()) * (1 - M) + sun_radiance(u_sun, sun_dir, self.sun_norm)
-        return measured_energy_loss(H_hat, G, sun_dir, sunny, self.cfg.energy_eps)[0]
+        the predicted codes at the true sun (or at ``pred_dir``, with ``u_sun`` and ``M`` decoded there), measured as
+        the evaluation does (model.eval.metrics.sun_energy), against the same estimator on the true dome at the true
+        sun. Gradients reach the sun code through the frozen D_sun."""
+        d = sun_dir if pred_dir is None else pred_dir
+        H_hat = inverse_tonemap(s_sky.detach().float()) * (1 - M) + sun_radiance(u_sun, d, self.sun_norm)
+        return measured_energy_loss(H_hat, G, sun_dir, sunny, self.cfg.energy_eps, pred_dir)[0]
 
 
 class Stage3Vis(nn.Module):

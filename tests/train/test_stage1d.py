@@ -150,3 +150,47 @@ def test_stage3_energy_term_is_the_measured_log_ratio():
         H2[torch.arange(4), :, row, col] += E / solid_angle(32)[row, col][:, None]
         assert float(mod._energy_term(s_sky, u, M_, H2, d, s)) == pytest.approx(np.log(2.0), rel=1e-3)
         assert float(mod._energy_term(s_sky, u, M_, H2, d, torch.zeros(4, dtype=torch.bool))) == 0.0
+
+
+def test_stage3_energy_term_at_the_reported_sun():
+    """energy_dir="reported": the predicted dome's sun is measured where the model reports it, the true one at the
+    true sun; a sun of the right energy in the wrong place scores 0 only that way."""
+    m = LightingModel.build("tiny", seed=0, estimator={"backbone": "effnet_lite0"}).eval()
+    H, d, s = _domes(4, seed=5)
+    d2 = torch.stack([-d[:, 1], d[:, 0], d[:, 2]], 1)  # the same elevation, 90 degrees of azimuth away
+    E = M.sun_energy(H, d)
+    r0, c0 = dir_to_pixel(d, 32)
+    H_moved = H.clone()  # the true dome with its sun moved to d2 (same energy)
+    H_moved[torch.arange(4), :, r0, c0] -= E / solid_angle(32)[r0, c0][:, None]
+    row, col = dir_to_pixel(d2, 32)
+    H_moved[torch.arange(4), :, row, col] += E / solid_angle(32)[row, col][:, None]
+    loss_rep, E_pred, E_true = S.measured_energy_loss(H_moved, H, d, s, 0.0, pred_dir=d2)
+    assert torch.allclose(E_pred.float(), E, rtol=2e-3) and float(loss_rep) < 2e-3
+    loss_true = S.measured_energy_loss(H_moved, H, d, s, 1e-2)[0]  # measured at the true sun: no sun there
+    assert float(loss_true) > 1.0
+    with pytest.raises(ValueError, match="energy_dir"):
+        S.Stage3Global(m, stage_config("stage3e", energy_dir="where"))
+
+
+def test_stage3e_reported_direction_forward_differs_and_is_finite():
+    """The forward with the energy at the reported sun: finite, other than at the true sun (the tiny model's head
+    reports another direction), and the sun-code head gets its gradient."""
+    m = LightingModel.build("tiny", seed=0, estimator={"backbone": "effnet_lite0"}).eval()
+    H, d, s = _domes(4, seed=7)
+    with torch.no_grad():
+        F_global = m.encode(torch.rand(4, 3, 240, 320, generator=torch.Generator().manual_seed(1))).F_global
+        z_sun = m.sun_encoder(tonemap(H))
+    b = {"sky": H, "sun_dir": d, "sunny": s, "z_sky": m.sky_encoder(tonemap(H.clamp_max(50.0))).detach(),
+         "z_sun": z_sun}
+    for p in m.estimator.sun_code_head.parameters():
+        p.requires_grad_(True)
+    out = {}
+    for where in ("true", "reported"):
+        mod = S.Stage3Global(m, stage_config("stage3e", energy_dir=where))
+        m.zero_grad()
+        loss = mod(F_global, b)
+        loss["sun_energy"].backward()
+        g = sum(float(p.grad.abs().sum()) for p in m.estimator.sun_code_head.parameters() if p.grad is not None)
+        assert np.isfinite(float(loss["sun_energy"])) and g > 0
+        out[where] = float(loss["sun_energy"])
+    assert abs(out["true"] - out["reported"]) > 1e-4
