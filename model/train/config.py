@@ -197,6 +197,9 @@ class Stage3SunCodeConfig(Stage3GlobalConfig):
     w_sky_code: float = 0.0
     w_pano_sky: float = 0.0
     w_sun_energy: float = 1.0
+    energy_dir: str = "reported"
+    """v7's setting: on val_s5 + val_std it beat "true" on the sun's energy in all four conditions (clean and
+    camera-shifted; card sun_energy_study_v7)."""
 
 
 @dataclass(frozen=True)
