@@ -165,6 +165,10 @@ class Stage3GlobalConfig(_Common):
     model's own, frozen sun-position head puts it, as the evaluation and every user see it: D_sun's patch depends on
     the position, and a code learnt at the true sun comes out weaker at the hedged, higher reported one)."""
 
+    def __post_init__(self) -> None:  # refused when the stage is configured, before any feature cache is built
+        if self.energy_dir not in ("true", "reported"):
+            raise ValueError(f"energy_dir must be 'true' or 'reported', got {self.energy_dir!r}")
+
 
 @dataclass(frozen=True)
 class Stage3SunConfig(Stage3GlobalConfig):

@@ -311,8 +311,6 @@ class Stage3Global(nn.Module):
         self.sun_position_head = est.sun_position_head
         self._frozen = {"sky": m.sky_decoder, "sun": m.sun_decoder}
         self.sun_norm = m.cfg.global_ae.sun_solid_angle_norm
-        if getattr(cfg, "energy_dir", "true") not in ("true", "reported"):
-            raise ValueError(f"energy_dir must be 'true' or 'reported', got {cfg.energy_dir!r}")
 
     def forward(self, *args) -> dict[str, Tensor]:
         """``(f8, f16, f32, batch)``: trunk features through the fusion, or ``(F_global, batch)`` (stage 3h)."""
