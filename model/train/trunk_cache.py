@@ -159,10 +159,11 @@ def _prefix_candidates(root: Path, data_dir: Path | None) -> list[Path]:
 
 def _reuse_prefix(root: Path, ident: dict, shape: tuple[int, int, int],
                   rows: Callable[[np.ndarray], np.ndarray], data_dir: Path | None = None) -> int:
-    """Start a new cache from a finished one whose samples are a prefix of ours (same trunk and variants):
-    a grown dataset then only computes its new samples. Names alone do not prove the samples are the same, so the
-    first and last copied rows are recomputed with ``rows(idx) -> (len(idx), V, L)`` and must match. Returns how
-    many rows were copied."""
+    """Start a new cache from a finished one that shares our first samples (same trunk and variants): its
+    samples are a prefix of ours (a grown dataset then only computes its new samples), or ours are a prefix of its
+    (a dataset cut short, e.g. its last scenes kept out for validation, is copied whole). Names alone do not prove
+    the samples are the same, so the first and last copied rows are recomputed with ``rows(idx) -> (len(idx), V,
+    L)`` and must match. Returns how many rows were copied."""
     ranked = []
     for other in _prefix_candidates(root, data_dir):
         if not (other / "meta.json").exists() or not (other / "progress.json").exists():
@@ -173,9 +174,10 @@ def _reuse_prefix(root: Path, ident: dict, shape: tuple[int, int, int],
         except (ValueError, KeyError, OSError):
             continue
         n = len(o.get("names", []))
+        k = min(n, shape[0])  # the rows both would share
         if (o.get("trunk") == ident["trunk"] and o.get("variants") == ident["variants"] and o_done == n
-                and 0 < n <= shape[0] and o["names"] == ident["names"][:n]):
-            ranked.append((n, other))
+                and k > 0 and o["names"][:k] == ident["names"][:k]):
+            ranked.append((k, other))
     for best_n, best in sorted(ranked, key=lambda t: -t[0]):
         src = np.load(best / "features.npy", mmap_mode="r")
         if tuple(src.shape[1:]) != tuple(shape[1:]):

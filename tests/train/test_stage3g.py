@@ -203,6 +203,11 @@ def test_trunk_cache_grown_dataset_reuses_its_prefix(fake, tmp_path):
     fresh = build_trunk_cache(m, full, variants, sky_clip=50.0, cache_root=tmp_path / "other", progress=False)
     a, b = np.asarray(grown.features), np.asarray(fresh.features)
     assert a.shape == b.shape and np.allclose(a.astype(np.float32), b.astype(np.float32), atol=2e-3, rtol=1e-2)
+    # a dataset cut short (its last scenes kept out) is copied whole from a longer cache: nothing to compute
+    cut = build_trunk_cache(m, subset(len(full) - 3), variants, sky_clip=50.0, cache_root=tmp_path / "tc", progress=False)
+    cmeta = json.loads((cut.path / "meta.json").read_text())
+    assert cmeta["copied"] == len(full) - 3 and cmeta["copied_from"] in (str(grown.path), str(small.path))
+    assert np.array_equal(np.asarray(cut.features), a[: len(full) - 3])
     # another trunk's cache is not reused
     m2 = LightingModel.build("tiny", seed=1, estimator={"backbone": "effnet_lite0"})
     with torch.no_grad():
