@@ -6,18 +6,26 @@ Held-out (SPEC §4) and validation scenes are rendered into their own directorie
 
 from __future__ import annotations
 
-__all__ = ["HELDOUT_SCENES", "VALIDATION_SCENES", "scene_of", "reserved_split", "reserved_seed"]
+__all__ = ["HELDOUT_SCENES", "VALIDATION_SCENES", "VALIDATION_SCENES_S9", "VALIDATION_SPLITS", "scene_of",
+           "reserved_split", "reserved_seed"]
 
 HELDOUT_SCENES = (1_000_000, 1_000_500)
 """Scene seeds [a, b) of the held-out set (SPEC §4): evaluated once per release, never trained on."""
 VALIDATION_SCENES = (1576, 1826)
 """Scene seeds [a, b) kept for model selection: val_s5 (1576-1725, default quality) and val_std (1726-1825,
-standard quality) are rendered from them; no training set may hold them, or the choices made on them are biased."""
+standard quality) are rendered from them; no training set may hold them, or the choices made on them are biased.
+(v4's sun-position, visibility and fusion networks were trained before 1726-1825 were reserved, on scenes 0-1575
+and 1726-2701: val_std is no validation split for them, see :mod:`model.provenance`.)"""
+VALIDATION_SCENES_S9 = (8523, 8723)
+"""Scene seeds [a, b) of val_s9 (standard quality, 400 photos; session 9): rendered into the training directory
+and then kept out, as no network of v7 had trained on them."""
+VALIDATION_SPLITS = (VALIDATION_SCENES, VALIDATION_SCENES_S9)
+"""Every scene range [a, b) reserved for model selection."""
 
 
 def reserved_seed(seed: int) -> str | None:
     """"held-out" or "validation" when scene ``seed`` is reserved for evaluation, else None."""
-    for split, (a, b) in (("held-out", HELDOUT_SCENES), ("validation", VALIDATION_SCENES)):
+    for split, (a, b) in (("held-out", HELDOUT_SCENES), *(("validation", r) for r in VALIDATION_SPLITS)):
         if a <= int(seed) < b:
             return split
     return None

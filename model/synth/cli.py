@@ -84,11 +84,11 @@ def cmd_generate(a) -> int:
     k, n = parse_shard(a.shard)
     mine = [s for s in seeds if s % n == k]
     if out.name.startswith("train"):  # a training set: the scenes kept for evaluation would only be left out
-        from model.splits import HELDOUT_SCENES, VALIDATION_SCENES, reserved_seed
+        from model.splits import HELDOUT_SCENES, VALIDATION_SPLITS, reserved_seed
 
         kept = [s for s in mine if reserved_seed(s) is None]
         if len(kept) < len(mine):
-            print(f"warning: {len(mine) - len(kept)} scenes reserved for evaluation (validation {VALIDATION_SCENES}, "
+            print(f"warning: {len(mine) - len(kept)} scenes reserved for evaluation (validation {list(VALIDATION_SPLITS)}, "
                   f"held-out {HELDOUT_SCENES}, half-open) skipped: training packs leave them out; render them into "
                   "a directory not named train*", flush=True)
         mine = kept

@@ -21,7 +21,7 @@ from PIL import Image
 from model.exr import read_exr
 from model.lighting.frame import elaz_to_dir
 from model.lighting.tonemap import H_MAX
-from model.splits import HELDOUT_SCENES, VALIDATION_SCENES, reserved_split
+from model.splits import HELDOUT_SCENES, VALIDATION_SPLITS, reserved_split
 
 __all__ = ["list_samples", "read_meta", "PackedDataset", "pack", "DomeSource", "N_PROBES"]
 
@@ -115,7 +115,7 @@ def pack(root: Path, cache: Path | None = None, limit: int | None = None, progre
          allow_reserved: bool = False) -> PackedDataset:
     """Pack the finished samples of ``root`` into ``cache`` (default ``root/.packed``) and memory-map them.
 
-    Samples of the scenes reserved for evaluation (:data:`HELDOUT_SCENES`, :data:`VALIDATION_SCENES`) are left out
+    Samples of the scenes reserved for evaluation (:data:`HELDOUT_SCENES`, :data:`VALIDATION_SPLITS`) are left out
     with a warning, unless ``allow_reserved`` (a dataset that is not ours, whose names only look like seeds)."""
     root = Path(root)
     dirs = list_samples(root)
@@ -125,7 +125,7 @@ def pack(root: Path, cache: Path | None = None, limit: int | None = None, progre
             import warnings
 
             warnings.warn(f"{root}: {len(dirs) - len(kept)} samples of scenes reserved for evaluation "
-                          f"(held-out {HELDOUT_SCENES}, validation {VALIDATION_SCENES}) left out of training",
+                          f"(held-out {HELDOUT_SCENES}, validation {list(VALIDATION_SPLITS)}) left out of training",
                           stacklevel=2)
         dirs = kept
     if limit:

@@ -39,7 +39,7 @@ class TestPack:
     def test_reserved_scenes_left_out(self, fake, tmp_path):
         import shutil
 
-        from model.splits import HELDOUT_SCENES, VALIDATION_SCENES, reserved_split
+        from model.splits import HELDOUT_SCENES, VALIDATION_SCENES, VALIDATION_SCENES_S9, reserved_split
 
         root = tmp_path / "mixed"
         shutil.copytree(fake, root)
@@ -48,6 +48,9 @@ class TestPack:
         assert reserved_split(f"{VALIDATION_SCENES[0]:07d}_0") == "validation"
         assert reserved_split(f"{HELDOUT_SCENES[0]:07d}_1") == "held-out"
         assert reserved_split(f"{VALIDATION_SCENES[1]:07d}_0") is None and reserved_split("photo_3") is None
+        a, b = VALIDATION_SCENES_S9  # val_s9, kept out of the training directory it was rendered into
+        assert reserved_split(f"{a:07d}_0") == reserved_split(f"{b - 1:07d}_1") == "validation"
+        assert reserved_split(f"{a - 1:07d}_1") is None and reserved_split(f"{b:07d}_0") is None
         with pytest.warns(UserWarning, match="2 samples of scenes reserved"):
             d = pack(root, cache=tmp_path / "c", progress=False)
         assert len(d) == 4 and all(reserved_split(n) is None for n in d.names)
