@@ -33,6 +33,7 @@ from model.eval.sheet import write_contact_sheet
 from model.exr import read_exr, read_mask_png
 from model.facade import LightingModel
 from model.imaging import NET_H, NET_W, load_image_tensor
+from model.provenance import scene_ranges, training_overlap
 from model.splits import HELDOUT_SCENES
 from model.train.augment import camera_shift
 from model.train.data import list_samples, read_meta, sun_dir_from_meta
@@ -260,16 +261,6 @@ def resolve_model(spec: str | None, device: str = "cpu") -> LightingModel:
     return LightingModel.load(None if spec in (None, "default") else spec, device=device)
 
 
-def _ranges(values: list) -> list[list[int]]:
-    out: list[list[int]] = []
-    for s in sorted({int(v) for v in values if v is not None}):
-        if out and s == out[-1][1] + 1:
-            out[-1][1] = s
-        else:
-            out.append([s, s])
-    return out
-
-
 def _targets(res: dict) -> dict:
     """The accuracy targets of issue 4 (held-out seeds) checked on this run's numbers."""
     mo, ba = res["metrics"]["model"], res["metrics"].get("baseline")
@@ -352,7 +343,7 @@ def evaluate(data: Path, model: LightingModel, baseline: MeanLighting | None = N
         "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
         "model": model.identity,
         "data": {"dir": str(data.resolve()), "n_samples": n, "n_sunny": n_sunny, "n_probes": n_probes,
-                 "seeds": _ranges(seeds), "scene_ids": _ranges(scenes), "limit": limit},
+                 "seeds": scene_ranges(seeds), "scene_ids": scene_ranges(scenes), "limit": limit},
         "baseline": baseline.info if baseline is not None else None,
         "settings": {"camera_shift": shift, "camera_shift_seed": CAMERA_SHIFT_SEED if shift else None,
                      "batch": batch_size, "device": str(model.device), "sphere_size": M.SPHERE_SIZE,
@@ -363,7 +354,17 @@ def evaluate(data: Path, model: LightingModel, baseline: MeanLighting | None = N
         "timing": {"wall_s": wall, "model_s_per_image": t_model / n},
     }
     if baseline is not None and Path(baseline.info.get("source", "")).resolve() == data.resolve():
-        res["warnings"] = ["the baseline was computed on the evaluation data itself (optimistic)"]
+        res.setdefault("warnings", []).append("the baseline was computed on the evaluation data itself (optimistic)")
+    ov = training_overlap(model.meta.get("stages", {}), scenes)
+    res["training_overlap"] = ov
+    if ov["stages"]:
+        res.setdefault("warnings", []).append(
+            "the model trained on scenes of this data (optimistic for those stages' networks): "
+            + ", ".join(f"{st} on {k} of {ov['n_samples']} samples" for st, k in ov["stages"].items()))
+    if ov["unknown"]:
+        res.setdefault("warnings", []).append(
+            "stages recorded without their scenes may have trained on this data: "
+            + ", ".join(f"{st} (scenes {a}..{b})" for st, (a, b) in ov["unknown"].items()))
     res["targets"] = _targets(res)
     res["_sheet"] = sheet
     return res
@@ -453,6 +454,7 @@ def format_table(res: dict) -> str:
     for k, t in res.get("targets", {}).items():
         mark = {True: "pass", False: "MISS", None: "n/a"}[t["passed"]]
         lines.append(f"target {k}: {_fmt(t['value'])} vs {_fmt(t['threshold'])} {mark}")
+    lines += [f"warning: {w}" for w in res.get("warnings", [])]
     return "\n".join(lines)
 
 

@@ -29,6 +29,7 @@ import torch
 
 from model.facade import LightingModel
 from model.nets import build_info_encoders
+from model.provenance import scene_ranges
 from model.runtime import cpu_info
 from model.train import stages as S
 from model.train.config import stage_config, to_dict
@@ -83,7 +84,10 @@ def _stage_done(m: LightingModel, stage: str, steps: int) -> bool:
 
 
 def _data_seeds(data) -> dict:
-    return {"dir": str(data.root), "n": len(data), "first": data.names[0], "last": data.names[-1]}
+    """The record of a stage's data in its meta: with ``scenes`` (the scene ids as ranges), which
+    ``python -m model.eval`` checks an evaluation's scenes against (:mod:`model.provenance`)."""
+    return {"dir": str(data.root), "n": len(data), "first": data.names[0], "last": data.names[-1],
+            "scenes": scene_ranges(data.scene_id.tolist())}
 
 
 def cmd_stage1(args, m: LightingModel, run: Path) -> None:

@@ -112,6 +112,26 @@ class TestCommand:
         with Image.open(sheet) as im:
             assert im.width > 320 and im.height > 240
 
+    def test_scenes_a_stage_trained_on_are_flagged(self, datasets, tiny_model, tmp_path, capsys):
+        ev, _ = datasets  # scene ids 0, (none: sample 1 keeps only the required keys), 1, 1
+        stages = {"stage3s": {"data": {"n": 2, "first": "0000001_0", "last": "0000001_1", "scenes": [[1, 1]]}},
+                  "stage3e": {"data": {"n": 2, "first": "0000007_0", "last": "0000007_1", "scenes": [[7, 7]]}},
+                  "stage3v": {"data": {"n": 6, "first": "0000000_0", "last": "0000002_1"}}}
+        ck = tmp_path / "seen.pt"
+        tiny_model.save(ck, meta={"name": "urbanlight-tiny-seen", "stages": stages})
+        out = tmp_path / "seen.json"
+        assert main(["--data", str(ev), "--weights", str(ck), "--no-baseline", "--out", str(out), "--no-progress"]) == 0
+        res = json.loads(out.read_text())
+        assert res["training_overlap"] == {"n_samples": 3, "stages": {"stage3s": 2}, "unknown": {"stage3v": [0, 2]}}
+        assert any("stage3s on 2 of 3 samples" in w for w in res["warnings"])
+        assert any("stage3v (scenes 0..2)" in w for w in res["warnings"])
+        assert "warning: the model trained on scenes of this data" in capsys.readouterr().out  # in the table too
+        ck2 = tmp_path / "unseen.pt"
+        tiny_model.save(ck2, meta={"name": "urbanlight-tiny-unseen", "stages": {"stage3e": stages["stage3e"]}})
+        assert main(["--data", str(ev), "--weights", str(ck2), "--no-baseline", "--out", str(out), "--no-progress"]) == 0
+        res = json.loads(out.read_text())
+        assert res["training_overlap"]["stages"] == {} and "warnings" not in res
+
     def test_resolve_random(self):
         m = resolve_model("random:tiny:3")
         assert m.identity["random_weights"] and m.preset == "tiny"

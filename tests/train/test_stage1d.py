@@ -114,6 +114,7 @@ class TestStage1dCli:
         m1 = LightingModel.load(run / "model.pt")
         st = m1.meta["stages"]["stage1d"]
         assert st["done"] and st["steps"] == 2 and st["generator_domes"] == 0 and st["data"]["n"] == 4
+        assert st["data"]["scenes"] == [[0, 1]]  # the scene ids it trained on, for model.eval's overlap check
         sd0, sd1 = m0.state_dict(), m1.state_dict()
         diff = {k.split(".")[0] for k in sd1 if not torch.equal(sd0[k], sd1[k])}
         assert diff == {"sun_decoder"}
