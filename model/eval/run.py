@@ -395,6 +395,9 @@ DEFINITIONS = {
     "baseline": "mean-lighting: training-set mean dome and mean probe for every input, the sun at the mean "
                 "dome's brightest pixel (or no sun when most training images are overcast), majority probe "
                 "visibility",
+    "training_overlap": "per training stage of the model (meta.stages[stage].data.scenes), how many evaluated "
+                        "samples (meta scene_id) are of scenes it trained on; 'unknown': stages recorded without "
+                        "their scenes whose first..last names span an evaluated scene (model.provenance)",
 }
 
 _ROWS = [
