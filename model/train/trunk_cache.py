@@ -12,8 +12,9 @@ azimuth from +y toward +x). The sky dome's columns are centred at ``(c + 0.5)/12
 negating azimuth maps column ``c`` to ``127 − c``: the dome flips along its width. The code labels of a mirrored
 sample are those of the mirrored dome (encoded here with the frozen stage-1 encoders).
 
-The cache is built incrementally (``progress.json`` counts the finished samples) and is keyed by the dataset's
-names, the trunk's weights and the variant list, so a changed dataset or trunk builds a new one.
+The cache is built incrementally (``progress.json`` counts the finished samples, ``filled.npy`` says which) and
+is keyed by the dataset's names, the trunk's weights and the variant list, so a changed dataset or trunk builds a
+new one. A new cache first copies, by sample name, the rows of finished caches of the same trunk and variants.
 """
 
 from __future__ import annotations
@@ -125,22 +126,45 @@ def _rows(bb, data: PackedDataset, variants: list[Variant], idx: np.ndarray) -> 
     return torch.stack(out, 1).half().numpy()
 
 
+def _load_filled(root: Path, n: int) -> np.ndarray:
+    """Which rows (N,) bool are finished: ``filled.npy`` where rows were copied out of order, else the first
+    ``progress.json["done"]`` rows (caches filled in order)."""
+    if (root / "filled.npy").exists():
+        f = np.load(root / "filled.npy")
+        if f.shape == (n,):
+            return f.astype(bool)
+    done = json.loads((root / "progress.json").read_text())["done"] if (root / "progress.json").exists() else 0
+    f = np.zeros(n, bool)
+    f[:done] = True
+    return f
+
+
+def _save_filled(root: Path, filled: np.ndarray) -> None:
+    np.save(root / "filled.npy", filled)
+    (root / "progress.json").write_text(json.dumps({"done": int(filled.sum()), "n": int(len(filled))}))
+
+
 @torch.no_grad()
-def _fill(bb, data: PackedDataset, variants: list[Variant], feat_path: Path, prog_path: Path, done: int,
+def _fill(bb, data: PackedDataset, variants: list[Variant], root: Path, filled: np.ndarray,
           shape: tuple[int, int, int], batch: int, progress: bool) -> None:
-    """Compute the trunk features of samples done..N into the memmap, recording progress after each batch."""
+    """Compute the trunk features of the samples not yet ``filled`` into the memmap, recording progress after each
+    batch."""
     N = shape[0]
-    feats = np.lib.format.open_memmap(feat_path, mode="r+" if done else "w+", dtype=np.float16, shape=shape)
+    feat_path = root / "features.npy"
+    feats = np.lib.format.open_memmap(feat_path, mode="r+" if feat_path.exists() else "w+", dtype=np.float16,
+                                      shape=shape)
+    todo = np.flatnonzero(~filled)
     bar = None
     if progress:
         from tqdm import tqdm
 
-        bar = tqdm(total=N, initial=done, desc="trunk cache", unit="sample")
-    for s in range(done, N, batch):
-        idx = np.arange(s, min(N, s + batch))
+        bar = tqdm(total=N, initial=int(filled.sum()), desc="trunk cache", unit="sample")
+    for s in range(0, len(todo), batch):
+        idx = todo[s:s + batch]
         feats[idx] = _rows(bb, data, variants, idx)
         feats.flush()
-        prog_path.write_text(json.dumps({"done": int(idx[-1]) + 1, "n": N}))
+        filled[idx] = True
+        _save_filled(root, filled)
         if bar is not None:
             bar.update(len(idx))
     if bar is not None:
@@ -148,8 +172,8 @@ def _fill(bb, data: PackedDataset, variants: list[Variant], feat_path: Path, pro
     del feats
 
 
-def _prefix_candidates(root: Path, data_dir: Path | None) -> list[Path]:
-    """Trunk caches that may hold a prefix of ours: those beside it, and with ``data_dir`` those of the other
+def _candidates(root: Path, data_dir: Path | None) -> list[Path]:
+    """Trunk caches that may share samples with ours: those beside it, and with ``data_dir`` those of the other
     datasets in it (``data_dir/*/.packed/trunk_*``: e.g. a dataset of symlinks to a growing one's samples)."""
     found = set(root.parent.glob("trunk_*"))
     if data_dir is not None:
@@ -157,15 +181,21 @@ def _prefix_candidates(root: Path, data_dir: Path | None) -> list[Path]:
     return sorted(p for p in found if p.resolve() != root.resolve())
 
 
-def _reuse_prefix(root: Path, ident: dict, shape: tuple[int, int, int],
-                  rows: Callable[[np.ndarray], np.ndarray], data_dir: Path | None = None) -> int:
-    """Start a new cache from a finished one that shares our first samples (same trunk and variants): its
-    samples are a prefix of ours (a grown dataset then only computes its new samples), or ours are a prefix of its
-    (a dataset cut short, e.g. its last scenes kept out for validation, is copied whole). Names alone do not prove
-    the samples are the same, so the first and last copied rows are recomputed with ``rows(idx) -> (len(idx), V,
-    L)`` and must match. Returns how many rows were copied."""
+def _reuse_rows(root: Path, ident: dict, shape: tuple[int, int, int],
+                rows: Callable[[np.ndarray], np.ndarray], variants: list[Variant],
+                data_dir: Path | None = None) -> np.ndarray:
+    """Start a new cache from finished ones of the same trunk and variants that hold some of our samples (by name,
+    wherever they sit: a grown dataset, one cut short, one whose new samples fall between old ones), largest
+    overlap first; returns the filled rows (N,) bool and records ``copied_from`` / ``copied`` in meta.json.
+
+    Names alone do not prove the samples are the same, so each source's first and last shared samples are
+    recomputed with ``rows(idx) -> (len(idx), V, L)`` and must match in the clean variants (a camera-shifted
+    variant's seed is the sample's index, so a sample that moved has another, equally valid, random shift there:
+    its copied row is kept)."""
+    N = shape[0]
+    pos = {n: i for i, n in enumerate(ident["names"])}
     ranked = []
-    for other in _prefix_candidates(root, data_dir):
+    for other in _candidates(root, data_dir):
         if not (other / "meta.json").exists() or not (other / "progress.json").exists():
             continue
         try:
@@ -173,29 +203,42 @@ def _reuse_prefix(root: Path, ident: dict, shape: tuple[int, int, int],
             o_done = json.loads((other / "progress.json").read_text())["done"]
         except (ValueError, KeyError, OSError):
             continue
-        n = len(o.get("names", []))
-        k = min(n, shape[0])  # the rows both would share
-        if (o.get("trunk") == ident["trunk"] and o.get("variants") == ident["variants"] and o_done == n
-                and k > 0 and o["names"][:k] == ident["names"][:k]):
-            ranked.append((k, other))
-    for best_n, best in sorted(ranked, key=lambda t: -t[0]):
-        src = np.load(best / "features.npy", mmap_mode="r")
+        names = o.get("names", [])
+        if o.get("trunk") != ident["trunk"] or o.get("variants") != ident["variants"] or o_done != len(names):
+            continue
+        pairs = [(pos[n], j) for j, n in enumerate(names) if n in pos]
+        if pairs:
+            ranked.append((len(pairs), other, np.array(pairs, dtype=np.int64)))
+    filled = np.zeros(N, bool)
+    clean = [k for k, v in enumerate(variants) if v.shift is None]
+    sources, dst = [], None
+    for _, other, pairs in sorted(ranked, key=lambda t: -t[0]):
+        pairs = pairs[~filled[pairs[:, 0]]]
+        if len(pairs) == 0:
+            continue
+        src = np.load(other / "features.npy", mmap_mode="r")
         if tuple(src.shape[1:]) != tuple(shape[1:]):
             continue
-        probe = np.unique([0, best_n - 1])
-        if not np.allclose(rows(probe).astype(np.float32), np.asarray(src[probe]).astype(np.float32),
-                           atol=2e-3, rtol=1e-2):
+        probe = pairs[np.unique([0, len(pairs) - 1])]
+        mine = rows(probe[:, 0]).astype(np.float32)[:, clean]
+        theirs = np.stack([np.asarray(src[j]) for j in probe[:, 1]]).astype(np.float32)[:, clean]
+        if not np.allclose(mine, theirs, atol=2e-3, rtol=1e-2):
             continue  # same names, other photos (or another trunk build): not ours
-        dst = np.lib.format.open_memmap(root / "features.npy", mode="w+", dtype=np.float16, shape=shape)
-        for s in range(0, best_n, 64):
-            e = min(best_n, s + 64)
-            dst[s:e] = src[s:e]
+        if dst is None:
+            dst = np.lib.format.open_memmap(root / "features.npy", mode="w+", dtype=np.float16, shape=shape)
+        pairs = pairs[np.argsort(pairs[:, 1])]  # memmaps prefer sorted reads
+        for s in range(0, len(pairs), 64):
+            chunk = pairs[s:s + 64]
+            dst[chunk[:, 0]] = src[chunk[:, 1]]
+        filled[pairs[:, 0]] = True
+        sources.append((str(other), int(len(pairs))))
+    if dst is not None:
         dst.flush()
         del dst
-        (root / "progress.json").write_text(json.dumps({"done": best_n, "n": shape[0]}))
-        (root / "meta.json").write_text(json.dumps({**ident, "copied_from": str(best), "copied": best_n}))
-        return best_n
-    return 0
+        _save_filled(root, filled)
+        (root / "meta.json").write_text(json.dumps({**ident, "copied_from": sources[0][0],
+                                                    "copied": int(filled.sum()), "sources": sources}))
+    return filled
 
 
 @torch.no_grad()
@@ -210,15 +253,16 @@ def build_trunk_cache(m: LightingModel, data: PackedDataset, variants: list[Vari
     root = Path(cache_root or Path(data.root) / ".packed") / f"trunk_{key}"
     root.mkdir(parents=True, exist_ok=True)
     N, V, L = len(data), len(variants), _feature_len()
-    feat_path, prog_path = root / "features.npy", root / "progress.json"
+    feat_path = root / "features.npy"
     ident = {"names": list(data.names), "trunk": _trunk_digest(m), "variants": [[v.flip, v.shift] for v in variants]}
-    (root / "meta.json").write_text(json.dumps(ident))
-    done = json.loads(prog_path.read_text())["done"] if prog_path.exists() and feat_path.exists() else 0
-    if done == 0:
+    if feat_path.exists() and (root / "progress.json").exists():
+        filled = _load_filled(root, N)
+    else:
+        (root / "meta.json").write_text(json.dumps(ident))
         data_dir = Path(data.root).resolve().parent if cache_root is None else None  # default cache place only
-        done = _reuse_prefix(root, ident, (N, V, L), lambda idx: _rows(bb, data, variants, idx), data_dir)
-    if done < N:
-        _fill(bb, data, variants, feat_path, prog_path, done, (N, V, L), batch, progress)
+        filled = _reuse_rows(root, ident, (N, V, L), lambda idx: _rows(bb, data, variants, idx), variants, data_dir)
+    if not filled.all():
+        _fill(bb, data, variants, root, filled, (N, V, L), batch, progress)
     codes_path = root / "codes.pt"
     if not codes_path.exists():
         zs, zu = [], []

@@ -217,6 +217,59 @@ def test_trunk_cache_grown_dataset_reuses_its_prefix(fake, tmp_path):
     assert "copied_from" not in json.loads((other.path / "meta.json").read_text())
 
 
+@pytest.mark.slow
+def test_trunk_cache_reuses_samples_wherever_they_sit(fake, tmp_path):
+    """New samples that sort between old ones (a render filling a gap of scene seeds) do not make the whole cache
+    recompute: every shared sample's row is copied by name, only the new one is computed, and an interrupted fill
+    resumes from the rows it finished."""
+    from model.train.data import PackedDataset
+    from model.train import trunk_cache as tc
+
+    m = LightingModel.build("tiny", estimator={"backbone": "effnet_lite0"})
+    full = pack(fake, cache=tmp_path / "c", progress=False)
+    variants = [Variant(False, None), Variant(True, 0)]
+    keep = np.array([0, 2, 3])
+    arrays = {k: (v[keep] if isinstance(v, np.ndarray) and len(v) == len(full) else v)
+              for k, v in full.__dict__.items()}
+    gap = PackedDataset(**{**arrays, "names": [full.names[i] for i in keep]})
+    old = build_trunk_cache(m, gap, variants, sky_clip=50.0, cache_root=tmp_path / "tc", progress=False)
+
+    computed = []
+    real_rows = tc._rows
+
+    def counting_rows(bb, data, vs, idx):
+        computed.extend(np.asarray(idx).tolist())
+        return real_rows(bb, data, vs, idx)
+
+    tc._rows = counting_rows
+    try:
+        grown = build_trunk_cache(m, full, variants, sky_clip=50.0, cache_root=tmp_path / "tc", progress=False)
+    finally:
+        tc._rows = real_rows
+    meta = json.loads((grown.path / "meta.json").read_text())
+    assert meta["copied"] == 3 and Path(meta["copied_from"]) == old.path
+    assert sorted(computed) == [0, 1, 3]  # the new sample 1, plus the first and last shared rows as a check
+    assert json.loads((grown.path / "progress.json").read_text())["done"] == len(full)
+    fresh = build_trunk_cache(m, full, variants, sky_clip=50.0, cache_root=tmp_path / "fresh", progress=False)
+    a, b = np.asarray(grown.features).astype(np.float32), np.asarray(fresh.features).astype(np.float32)
+    close = lambda x, y: np.allclose(x, y, atol=2e-3, rtol=1e-2)  # noqa: E731
+    assert close(a[:, 0], b[:, 0])  # clean variant: the same wherever the sample sat
+    assert close(a[0], b[0]) and close(a[1], b[1])  # unmoved and new samples: every variant
+    assert np.array_equal(np.asarray(grown.features)[2], np.asarray(old.features)[1])  # moved: copied as it was
+
+    # an interrupted fill resumes: forget one finished row and rebuild; only that row is computed
+    filled = np.load(grown.path / "filled.npy")
+    filled[2] = False
+    tc._save_filled(grown.path, filled)
+    computed.clear()
+    tc._rows = counting_rows
+    try:
+        again = build_trunk_cache(m, full, variants, sky_clip=50.0, cache_root=tmp_path / "tc", progress=False)
+    finally:
+        tc._rows = real_rows
+    assert computed == [2] and json.loads((again.path / "progress.json").read_text())["done"] == len(full)
+
+
 class TestExpectedDirectionLoss:
     def test_peaked_at_truth_is_near_zero_and_wrong_is_large(self):
         from model.lighting.sun import cell_to_elaz
