@@ -19,7 +19,7 @@ from model import __version__
 from model.checkpoint import file_sha256, load_checkpoint, save_checkpoint
 from model.config import UrbanLightConfig, config_from_dict, config_to_dict, get_config
 from model.errors import CheckpointError, InputError, check_shape
-from model.lighting.compose import compose_local, pad_dome
+from model.lighting.compose import compose_local, pad_dome, weigh_sun
 from model.lighting.frame import dir_to_elaz
 from model.lighting.panorama import DOME_H, solid_angle
 from model.lighting.sun import NO_SUN, cos_mask, mean_sun_direction, sun_mask, sun_radiance, top_k_cells
@@ -95,7 +95,7 @@ class LocalLighting:
 
     @property
     def sun_on(self) -> Tensor:
-        """(B, N) bool: whether the direct sun stays in the pixel's panorama (not confidently shadowed)."""
+        """(B, N) bool: whether any direct sun stays in the pixel's panorama (not confidently shadowed)."""
         return torch.tensor([[c != "shadowed" for c in row] for row in self.visibility_class], dtype=torch.bool)
 
 
@@ -315,7 +315,8 @@ class LightingModel(nn.Module):
         Args:
             z_local: (N, 64).  z_sky: (N, 16).  z_sun: (N, 45).  sun_dir: (N, 3) or None.
             has_sun: (N,) bool, whether the scene has a sun (M_cos and the decoded sun).
-            sun_on: (N,) bool, False drops the direct sun from that pixel's panorama (confidently shadowed).
+            sun_on: (N,) bool, False drops the direct sun from that pixel's panorama (confidently shadowed); or
+                float in [0, 1], the fraction of the sun kept (``/v1/render``'s ``sun_weight``).
             dome: the decoded dome per pixel if already computed.
 
         Returns:
@@ -334,9 +335,8 @@ class LightingModel(nn.Module):
         M_cos = cos_mask(sun_dir.to(self.device, torch.float32), present=has)
         P_app = inverse_tonemap(self.appearance_renderer(z_local, z_sky, z_sun, M_cos).float())
         M_sil = self.silhouette_decoder(z_local).float()
-        on = torch.ones(N, dtype=torch.bool, device=self.device) if sun_on is None else sun_on.to(self.device)
-        # a confidently shadowed point sees the sky without the sun: the sky decoder's dome, with no sun patch cut out
-        upper = torch.where(on.view(N, 1, 1, 1), dome.P_global, dome.P_sky)
+        # a shadowed point sees the sky without the sun: the sky decoder's dome, with no sun patch cut out
+        upper = weigh_sun(dome.P_global, dome.P_sky, None if sun_on is None else _finite(sun_on.float(), "sun_on"))
         return compose_local(pad_dome(upper), P_app, M_sil), M_sil
 
     @torch.no_grad()

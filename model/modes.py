@@ -48,7 +48,7 @@ from model.config import F_GLOBAL_H, F_GLOBAL_W, IMAGE_H, IMAGE_W, PANO_H, PANO_
 from model.errors import CheckpointError, InputError, check_shape
 from model.facade import (DomeParts, GlobalLighting, ImageFeatures, LightingModel, LocalLighting, classify_patches,
                           empty_local, map_patches, prepare_pixels, sun_fields)
-from model.lighting.compose import compose_local, pad_dome
+from model.lighting.compose import compose_local, pad_dome, weigh_sun
 from model.lighting.sh_order import eval_sh_grid
 from model.lighting.sun import cos_mask, mirror_sun_probs
 from model.lighting.tonemap import inverse_tonemap, tonemap
@@ -177,12 +177,13 @@ def sh_panoramas(sh_log: Tensor, dome: DomeParts, sun_on: Tensor, M_sil: Tensor)
 
     ``P_SH = inverse_tonemap(clamp(Σ c_k Y_k, 0, tonemap(SKY_CLIP)))`` is the head's band-limited log-space panorama
     (model.nets.sh_head); the visible sky and the sun come from the decoded dome as in the renderer's composition
-    (SPEC §1), without the sun for pixels that are not ``sun_on`` (confidently shadowed). Measured on 40 held-out
-    samples with a head trained on 400 samples: better local log MAE and diffuse relighting than the renderer,
-    whereas the SH alone plus the sun (no silhouette) had twice the renderer's linear RMSE.
+    (SPEC §1), the sun weighted by ``sun_on`` (bool, or the fraction of the sun kept). Measured
+    on 40 held-out samples with a head trained on 400 samples: better local log MAE and diffuse relighting than the
+    renderer, whereas the SH alone plus the sun (no silhouette) had twice the renderer's linear RMSE.
 
     Args:
-        sh_log: (N, K, 3) log-space coefficients.  dome: the decoded dome, batch N or 1.  sun_on: (N,) bool.
+        sh_log: (N, K, 3) log-space coefficients.  dome: the decoded dome, batch N or 1.  sun_on: (N,) bool or
+        float in [0, 1].
         M_sil: (N, 1, 64, 128) silhouette from D_sil.
 
     Returns:
@@ -191,8 +192,7 @@ def sh_panoramas(sh_log: Tensor, dome: DomeParts, sun_on: Tensor, M_sil: Tensor)
     N = sh_log.shape[0]
     P = inverse_tonemap(eval_sh_grid(sh_log.float()).clamp(0.0, _T_SKY_CLIP))
     one = (lambda t: t[:1].expand(N, *t.shape[1:])) if dome.P_global.shape[0] != N else (lambda t: t)  # noqa: E731
-    on = sun_on.to(P.device).view(N, 1, 1, 1)
-    upper = torch.where(on, one(dome.P_global), one(dome.P_sky)).float()
+    upper = weigh_sun(one(dome.P_global).float(), one(dome.P_sky).float(), sun_on)
     return compose_local(pad_dome(upper), P, M_sil.float())
 
 
@@ -441,8 +441,7 @@ class ModeRunner:
         with self._ctx():
             P_app = inverse_tonemap(self._renderer(pad(z_local), pad(z_sky), pad(z_sun), pad(M_cos))[:N].float())
             M_sil = self._silhouette(pad(z_local))[:N].float()
-        on = torch.ones(N, dtype=torch.bool, device=m.device) if sun_on is None else sun_on.to(m.device)
-        upper = torch.where(on.view(N, 1, 1, 1), dome.P_global, dome.P_sky)
+        upper = weigh_sun(dome.P_global, dome.P_sky, sun_on)
         return compose_local(pad_dome(upper), P_app, M_sil), M_sil
 
     def local_panoramas(self, loc: LocalLighting, g: GlobalLighting, dome: DomeParts, b: int = 0) -> Tensor:

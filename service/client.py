@@ -253,10 +253,11 @@ def codes_from(obj: Any) -> dict[str, Any]:
 
     Accepts an ``EstimateResponse`` (or :class:`EstimateResult`), its JSON (the API's answer, the CLI's
     ``sun.json``, the demo page's ``estimate.json``), or a plain mapping with ``sky_code``, ``sun_code`` and
-    optionally ``local_codes``, ``sun_visible``, ``sun``.
+    optionally ``local_codes``, ``sun_visible``, ``sun_weight``, ``sun``.
 
     Returns:
-        {sky_code, sun_code, local_codes, sun_visible, sun (az, el) or None, pixels [(x, y), ...] or None}.
+        {sky_code, sun_code, local_codes, sun_visible, sun_weight, sun (az, el) or None, pixels [(x, y), ...] or
+        None}.
     """
     if isinstance(obj, EstimateResponse):
         obj = obj.model_dump(mode="json", by_alias=True)
@@ -280,6 +281,7 @@ def codes_from(obj: Any) -> dict[str, Any]:
         return {"sky_code": list(obj["sky_code"]), "sun_code": list(obj["sun_code"]),
                 "local_codes": [list(c) for c in obj["local_codes"]] if obj.get("local_codes") else None,
                 "sun_visible": list(obj["sun_visible"]) if obj.get("sun_visible") is not None else None,
+                "sun_weight": list(obj["sun_weight"]) if obj.get("sun_weight") is not None else None,
                 "sun": tuple(sun) if sun is not None else None, "pixels": obj.get("pixels")}
     raise ValueError("codes: no lighting codes found (expected an estimate with 'global' and 'pixels', or "
                      "'sky_code' and 'sun_code')")
@@ -303,7 +305,8 @@ def render_request(codes: Any = None, *, sun: Any = _UNSET, datetime: dt.datetim
                    latitude: float | None = None, longitude: float | None = None, heading_deg: float | None = None,
                    sky_code: Sequence[float] | None = None, sun_code: Sequence[float] | None = None,
                    local_codes: Sequence[Sequence[float]] | None = None, sun_visible: Sequence[bool] | None = None,
-                   outputs: Iterable[str] = RENDER_OUTPUTS, encoding: str = "exr",
+                   sun_weight: Sequence[float] | None = None, outputs: Iterable[str] = RENDER_OUTPUTS,
+                   encoding: str = "exr",
                    quality: str | None = None) -> RenderRequest:
     """A validated ``RenderRequest`` (the service's model), from an estimate and/or explicit codes.
 
@@ -314,7 +317,8 @@ def render_request(codes: Any = None, *, sun: Any = _UNSET, datetime: dt.datetim
             estimate's own sun, unless ``datetime`` is given.
         datetime, latitude, longitude, heading_deg: the sun from a timezone-aware time and place instead
             (``heading_deg``: compass bearing of camera-forward, 0 = north, 90 = east).
-        sky_code, sun_code, local_codes, sun_visible: override the estimate's.
+        sky_code, sun_code, local_codes, sun_visible: override the estimate's. ``sun_weight`` (0..1 per local
+            code, the fraction of the direct sun kept) replaces ``sun_visible``.
 
     Raises:
         pydantic.ValidationError: codes of the wrong length, non-finite values, ... (checked before sending).
@@ -330,11 +334,18 @@ def render_request(codes: Any = None, *, sun: Any = _UNSET, datetime: dt.datetim
     lc = local_codes if local_codes is not None else base.get("local_codes")
     if lc is not None:
         body["local_codes"] = np.asarray(lc, dtype=np.float64).reshape(len(lc), -1).tolist() if len(lc) else []
-        sv = sun_visible if sun_visible is not None else (base.get("sun_visible") if local_codes is None else None)
+        own = local_codes is None and sun_visible is None and sun_weight is None  # the estimate's own pixels
+        sw = sun_weight if sun_weight is not None else (base.get("sun_weight") if own else None)
+        sv = sun_visible if sun_visible is not None else (base.get("sun_visible") if own and sw is None else None)
+        if sw is not None:
+            body["sun_weight"] = [float(v) for v in sw]
         if sv is not None:
             body["sun_visible"] = [bool(v) for v in sv]
-    elif sun_visible is not None:
-        body["sun_visible"] = [bool(v) for v in sun_visible]
+    else:
+        if sun_visible is not None:
+            body["sun_visible"] = [bool(v) for v in sun_visible]
+        if sun_weight is not None:
+            body["sun_weight"] = [float(v) for v in sun_weight]
     if datetime is not None:
         body.update(datetime=datetime, latitude=latitude, longitude=longitude, heading_deg=heading_deg)
         if sun is not _UNSET:

@@ -102,7 +102,8 @@ def render_panoramas(m: LightingModel, z_local: Tensor, z_sky: Tensor, z_sun: Te
 
     Args:
         z_local: (N, 64).  z_sky: (1, 16).  z_sun: (1, 45).  sun_dir: (1, 3) toward the sun or None.
-        has_sun: whether the scene has a sun.  sun_on: (N,) bool, False drops the direct sun (shadowed point).
+        has_sun: whether the scene has a sun.  sun_on: (N,) bool (False drops the direct sun: a shadowed point)
+            or the fraction of the sun kept, float in [0, 1].
         dome: the image's decoded dome (batch 1).
 
     Returns:

@@ -211,6 +211,9 @@ class RenderRequest(BaseModel):
     local_codes: list[Annotated[list[FiniteFloat], Field(min_length=Z_LOCAL, max_length=Z_LOCAL)]] | None = None
     sun_visible: list[JsonBool] | None = Field(None, description="Per local code; false drops the direct sun "
                                                              "(a shadowed point). Default: all true.")
+    sun_weight: list[Annotated[FiniteFloat, Field(ge=0.0, le=1.0)]] | None = Field(
+        None, description="Per local code, the fraction of the direct sun kept, 0..1 (1 = sun_visible true, "
+                          "0 = false; between: a partly shaded point); instead of sun_visible.")
     outputs: list[RenderOutput] = Field(default_factory=lambda: ["sky_dome", "panoramas", "sun_light"])
     encoding: Encoding = "exr"
     quality: str | None = None

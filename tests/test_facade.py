@@ -483,6 +483,20 @@ class TestRenderLocal:
         torch.testing.assert_close(c["mixed"][[0, 2]], on[[0, 2]])
         torch.testing.assert_close(c["mixed"][1], off[1])
 
+    def test_convention_sun_weight_scales_the_sun(self, tiny_model, render_case):
+        """A float sun_on keeps that fraction of the direct sun: weight w gives off + w (on - off), so 1 and 0 are
+        the bool cases; values outside [0, 1] are clamped and a NaN weight is refused."""
+        c = render_case
+        N, on, off, dome = c["N"], c["on"], c["off"], c["dome"]
+        w = torch.tensor([0.0, 0.3, 1.0])[:N]
+        P, _ = tiny_model.render_local(c["z_local"], c["z_sky"], c["z_sun"], c["s"], sun_on=w, dome=dome)
+        torch.testing.assert_close(P, off + w.view(-1, 1, 1, 1) * (on - off), rtol=1e-3, atol=2e-3)
+        P2, _ = tiny_model.render_local(c["z_local"], c["z_sky"], c["z_sun"], c["s"], sun_on=w * 4 - 1.5, dome=dome)
+        torch.testing.assert_close(P2[[0, N - 1]], torch.stack([off[0], on[N - 1]]), rtol=1e-3, atol=2e-3)
+        with pytest.raises(InputError, match="sun_on"):
+            tiny_model.render_local(c["z_local"], c["z_sky"], c["z_sun"], c["s"], sun_on=torch.full((N,), float("nan")),
+                                    dome=dome)
+
     def test_sun_off_keeps_sky(self, render_case):
         """A shadowed point still sees the sky around the sun: in the sun patch, P_local >= P_sky (1 - M_sil)."""
         c = render_case

@@ -7,7 +7,7 @@ from torch import Tensor
 
 from model.lighting.panorama import DOME_H, PANO_H
 
-__all__ = ["compose_global", "pad_dome", "compose_local"]
+__all__ = ["compose_global", "pad_dome", "compose_local", "weigh_sun"]
 
 
 def compose_global(P_sky: Tensor, P_sun: Tensor, M_sun: Tensor) -> Tensor:
@@ -34,3 +34,23 @@ def compose_local(P_global: Tensor, P_app: Tensor, M_sil: Tensor) -> Tensor:
     if P_global.shape[-2] == DOME_H:
         P_global = pad_dome(P_global)
     return P_global * (1.0 - M_sil) + P_app * M_sil
+
+
+def weigh_sun(P_global: Tensor, P_sky: Tensor, weight: Tensor | None) -> Tensor:
+    """The dome a point sees, with its direct sun scaled by ``weight``: ``P_sky + w (P_global - P_sky)``.
+
+    The sun in a probe's panorama is its energy times the sun's visibility from the probe (SPEC §2.5): w = 1 keeps
+    the whole sun (lit), w = 0 leaves the sky decoder's dome with no sun patch cut out (shadowed), and a fraction
+    keeps that part of it (a point the visibility head is unsure of: the expected sun, like a penumbra).
+
+    Args:
+        P_global, P_sky: (N, 3, 32, 128) or batch 1.  weight: (N,) bool or float in [0, 1]; None keeps the sun.
+    """
+    if weight is None:
+        return P_global
+    shape = (-1, *([1] * (P_global.dim() - 1)))
+    if weight.dtype == torch.bool:
+        return torch.where(weight.to(P_global.device).view(shape), P_global, P_sky)
+    w = weight.to(P_global.device, P_global.dtype).clamp(0.0, 1.0).view(shape)
+    # exact at the ends (w = 1 is P_global itself, not P_sky + (P_global - P_sky) with its rounding)
+    return torch.where(w >= 1.0, P_global, torch.where(w <= 0.0, P_sky, P_sky + w * (P_global - P_sky)))

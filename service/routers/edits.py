@@ -84,6 +84,10 @@ def render(req: RenderRequest, engine: EngineDep, accept: Annotated[str | None, 
         raise InputError(f"local_codes: {N} codes exceed the limit of {settings.max_pixels_per_request} per request")
     if req.sun_visible is not None and len(req.sun_visible) != N:
         raise InputError(f"sun_visible: {len(req.sun_visible)} values for {N} local codes")
+    if req.sun_weight is not None and len(req.sun_weight) != N:
+        raise InputError(f"sun_weight: {len(req.sun_weight)} values for {N} local codes")
+    if req.sun_weight is not None and req.sun_visible is not None:
+        raise InputError("sun_weight and sun_visible: give one of them (sun_weight 0..1 or sun_visible true/false)")
     binary = wants_exr(accept)
     if binary and N > 1:
         raise HTTPException(406, f"Accept: {EXR_MEDIA_TYPE} returns one panorama; this request has {N} local codes")
@@ -104,7 +108,8 @@ def render(req: RenderRequest, engine: EngineDep, accept: Annotated[str | None, 
         P_local = None
         if (binary and N == 1) or want & {"panoramas", "sh", "previews"}:
             t0 = time.perf_counter()
-            on = torch.tensor(req.sun_visible if req.sun_visible is not None else [True] * N, dtype=torch.bool)
+            on = (torch.tensor(req.sun_weight, dtype=torch.float32) if req.sun_weight is not None else
+                  torch.tensor(req.sun_visible if req.sun_visible is not None else [True] * N, dtype=torch.bool))
             P_local = render_panoramas(m, torch.tensor(codes, dtype=torch.float32), z_sky, z_sun, sun_dir, drawn,
                                        on, dome)
             timing["render"] = _ms(t0)

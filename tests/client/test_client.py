@@ -94,7 +94,17 @@ class TestRender:
         assert len(c["local_codes"]) == 2 and c["pixels"] == [(10, 20), (399.5, 299.5)]
         req = render_request(est.model_dump(mode="json", by_alias=True), sun=(-90, 10))
         assert req.sun.azimuth_deg == -90 and len(req.local_codes) == 2 and len(req.sun_visible) == 2
+        assert req.sun_weight is None
         assert render_request(est).sun is not None or est.sun is None  # default: the estimate's own sun
+        # a fraction of the sun per code replaces the estimate's lit / shadowed verdicts
+        w = render_request(est, sun_weight=[0.5, 1.0])
+        assert w.sun_weight == [0.5, 1.0] and w.sun_visible is None
+
+    def test_render_of_an_estimate_reproduces_its_panoramas(self, client, est):
+        r = client.render(est, outputs=["panoramas"])
+        assert len(r.panoramas) == len(est.panoramas) == 2
+        for a, b in zip(r.panoramas, est.panoramas):
+            np.testing.assert_allclose(a, b, rtol=1e-3, atol=1e-3 * float(np.abs(b).max()))
 
     def test_bad_codes_are_refused_before_sending(self, client):
         with pytest.raises(ValidationError):

@@ -24,7 +24,8 @@ def test_pixels_never_500(post, pixels):
 
 @_fast
 @given(change=st.dictionaries(st.sampled_from(["sky_code", "sun_code", "sun", "local_codes", "sun_visible",
-                                               "outputs", "encoding", "datetime", "latitude", "heading_deg"]),
+                                               "sun_weight", "outputs", "encoding", "datetime", "latitude",
+                                               "heading_deg"]),
                               _json, max_size=3))
 def test_render_never_500(client, change):
     body = {"sky_code": [0.0] * 16, "sun_code": [0.0] * 45, "sun": None}

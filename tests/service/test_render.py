@@ -76,6 +76,19 @@ class TestRender:
         lit, shadowed = (h.read_exr(p, tmp_path)[0] for p in j["panoramas_exr"])
         assert lit.sum() >= shadowed.sum()
 
+    def test_sun_weight_keeps_that_fraction_of_the_sun(self, client, codes, h, tmp_path):
+        sun = {"azimuth_deg": 0, "elevation_deg": 45}
+        j = h.strict_json(client.post("/v1/render", json=body(codes, sun=sun, local_codes=[codes["local"]] * 3,
+                                                              sun_weight=[1.0, 0.25, 0.0])))
+        full, quarter, none = (h.read_exr(p, tmp_path)[0] for p in j["panoramas_exr"])
+        assert full.sum() > none.sum()
+        np.testing.assert_allclose(quarter, none + 0.25 * (full - none), rtol=1e-3, atol=1e-3 * float(full.max()))
+        k = h.strict_json(client.post("/v1/render", json=body(codes, sun=sun, local_codes=[codes["local"]] * 2,
+                                                              sun_visible=[True, False])))
+        lit, shadowed = (h.read_exr(p, tmp_path)[0] for p in k["panoramas_exr"])
+        np.testing.assert_allclose(lit, full, rtol=1e-5, atol=1e-5)
+        np.testing.assert_allclose(shadowed, none, rtol=1e-5, atol=1e-5)
+
     def test_datetime(self, client, codes, h):
         # London, midsummer noon UTC: the sun is due south at ~62 deg; a camera facing south (heading 180) sees it ahead
         when = {"datetime": "2024-06-21T12:00:00Z", "latitude": 51.48, "longitude": 0.0, "heading_deg": 180.0}
@@ -123,6 +136,10 @@ class TestRenderErrors:
         ({"sky_code": [False] + [0.0] * 15}, "sky_code.0"),
         ({"local_codes": [[0.0] * 64], "sun_visible": [0]}, "expected true or false, got int"),
         ({"local_codes": [[0.0] * 64], "sun_visible": ["yes"]}, "sun_visible.0"),
+        ({"local_codes": [[0.0] * 64], "sun_weight": [1.5]}, "sun_weight.0"),
+        ({"local_codes": [[0.0] * 64], "sun_weight": [True]}, "expected a number, got bool"),
+        ({"local_codes": [[0.0] * 64], "sun_weight": [0.5, 0.5]}, "sun_weight: 2 values for 1 local codes"),
+        ({"local_codes": [[0.0] * 64], "sun_weight": [0.5], "sun_visible": [True]}, "give one of them"),
         ({"sun": None, "datetime": 1718971200, "latitude": 0.0, "longitude": 0.0}, "expected an ISO 8601"),
     ])
     def test_bad_body(self, client, codes, change, needle):
