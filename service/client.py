@@ -334,18 +334,14 @@ def render_request(codes: Any = None, *, sun: Any = _UNSET, datetime: dt.datetim
     lc = local_codes if local_codes is not None else base.get("local_codes")
     if lc is not None:
         body["local_codes"] = np.asarray(lc, dtype=np.float64).reshape(len(lc), -1).tolist() if len(lc) else []
-        own = local_codes is None and sun_visible is None and sun_weight is None  # the estimate's own pixels
-        sw = sun_weight if sun_weight is not None else (base.get("sun_weight") if own else None)
-        sv = sun_visible if sun_visible is not None else (base.get("sun_visible") if own and sw is None else None)
-        if sw is not None:
-            body["sun_weight"] = [float(v) for v in sw]
-        if sv is not None:
-            body["sun_visible"] = [bool(v) for v in sv]
-    else:
-        if sun_visible is not None:
-            body["sun_visible"] = [bool(v) for v in sun_visible]
-        if sun_weight is not None:
-            body["sun_weight"] = [float(v) for v in sun_weight]
+    # the estimate's own pixels keep its sun verdicts unless the call gives codes, verdicts or weights of its own
+    own = lc is not None and local_codes is None and sun_visible is None and sun_weight is None
+    sw = sun_weight if sun_weight is not None else (base.get("sun_weight") if own else None)
+    sv = sun_visible if sun_visible is not None else (base.get("sun_visible") if own and sw is None else None)
+    if sw is not None:
+        body["sun_weight"] = [float(v) for v in sw]
+    if sv is not None:
+        body["sun_visible"] = [bool(v) for v in sv]
     if datetime is not None:
         body.update(datetime=datetime, latitude=latitude, longitude=longitude, heading_deg=heading_deg)
         if sun is not _UNSET:

@@ -48,9 +48,6 @@ def weigh_sun(P_global: Tensor, P_sky: Tensor, weight: Tensor | None) -> Tensor:
     """
     if weight is None:
         return P_global
-    shape = (-1, *([1] * (P_global.dim() - 1)))
-    if weight.dtype == torch.bool:
-        return torch.where(weight.to(P_global.device).view(shape), P_global, P_sky)
-    w = weight.to(P_global.device, P_global.dtype).clamp(0.0, 1.0).view(shape)
+    w = weight.to(P_global.device, P_global.dtype).clamp(0.0, 1.0).view(-1, *([1] * (P_global.dim() - 1)))
     # exact at the ends (w = 1 is P_global itself, not P_sky + (P_global - P_sky) with its rounding)
     return torch.where(w >= 1.0, P_global, torch.where(w <= 0.0, P_sky, P_sky + w * (P_global - P_sky)))

@@ -218,7 +218,7 @@ def test_trunk_cache_grown_dataset_reuses_its_prefix(fake, tmp_path):
 
 
 @pytest.mark.slow
-def test_trunk_cache_reuses_samples_wherever_they_sit(fake, tmp_path):
+def test_trunk_cache_reuses_samples_wherever_they_sit(fake, tmp_path, monkeypatch):
     """New samples that sort between old ones (a render filling a gap of scene seeds) do not make the whole cache
     recompute: every shared sample's row is copied by name, only the new one is computed, and an interrupted fill
     resumes from the rows it finished."""
@@ -241,11 +241,9 @@ def test_trunk_cache_reuses_samples_wherever_they_sit(fake, tmp_path):
         computed.extend(np.asarray(idx).tolist())
         return real_rows(bb, data, vs, idx)
 
-    tc._rows = counting_rows
-    try:
+    with monkeypatch.context() as mp:
+        mp.setattr(tc, "_rows", counting_rows)
         grown = build_trunk_cache(m, full, variants, sky_clip=50.0, cache_root=tmp_path / "tc", progress=False)
-    finally:
-        tc._rows = real_rows
     meta = json.loads((grown.path / "meta.json").read_text())
     assert meta["copied"] == 3 and Path(meta["copied_from"]) == old.path
     assert sorted(computed) == [0, 1, 3]  # the new sample 1, plus the first and last shared rows as a check
@@ -262,11 +260,8 @@ def test_trunk_cache_reuses_samples_wherever_they_sit(fake, tmp_path):
     filled[2] = False
     tc._save_filled(grown.path, filled)
     computed.clear()
-    tc._rows = counting_rows
-    try:
-        again = build_trunk_cache(m, full, variants, sky_clip=50.0, cache_root=tmp_path / "tc", progress=False)
-    finally:
-        tc._rows = real_rows
+    monkeypatch.setattr(tc, "_rows", counting_rows)
+    again = build_trunk_cache(m, full, variants, sky_clip=50.0, cache_root=tmp_path / "tc", progress=False)
     assert computed == [2] and json.loads((again.path / "progress.json").read_text())["done"] == len(full)
 
 
