@@ -203,6 +203,12 @@ class EstimatorNetConfig:
     have (held-out figures in the shipped model card and ``model/weights/README``)."""
     patch_window: str = "centred"
     """Rows of the 3x3 F_local patch: "centred" on the pixel's cell (ours) or "legacy" = [R-3, R) (original)."""
+    sun_irradiance_head: bool = False
+    """An extra head (the code head's layout, one output) regressing the sun's log irradiance from F_global; the
+    decoded sun is then scaled to it wherever it is placed (:meth:`model.facade.LightingModel.decode_dome`). Not in
+    the paper, whose sun energy lives inside z_sun and so falls when the sun is decoded away from where its code
+    puts it. Trained by stage 3i on cached F_global; the presets leave it off (their parameter counts are the
+    paper's)."""
 
     def __post_init__(self) -> None:
         owner = "EstimatorNetConfig"
@@ -216,6 +222,8 @@ class EstimatorNetConfig:
         _check_choice(owner, "local_head", self.local_head, LOCAL_HEADS, ("sh",))
         _check_choice(owner, "patch_window", self.patch_window, PATCH_WINDOWS)
         _check_choice(owner, "sun_head", self.sun_head, SUN_HEADS)
+        if not isinstance(self.sun_irradiance_head, bool):
+            raise ValueError(f"{owner}.sun_irradiance_head must be a bool, got {self.sun_irradiance_head!r}")
 
     def channels(self, c: int) -> int:
         """Scaled channel count of the paper's ``c``."""

@@ -22,13 +22,14 @@ from model.errors import CheckpointError, InputError, check_shape
 from model.lighting.compose import compose_local, pad_dome, weigh_sun
 from model.lighting.frame import dir_to_elaz
 from model.lighting.panorama import DOME_H, solid_angle
-from model.lighting.sun import NO_SUN, cos_mask, mean_sun_direction, sun_mask, sun_radiance, top_k_cells
+from model.lighting.sun import (LOG_IRRADIANCE_RANGE, NO_SUN, cos_mask, mean_sun_direction, scale_sun_irradiance,
+                                sun_mask, sun_radiance, top_k_cells)
 from model.lighting.tonemap import inverse_tonemap
-from model.nets import build_networks
+from model.nets import OPTIONAL_ESTIMATOR_PARTS, build_networks
 from model.nets.fold import count_batchnorm, fold_batchnorm
 
 __all__ = ["LightingModel", "ImageFeatures", "GlobalLighting", "LocalLighting", "DomeParts", "DEFAULT_WEIGHTS",
-           "ESTIMATOR_PARTS", "DECODER_PARTS", "ENCODER_PARTS", "map_patches", "classify_patches",
+           "ESTIMATOR_PARTS", "DECODER_PARTS", "SUN_IRRADIANCE_MAX", "ENCODER_PARTS", "map_patches", "classify_patches",
            "prepare_pixels", "empty_local", "sun_fields"]
 
 DEFAULT_WEIGHTS = Path(__file__).parent / "weights" / "urbanlight-small.pt"
@@ -42,6 +43,9 @@ VIS_LIT, VIS_SHADOW = 0.75, 0.25
 """A pixel is lit when its whole patch is >= VIS_LIT, shadowed when it is all <= VIS_SHADOW."""
 NO_SUN_THRESHOLD = 0.5
 """An image has no sun when the no-sun class has at least this probability."""
+SUN_IRRADIANCE_MAX = 1e6
+"""Largest sun irradiance decode_dome accepts (the training suns stay below e^7, about 1,100): far brighter suns
+would overflow float32 in the patch and in what is rendered from it."""
 CODE_LIMIT = 1e6
 """Codes are clamped to [-CODE_LIMIT, CODE_LIMIT] before decoding: trained codes are O(1) to O(10), and a code
 near the float32 maximum (legal JSON for /v1/render) would overflow the decoders' first layer into NaN."""
@@ -75,6 +79,9 @@ class GlobalLighting:
     sun_dir: Tensor  # (B, 3) unit, toward the sun (meaningful where has_sun)
     sun_el: Tensor  # (B,) radians
     sun_az: Tensor  # (B,) radians
+    sun_irradiance: Tensor | None = None
+    """(B,) the sun's irradiance (mean RGB, SPEC §2.5 units x sr) from the explicit head, which the decoded sun is
+    scaled to; None for weights without ``sun_irradiance_head`` (the sun's energy is then what z_sun decodes to)."""
 
     def top_k(self, k: int = 3) -> list[list[tuple[float, float, float]]]:
         """Per image, the k most probable sun cells as (el_rad, az_rad, probability)."""
@@ -156,15 +163,22 @@ class LightingModel(nn.Module):
         m.load_state_dicts(ck["state_dicts"], source=str(path))
         return m.to(device)
 
+    def _optional_parts(self) -> tuple[str, ...]:
+        return tuple(n for n in OPTIONAL_ESTIMATOR_PARTS if hasattr(self.estimator, n))
+
     def state_dicts(self) -> dict[str, dict]:
-        """One state dict per network, by the names of ``python -m model info``."""
+        """One state dict per network, by the names of ``python -m model info`` (and the optional heads present)."""
         out = {n: getattr(self, n).state_dict() for n in ENCODER_PARTS + DECODER_PARTS}
-        out.update({n: getattr(self.estimator, n).state_dict() for n in ESTIMATOR_PARTS})
+        out.update({n: getattr(self.estimator, n).state_dict() for n in ESTIMATOR_PARTS + self._optional_parts()})
         return out
 
     def load_state_dicts(self, sds: dict[str, dict], source: str = "checkpoint", strict_parts: bool = False) -> None:
         """Load per-network state dicts; parts absent from ``sds`` keep their weights unless ``strict_parts``."""
-        for name in ENCODER_PARTS + DECODER_PARTS + ESTIMATOR_PARTS:
+        stray = sorted(n for n in OPTIONAL_ESTIMATOR_PARTS if n in sds and not hasattr(self.estimator, n))
+        if stray:
+            raise CheckpointError(f"{source}: weights for {stray}, which the config does not have "
+                                  f"(EstimatorNetConfig.{stray[0]} is off)")
+        for name in ENCODER_PARTS + DECODER_PARTS + ESTIMATOR_PARTS + self._optional_parts():
             mod = getattr(self, name) if name in ENCODER_PARTS + DECODER_PARTS else getattr(self.estimator, name)
             if name not in sds:
                 if strict_parts:
@@ -246,8 +260,10 @@ class LightingModel(nn.Module):
         """Codes, sun distribution and sun direction (cached on ``f``)."""
         if f.global_ is None:
             z_sky, z_sun, logits = self.estimator.global_codes(f.F_global)
+            log_e = self.estimator.sun_log_irradiance(f.F_global)
+            irr = None if log_e is None else torch.exp(log_e.float().nan_to_num(0.0).clamp(*LOG_IRRADIANCE_RANGE))
             f.global_ = GlobalLighting(z_sky=z_sky.float(), z_sun=z_sun.float(),
-                                       **sun_fields(torch.softmax(logits.float(), dim=1)))
+                                       **sun_fields(torch.softmax(logits.float(), dim=1)), sun_irradiance=irr)
         return f.global_
 
     @torch.no_grad()
@@ -281,15 +297,25 @@ class LightingModel(nn.Module):
                 _finite(z_sun.to(self.device, torch.float32), "sun_code").clamp(-CODE_LIMIT, CODE_LIMIT))
 
     @torch.no_grad()
-    def decode_dome(self, z_sky: Tensor, z_sun: Tensor, sun_dir: Tensor | None, has_sun: Tensor | None = None) -> DomeParts:
+    def decode_dome(self, z_sky: Tensor, z_sun: Tensor, sun_dir: Tensor | None, has_sun: Tensor | None = None,
+                    sun_irradiance: Tensor | None = None) -> DomeParts:
         """Sky dome from codes and a sun position: P_global = P_sky (1 - M_sun) + P_sun (SPEC §1).
 
         Args:
             z_sky: (B, 16).  z_sun: (B, 45).  sun_dir: (B, 3) toward the sun, or None for no sun.
             has_sun: (B,) bool; None = every image with a given sun_dir has one. The sun decoder runs only for those.
+            sun_irradiance: (B,) finite, >= 0, or None. Given, the decoded sun patch is scaled to this irradiance
+                (mean RGB, SPEC §2.5 units x sr; :func:`model.lighting.sun.scale_sun_irradiance`), so it carries the
+                same energy wherever it is placed (``GlobalLighting.sun_irradiance``, or a user's own value);
+                None leaves the energy to z_sun and the position, as D_sun decodes it.
         """
         z_sky, z_sun = self._check_codes(z_sky, z_sun)
         B = z_sky.shape[0]
+        if sun_irradiance is not None:
+            check_shape(sun_irradiance, [B], "sun_irradiance")
+            sun_irradiance = _finite(sun_irradiance.to(self.device, torch.float32), "sun_irradiance")
+            if bool(((sun_irradiance < 0) | (sun_irradiance > SUN_IRRADIANCE_MAX)).any()):
+                raise InputError(f"sun_irradiance: must be in [0, {SUN_IRRADIANCE_MAX:g}]")
         P_sky = inverse_tonemap(self.sky_decoder(z_sky).float())
         P_sun = torch.zeros_like(P_sky)
         M_sun = torch.zeros(B, 1, DOME_H, 128, device=self.device)
@@ -304,6 +330,8 @@ class LightingModel(nn.Module):
                 M_sun[idx] = M
                 P_sun[idx] = sun_radiance(self.sun_decoder(z_sun[idx], M), sun_dir[idx],
                                           self.cfg.global_ae.sun_solid_angle_norm)
+                if sun_irradiance is not None:
+                    P_sun[idx] = scale_sun_irradiance(P_sun[idx], M, sun_irradiance[idx])
         return DomeParts(P_sky=P_sky, P_sun=P_sun, M_sun=M_sun, P_global=P_sky * (1.0 - M_sun) + P_sun)
 
     @torch.no_grad()
@@ -357,7 +385,7 @@ class LightingModel(nn.Module):
         """Everything for one batch: global lighting, dome, and (if pixels are given) local panoramas."""
         f = self.encode(image)
         g = self.global_lighting(f)
-        dome = self.decode_dome(g.z_sky, g.z_sun, g.sun_dir, g.has_sun)
+        dome = self.decode_dome(g.z_sky, g.z_sun, g.sun_dir, g.has_sun, g.sun_irradiance)
         out = {"features": f, "global": g, "dome": dome}
         if xy_net is not None:
             loc = self.local_lighting(f, xy_net)

@@ -14,7 +14,7 @@ from torch import nn
 from torch.utils.flop_counter import FlopCounterMode
 
 from model.config import IMAGE_H, IMAGE_W, PANO_H, PANO_W, Z_SKY, Z_SUN, UrbanLightConfig, get_config
-from model.nets import ESTIMATOR_PARTS, NETWORK_NAMES, build_networks
+from model.nets import ESTIMATOR_PARTS, NETWORK_NAMES, OPTIONAL_ESTIMATOR_PARTS, build_networks
 
 __all__ = ["INFERENCE_NAMES", "PARAM_NAMES", "gflops", "model_info", "param_counts"]
 
@@ -33,7 +33,8 @@ def _numel(m: nn.Module) -> int:
 
 
 def param_counts(preset: str | UrbanLightConfig) -> dict[str, int]:
-    """Exact parameter count of each of the 14 networks (:data:`PARAM_NAMES`) of a preset or config.
+    """Exact parameter count of each of the 14 networks (:data:`PARAM_NAMES`) of a preset or config, then of the
+    optional heads the config has (``sun_irradiance_head``).
 
     Example:
         >>> param_counts("paper")["sun_position_head"]
@@ -42,8 +43,9 @@ def param_counts(preset: str | UrbanLightConfig) -> dict[str, int]:
     nets = build_networks(_resolve(preset), device="meta")
     est = nets.pop("estimator")
     counts = {name: _numel(m) for name, m in nets.items()}
-    counts.update({name: _numel(getattr(est, name)) for name in ESTIMATOR_PARTS})
-    return {name: counts[name] for name in PARAM_NAMES}
+    extra = tuple(n for n in OPTIONAL_ESTIMATOR_PARTS if hasattr(est, n))
+    counts.update({name: _numel(getattr(est, name)) for name in ESTIMATOR_PARTS + extra})
+    return {name: counts[name] for name in PARAM_NAMES + extra}
 
 
 def _flops(fn) -> int:
@@ -70,6 +72,7 @@ def gflops(preset: str | UrbanLightConfig) -> dict[str, float]:
         F_global = est.forward_features(image)
         est.visibility(F_global)
         est.global_codes(F_global)
+        est.sun_log_irradiance(F_global)
         feats["F_local"] = est.local_features(F_global)
 
     def per_pixel() -> None:

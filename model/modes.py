@@ -393,9 +393,10 @@ class ModeRunner:
 
     # ------------------------------------------------------------------ decoding
     @torch.no_grad()
-    def decode_dome(self, z_sky: Tensor, z_sun: Tensor, sun_dir: Tensor | None, has_sun: Tensor | None = None):
+    def decode_dome(self, z_sky: Tensor, z_sun: Tensor, sun_dir: Tensor | None, has_sun: Tensor | None = None,
+                    sun_irradiance: Tensor | None = None):
         with self._ctx():
-            return self.model.decode_dome(z_sky, z_sun, sun_dir, has_sun)
+            return self.model.decode_dome(z_sky, z_sun, sun_dir, has_sun, sun_irradiance)
 
     @torch.no_grad()
     def sun_light(self, z_sun: Tensor, sun_dir: Tensor, has_sun: Tensor | None = None, dome: DomeParts | None = None):
@@ -469,7 +470,7 @@ class ModeRunner:
         local and P_local); ``visibility_map`` also computes the full map (else only what the pixels need)."""
         f = self.encode(image)
         g = self.global_lighting(f)
-        dome = self.decode_dome(g.z_sky, g.z_sun, g.sun_dir, g.has_sun)
+        dome = self.decode_dome(g.z_sky, g.z_sun, g.sun_dir, g.has_sun, g.sun_irradiance)
         out = {"features": f, "global": g, "dome": dome}
         if visibility_map:
             out["M_vis"] = self.visibility(f)

@@ -253,10 +253,10 @@ def codes_from(obj: Any) -> dict[str, Any]:
 
     Accepts an ``EstimateResponse`` (or :class:`EstimateResult`), its JSON (the API's answer, the CLI's
     ``sun.json``, the demo page's ``estimate.json``), or a plain mapping with ``sky_code``, ``sun_code`` and
-    optionally ``local_codes``, ``sun_visible``, ``sun_weight``, ``sun``.
+    optionally ``sun_irradiance``, ``local_codes``, ``sun_visible``, ``sun_weight``, ``sun``.
 
     Returns:
-        {sky_code, sun_code, local_codes, sun_visible, sun_weight, sun (az, el) or None, pixels [(x, y), ...] or
+        {sky_code, sun_code, sun_irradiance (or None), local_codes, sun_visible, sun_weight, sun (az, el) or None, pixels [(x, y), ...] or
         None}.
     """
     if isinstance(obj, EstimateResponse):
@@ -270,6 +270,7 @@ def codes_from(obj: Any) -> dict[str, Any]:
         px = obj.get("pixels") or []
         sun = g.get("sun")
         return {"sky_code": list(g["sky_code"]), "sun_code": list(g["sun_code"]),
+                "sun_irradiance": g.get("sun_irradiance"),
                 "local_codes": [list(p["local_code"]) for p in px] or None,
                 "sun_visible": [p.get("visibility_class") != "shadowed" for p in px] or None,
                 "sun": (float(sun["azimuth_deg"]), float(sun["elevation_deg"])) if sun else None,
@@ -279,6 +280,7 @@ def codes_from(obj: Any) -> dict[str, Any]:
         if isinstance(sun, Mapping):
             sun = (float(sun["azimuth_deg"]), float(sun["elevation_deg"]))
         return {"sky_code": list(obj["sky_code"]), "sun_code": list(obj["sun_code"]),
+                "sun_irradiance": obj.get("sun_irradiance"),
                 "local_codes": [list(c) for c in obj["local_codes"]] if obj.get("local_codes") else None,
                 "sun_visible": list(obj["sun_visible"]) if obj.get("sun_visible") is not None else None,
                 "sun_weight": list(obj["sun_weight"]) if obj.get("sun_weight") is not None else None,
@@ -305,7 +307,8 @@ def render_request(codes: Any = None, *, sun: Any = _UNSET, datetime: dt.datetim
                    latitude: float | None = None, longitude: float | None = None, heading_deg: float | None = None,
                    sky_code: Sequence[float] | None = None, sun_code: Sequence[float] | None = None,
                    local_codes: Sequence[Sequence[float]] | None = None, sun_visible: Sequence[bool] | None = None,
-                   sun_weight: Sequence[float] | None = None, outputs: Iterable[str] = RENDER_OUTPUTS,
+                   sun_weight: Sequence[float] | None = None, sun_irradiance: Any = _UNSET,
+                   outputs: Iterable[str] = RENDER_OUTPUTS,
                    encoding: str = "exr",
                    quality: str | None = None) -> RenderRequest:
     """A validated ``RenderRequest`` (the service's model), from an estimate and/or explicit codes.
@@ -319,6 +322,9 @@ def render_request(codes: Any = None, *, sun: Any = _UNSET, datetime: dt.datetim
             (``heading_deg``: compass bearing of camera-forward, 0 = north, 90 = east).
         sky_code, sun_code, local_codes, sun_visible: override the estimate's. ``sun_weight`` (0..1 per local
             code, the fraction of the direct sun kept) replaces ``sun_visible``.
+        sun_irradiance: the sun's irradiance to decode it with (it keeps that brightness wherever it is put).
+            Default: the estimate's (``global.sun_irradiance``; null for weights without the irradiance head);
+            None: as ``sun_code`` decodes at the new position.
 
     Raises:
         pydantic.ValidationError: codes of the wrong length, non-finite values, ... (checked before sending).
@@ -331,6 +337,9 @@ def render_request(codes: Any = None, *, sun: Any = _UNSET, datetime: dt.datetim
         "sun_code": list(sun_code) if sun_code is not None else base.get("sun_code"),
         "outputs": list(outputs), "encoding": encoding,
     }
+    irr = base.get("sun_irradiance") if sun_irradiance is _UNSET else sun_irradiance
+    if irr is not None:
+        body["sun_irradiance"] = irr
     lc = local_codes if local_codes is not None else base.get("local_codes")
     if lc is not None:
         body["local_codes"] = np.asarray(lc, dtype=np.float64).reshape(len(lc), -1).tolist() if len(lc) else []

@@ -16,6 +16,7 @@ from typing import Annotated, Literal
 from pydantic import BaseModel, BeforeValidator, ConfigDict, Field
 
 from model.config import Z_LOCAL, Z_SKY, Z_SUN
+from model.facade import SUN_IRRADIANCE_MAX
 
 __all__ = [
     "FiniteFloat", "Encoding", "FitMethod", "EstimateOutput", "RenderOutput", "ESTIMATE_OUTPUTS", "ErrorResponse",
@@ -123,6 +124,11 @@ class SunOut(BaseModel):
 class GlobalOut(BaseModel):
     sky_code: list[float] = Field(description=f"z_sky, {Z_SKY} floats.")
     sun_code: list[float] = Field(description=f"z_sun, {Z_SUN} floats.")
+    sun_irradiance: float | None = Field(
+        None, description="The sun's irradiance (mean RGB, radiance units x sr, relative to the photo's exposure) "
+                          "from the explicit irradiance head; the decoded sun carries it. Pass it to /v1/render to "
+                          "keep the sun's brightness where you move it. Null without a sun, or for weights without "
+                          "the head (the brightness then lives in sun_code).")
     no_sun_probability: float
     sun: SunOut | None = Field(description="Null when the model finds no sun (overcast, hidden or set).")
     sky_dome_exr: str | None = Field(None, description="128×32 sky dome, base64 EXR (output 'sky_dome').")
@@ -203,6 +209,11 @@ class RenderRequest(BaseModel):
 
     sky_code: list[FiniteFloat] = Field(min_length=Z_SKY, max_length=Z_SKY)
     sun_code: list[FiniteFloat] = Field(min_length=Z_SUN, max_length=Z_SUN)
+    sun_irradiance: FiniteFloat | None = Field(
+        None, ge=0.0, le=SUN_IRRADIANCE_MAX,
+        description="The sun's irradiance (mean RGB, radiance units x sr): the decoded sun is scaled to it wherever "
+                    "it is placed (e.g. /v1/estimate's global.sun_irradiance, or your own value to dim or brighten "
+                    "it). Null: as sun_code decodes at this position.")
     sun: SunPosition | None = Field(None, description="Null = no sun. Give either 'sun' or 'datetime' (+ place).")
     datetime: JsonDatetime | None = Field(None, description="Timezone-aware ISO 8601; the sun from pvlib.")
     latitude: FiniteFloat | None = Field(None, ge=-90.0, le=90.0)

@@ -23,7 +23,7 @@ def reference_request(m: LightingModel, image: Tensor, xy_net: Tensor | None = N
     f = ImageFeatures(image=image, F_global=F_global, M_vis=est.visibility(F_global).float(),
                       F_local=est.local_features(F_global))
     g = m.global_lighting(f)
-    dome = m.decode_dome(g.z_sky, g.z_sun, g.sun_dir, g.has_sun)
+    dome = m.decode_dome(g.z_sky, g.z_sun, g.sun_dir, g.has_sun, g.sun_irradiance)
     out = {"global": g, "dome": dome, "M_vis": f.M_vis}
     if xy_net is not None and xy_net.shape[0]:
         loc = m.local_lighting(f, xy_net)

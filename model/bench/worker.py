@@ -111,7 +111,7 @@ class Variant:
         g = r.global_lighting(f)
         if case == "global":
             return g
-        dome = r.decode_dome(g.z_sky, g.z_sun, g.sun_dir, g.has_sun)
+        dome = r.decode_dome(g.z_sky, g.z_sun, g.sun_dir, g.has_sun, g.sun_irradiance)
         loc = r.local_lighting(f, xy)
         return r.local_panoramas(loc, g, dome)
 
@@ -212,7 +212,7 @@ def savings(v: Variant, repeats: int, with_compile: bool = False, skip_bf16: str
         g = r.global_lighting(f)
         if xy is None:
             return g
-        dome = r.decode_dome(g.z_sky, g.z_sun, g.sun_dir, g.has_sun)
+        dome = r.decode_dome(g.z_sky, g.z_sun, g.sun_dir, g.has_sun, g.sun_irradiance)
         return r.local_panoramas(r.local_lighting(f, xy), g, dome)
 
     out.append(_pair("global-only request skips the hourglass, pixel heads, visibility and renderer",
@@ -220,11 +220,11 @@ def savings(v: Variant, repeats: int, with_compile: bool = False, skip_bf16: str
     g = r.global_lighting(r.encode(image))
     yes, no = torch.tensor([True]), torch.tensor([False])
     out.append(_pair("a no-sun verdict skips the sun decoder and M_sun", "dome with sun", "dome without sun",
-                     lambda: m.decode_dome(g.z_sky, g.z_sun, g.sun_dir, yes),
-                     lambda: m.decode_dome(g.z_sky, g.z_sun, g.sun_dir, no), repeats))
+                     lambda: m.decode_dome(g.z_sky, g.z_sun, g.sun_dir, yes, g.sun_irradiance),
+                     lambda: m.decode_dome(g.z_sky, g.z_sun, g.sun_dir, no, g.sun_irradiance), repeats))
     f0 = r.encode(image)
     g0 = r.global_lighting(f0)
-    dome = r.decode_dome(g0.z_sky, g0.z_sun, g0.sun_dir, g0.has_sun)
+    dome = r.decode_dome(g0.z_sky, g0.z_sun, g0.sun_dir, g0.has_sun, g0.sun_irradiance)
     for n, xy in ((4, xy4), (16, xy16)):
         loc = r.local_lighting(f0, xy)
         z = loc.z_local[0]
@@ -255,7 +255,7 @@ def savings(v: Variant, repeats: int, with_compile: bool = False, skip_bf16: str
     def cached():
         f = f0  # the per-image features of an earlier request on the same photo
         gg = r.global_lighting(f)
-        d = r.decode_dome(gg.z_sky, gg.z_sun, gg.sun_dir, gg.has_sun)
+        d = r.decode_dome(gg.z_sky, gg.z_sun, gg.sun_dir, gg.has_sun, gg.sun_irradiance)
         return r.local_panoramas(r.local_lighting(f, xy4), gg, d)
 
     r.local_lighting(f0, xy4)

@@ -11,7 +11,7 @@ from model.lighting.frame import dir_to_elaz, elaz_to_dir
 from model.lighting.panorama import DOME_H, PANO_H, PANO_W, dir_to_pixel, pano_directions, solid_angle
 from model.lighting.tonemap import inverse_tonemap
 
-__all__ = ["SUN_ROWS", "SUN_COLS", "N_CELLS", "NO_SUN", "N_CLASSES", "cell_to_elaz", "elaz_to_cell",
+__all__ = ["LOG_IRRADIANCE_RANGE", "patch_irradiance", "scale_sun_irradiance", "SUN_ROWS", "SUN_COLS", "N_CELLS", "NO_SUN", "N_CLASSES", "cell_to_elaz", "elaz_to_cell",
            "cell_directions", "sun_class", "sun_mask", "cos_mask", "refine_sun", "mean_sun_direction",
            "mirror_sun_probs", "top_k_cells", "splat_sun", "SUN_REF_ROW", "sun_patch_scale", "sun_radiance",
            "sun_patch_target"]
@@ -186,6 +186,34 @@ def sun_radiance(u: Tensor, sun_dir: Tensor, normalised: bool) -> Tensor:
     solid-angle-normalised decoder, times :func:`sun_patch_scale`."""
     P = inverse_tonemap(u.float())
     return P * sun_patch_scale(sun_dir).view(-1, 1, 1, 1) if normalised else P
+
+
+LOG_IRRADIANCE_RANGE = (-7.0, 9.0)
+"""ln of the sun irradiance (mean RGB, SPEC §2.5 units x sr) that :func:`scale_sun_irradiance` is given by the
+model: the predictions are clamped here (training data: ln E about 2.0 +- 0.8, every sun below e^7)."""
+
+
+def patch_irradiance(P_sun: Tensor, M_sun: Tensor) -> Tensor:
+    """Irradiance (B, 3) of a decoded sun patch: sum over M_sun of P_sun * Omega (P_sun (B, 3, H, 128) linear)."""
+    om = solid_angle(P_sun.shape[-2], device=P_sun.device, dtype=torch.float32)
+    return (P_sun.float() * M_sun.float() * om).sum(dim=(-2, -1))
+
+
+def scale_sun_irradiance(P_sun: Tensor, M_sun: Tensor, irradiance: Tensor) -> Tensor:
+    """``P_sun`` scaled per item so that its patch's mean-RGB irradiance (:func:`patch_irradiance`) is
+    ``irradiance`` (B,), keeping the decoded shape and colour; a patch that decodes to (almost) nothing becomes a
+    uniform grey patch of that irradiance. ``irradiance`` must be finite and >= 0 (0 = a sun with no energy)."""
+    E = patch_irradiance(P_sun, M_sun).mean(-1)  # (B,)
+    target = irradiance.to(P_sun.device, torch.float32)
+    ok = E > 1e-8
+    scale = torch.where(ok, target / E.clamp_min(1e-8), torch.zeros_like(E))
+    out = P_sun * scale.view(-1, 1, 1, 1).to(P_sun.dtype)
+    if not bool(ok.all()):
+        om = solid_angle(P_sun.shape[-2], device=P_sun.device, dtype=torch.float32)
+        area = (M_sun.float() * om).sum(dim=(-2, -1)).clamp_min(1e-12)  # (B, 1)
+        flat = (M_sun.float() * (target[:, None] / area)[..., None, None]).expand_as(P_sun).to(P_sun.dtype)
+        out = torch.where(ok.view(-1, 1, 1, 1), out, flat)
+    return out
 
 
 def sun_patch_target(H: Tensor, sun_dir: Tensor, normalised: bool) -> Tensor:

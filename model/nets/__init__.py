@@ -21,6 +21,7 @@ from model.nets.local_ae import LocalEncoder, LocalRenderer, SilhouetteDecoder
 
 __all__ = [
     "ESTIMATOR_PARTS",
+    "OPTIONAL_ESTIMATOR_PARTS",
     "NETWORK_NAMES",
     "EstimatorNet",
     "EstimatorOutput",
@@ -50,6 +51,9 @@ ESTIMATOR_PARTS = (
     "local_code_head",
 )
 """Submodule names of :class:`EstimatorNet`."""
+
+OPTIONAL_ESTIMATOR_PARTS = ("sun_irradiance_head",)
+"""Submodules of :class:`EstimatorNet` that exist only when its config asks for them."""
 
 
 def build_networks(

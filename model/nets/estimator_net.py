@@ -303,7 +303,8 @@ class EstimatorNet(nn.Module):
 
     Submodules (``state_dict`` prefixes and the names of ``python -m model info``): ``backbone``,
     ``visibility_head``, ``sky_code_head``, ``sun_code_head``, ``sun_position_head``, ``local_feature``,
-    ``local_code_head``. All keep PyTorch's default init (notes §1).
+    ``local_code_head``; and, where ``cfg.sun_irradiance_head``, ``sun_irradiance_head`` (not in the paper). All
+    keep PyTorch's default init (notes §1).
     """
 
     def __init__(self, cfg: EstimatorNetConfig, device=None, dtype=None, pretrained: bool = True) -> None:
@@ -324,6 +325,8 @@ class EstimatorNet(nn.Module):
         self.sky_code_head = CodeHead(cfg, c_global, Z_SKY, **dd)
         self.sun_code_head = CodeHead(cfg, c_global, Z_SUN, **dd)
         self.sun_position_head = SUN_POSITION_HEADS[cfg.sun_head](cfg, c_global, **dd)
+        if cfg.sun_irradiance_head:  # optional (not in the paper): registered only when configured
+            self.sun_irradiance_head = CodeHead(cfg, c_global, 1, **dd)
         self.local_feature = LocalFeatureExtractor(cfg, **dd)
         c_local = self.local_feature.out_channels
         self.local_code_head = LocalCodeMLP(cfg, c_local * PATCH_SIZE**2, **dd)
@@ -340,6 +343,12 @@ class EstimatorNet(nn.Module):
     def global_codes(self, F_global: Tensor) -> tuple[Tensor, Tensor, Tensor]:
         """F_global → (z_sky (B, 16), z_sun (B, 45), sun_logits (B, 257)); logits, no softmax."""
         return self.sky_code_head(F_global), self.sun_code_head(F_global), self.sun_position_head(F_global)
+
+    def sun_log_irradiance(self, F_global: Tensor) -> Tensor | None:
+        """F_global → ln of the sun's irradiance (B,) (mean RGB, SPEC §2.5 units × sr), or None without the head."""
+        if not self.cfg.sun_irradiance_head:
+            return None
+        return self.sun_irradiance_head(F_global)[:, 0]
 
     def local_features(self, F_global: Tensor) -> Tensor:
         """F_global → F_local (B, ch(128), 60, 80). Once per image, only when pixels are asked for."""

@@ -9,6 +9,7 @@
     python -m model.train stage3s --run small-v1 --data DIR   (a fresh "compact" sun-position head alone, on cached F_global)
     python -m model.train stage3e --run small-v1 --data DIR   (the sun-code head alone, with the measured sun energy)
     python -m model.train stage3v --run small-v1 --data DIR   (the visibility head alone, on cached F_global)
+    python -m model.train stage3i --run small-v1 --data DIR   (the explicit sun-irradiance head, on cached F_global)
     python -m model.train all    --run small-v1 --preset small --domes DIR --data DIR
     python -m model.train export --run small-v1 --out model/weights/urbanlight-small.pt
 
@@ -21,10 +22,12 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import sys
 import time
 from pathlib import Path
 
+import numpy as np
 import torch
 
 from model.facade import LightingModel
@@ -269,6 +272,61 @@ def cmd_stage3g(args, m: LightingModel, run: Path, heads_only: bool = False, par
     _save_run_model(m, run, stage, summary, {**extra, "done": True})
 
 
+def add_irradiance_head(m: LightingModel, mean_log: float) -> None:
+    """Give the model a sun-irradiance head (recorded in its config): the sun-code head's layers copied, a new output
+    layer (small weights, bias ``mean_log``, the training set's mean target)."""
+    import dataclasses
+
+    from model.nets.estimator_net import CodeHead
+
+    est_cfg = dataclasses.replace(m.cfg.estimator, sun_irradiance_head=True)
+    m.cfg = dataclasses.replace(m.cfg, estimator=est_cfg)
+    est = m.estimator
+    est.cfg = est_cfg
+    p = next(est.sun_code_head.parameters())
+    head = CodeHead(est_cfg, est.backbone.out_channels, 1, device=p.device, dtype=p.dtype)
+    head.load_state_dict({k: v for k, v in est.sun_code_head.state_dict().items() if not k.startswith("layers.conv6.")},
+                         strict=False)
+    with torch.no_grad():
+        head.layers.conv6.conv.weight.mul_(0.1)
+        head.layers.conv6.conv.bias.fill_(float(mean_log))
+    est.sun_irradiance_head = head
+
+
+def cmd_stage3i(args, m: LightingModel, run: Path) -> None:
+    """The explicit sun-irradiance head alone on the cached F_global of sunny photos (a fresh head on first run)."""
+    from model.train.trunk_cache import build_fused_cache, build_trunk_cache, default_variants
+
+    if "stage2" not in m.meta.get("stages", {}):
+        raise SystemExit("stage3i needs the stage-1 and stage-2 networks: run stage1 and stage2 first")
+    if not m.cfg.estimator.freeze_backbone or m.cfg.estimator.backbone != "effnet_lite0":
+        raise SystemExit("stage3i needs a frozen pretrained trunk (--backbone effnet_lite0 with freeze_backbone)")
+    cfg = stage_config("stage3i", **_overrides(args))
+    data = pack(Path(args.data))
+    targets = S.sun_irradiance_targets(data, cfg.eps)
+    keep = np.asarray(data.sunny, dtype=bool) & (targets.numpy() > math.log(cfg.min_irradiance + cfg.eps))
+    pool = np.nonzero(keep)[0]
+    if not len(pool):
+        raise SystemExit(f"{args.data}: no sunny photo with a measurable sun to train the irradiance head on")
+    sky_clip = m.meta["stages"]["stage1"].get("config", {}).get("sky_clip", 50.0)
+    t0 = time.time()
+    cache = build_fused_cache(m, build_trunk_cache(m, data, default_variants(cfg.n_shift), sky_clip=sky_clip))
+    cache_s = round(time.time() - t0, 1)
+    if not m.cfg.estimator.sun_irradiance_head:  # a resumed run already has its head
+        add_irradiance_head(m, float(targets[torch.from_numpy(pool)].mean()))
+    mod = S.Stage3Irradiance(m, cfg)
+    for p in mod.parameters():
+        p.requires_grad_(True)
+    params = list(mod.parameters())
+    extra = {"config": to_dict(cfg), "data": _data_seeds(data), "variants": len(cache.variants),
+             "sunny_photos": int(len(pool)), "trunk_cache": str(cache.path), "trunk_cache_s": cache_s,
+             "trainable_params": sum(p.numel() for p in params)}
+    summary = train_loop("stage3i", mod, [{"params": params}], lambda g: S.stage3i_batch(pool, targets, cache, cfg, g),
+                         cfg, run, args.device, on_checkpoint=lambda step, s: _save_run_model(m, run, "stage3i", s, extra),
+                         max_minutes=args.max_minutes)
+    _save_run_model(m, run, "stage3i", summary, {**extra, "done": True})
+
+
 def cmd_export(args, run: Path) -> None:
     m = LightingModel.load(run / "model.pt")
     out = Path(args.out)
@@ -351,7 +409,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--json", help="also write the sweep as JSON here")
     p.add_argument("--threads", type=int)
     p.add_argument("--no-progress", action="store_true", dest="no_progress")
-    for name in ("stage1", "stage1d", "stage2", "stage3g", "stage3", "stage3h", "stage3s", "stage3e", "stage3v", "all", "export"):
+    for name in ("stage1", "stage1d", "stage2", "stage3g", "stage3", "stage3h", "stage3s", "stage3e", "stage3v", "stage3i", "all", "export"):
         p = sub.add_parser(name)
         p.add_argument("--run", "--name", dest="run", required=True,
                        help="run name under $URBANLIGHT_HOME/runs, or a path (--name: the same, for torchrun)")
@@ -403,7 +461,8 @@ def main(argv: list[str] | None = None) -> int:
          "stage3h": lambda a, mm, r: cmd_stage3g(a, mm, r, heads_only=True),
          "stage3s": lambda a, mm, r: cmd_stage3g(a, mm, r, part="sun"),
          "stage3v": lambda a, mm, r: cmd_stage3g(a, mm, r, part="vis"),
-         "stage3e": lambda a, mm, r: cmd_stage3g(a, mm, r, part="suncode")}[stage](argparse.Namespace(**{**vars(args), "cmd": stage}), m, run)
+         "stage3e": lambda a, mm, r: cmd_stage3g(a, mm, r, part="suncode"),
+         "stage3i": cmd_stage3i}[stage](argparse.Namespace(**{**vars(args), "cmd": stage}), m, run)
         m = LightingModel.load(run / "model.pt") if (run / "model.pt").exists() else m
     return 0
 

@@ -223,8 +223,28 @@ class Stage3VisConfig(_Common):
     """Camera-shifted variants per photo in the cache (as stage 3g/3h: the same cache is reused)."""
 
 
+@dataclass(frozen=True)
+class Stage3IrradianceConfig(_Common):
+    """Stage 3i: the explicit sun-irradiance head alone, on cached F_global (sunny photos; everything else frozen).
+
+    Target: ln(E + eps), E the sun's irradiance in the true dome as the evaluation measures it (the 9x9 window's
+    excess over the ring around it, mean RGB; :func:`model.eval.metrics.sun_energy`); L1. A fresh head starts from
+    the sun-code head's layers (the same layout; they already read the sun from F_global), with a new output layer.
+    """
+
+    steps: int = 1500
+    batch: int = 64
+    lr: float = 3e-4
+    eps: float = 1e-3
+    min_irradiance: float = 1e-2
+    """Sunny photos whose measured sun is below this (a sun at the horizon behind haze) are left out."""
+    n_shift: int = 2
+    """Camera-shifted variants per photo in the cache (as stages 3g/3h/3s/3e/3v: the same cache is reused)."""
+
+
 STAGE_CONFIGS = {"stage1": Stage1Config, "stage1d": Stage1SunDecoderConfig, "stage2": Stage2Config, "stage3": Stage3Config,
-                 "stage3g": Stage3GlobalConfig, "stage3h": Stage3GlobalConfig, "stage3s": Stage3SunConfig, "stage3e": Stage3SunCodeConfig, "stage3v": Stage3VisConfig}
+                 "stage3g": Stage3GlobalConfig, "stage3h": Stage3GlobalConfig, "stage3s": Stage3SunConfig, "stage3e": Stage3SunCodeConfig, "stage3v": Stage3VisConfig,
+                 "stage3i": Stage3IrradianceConfig}
 
 
 def stage_config(stage: str, **overrides) -> _Common:

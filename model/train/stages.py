@@ -24,7 +24,7 @@ from model.train.config import Stage1Config, Stage2Config, Stage3Config, Stage3G
 from model.train.data import PackedDataset
 from model.train.losses import code_l2, log_energy_loss, masked_l1, masked_l2, sun_energy, sun_position_ce
 
-__all__ = ["Stage1", "Stage1SunDecoder", "measured_energy_loss", "stage1d_batch", "Stage2", "Stage3", "Stage3Global", "Stage3Vis", "stage3g_batch", "stage3v_batch", "soft_sun_targets", "expected_direction_loss", "extract_global_codes", "extract_local_codes", "clip_local"]
+__all__ = ["Stage1", "Stage1SunDecoder", "measured_energy_loss", "stage1d_batch", "Stage2", "Stage3", "Stage3Global", "Stage3Vis", "stage3g_batch", "stage3v_batch", "Stage3Irradiance", "stage3i_batch", "sun_irradiance_targets", "soft_sun_targets", "expected_direction_loss", "extract_global_codes", "extract_local_codes", "clip_local"]
 
 
 def clip_local(L: Tensor, S: Tensor, clip: float) -> Tensor:
@@ -392,6 +392,44 @@ def stage3v_batch(data: PackedDataset, cache, cfg, g: torch.Generator):
     vis = torch.where(flip[:, None, None, None], torch.flip(vis, dims=[-1]), vis)
     b = {"vis": vis, "sunny": torch.from_numpy(np.ascontiguousarray(data.sunny[idx])).float()}
     return F_global, b
+
+
+def sun_irradiance_targets(data: PackedDataset, eps: float, batch: int = 256) -> Tensor:
+    """ln(E + eps) (N,) per sample, E the sun's mean-RGB irradiance in the true dome at the true sun as the
+    evaluation measures it (:func:`model.eval.metrics.sun_energy`; 0 for overcast samples). Mirroring keeps it."""
+    out = []
+    sun_dir = torch.from_numpy(np.asarray(data.sun_dir, dtype=np.float32))
+    sunny = torch.from_numpy(np.asarray(data.sunny, dtype=bool))
+    for s in range(0, len(data), batch):
+        sky = torch.from_numpy(np.array(data.sky[s:s + batch], dtype=np.float32)).permute(0, 3, 1, 2)
+        E = measured_energy(sky, sun_dir[s:s + batch], sunny[s:s + batch]).double().mean(-1).clamp_min(0.0)
+        out.append(torch.log(E + eps).float())
+    return torch.cat(out) if out else torch.zeros(0)
+
+
+class Stage3Irradiance(nn.Module):
+    """Stage 3i: the explicit sun-irradiance head alone on cached F_global, L1 on ln(E + eps) (sunny photos)."""
+
+    def __init__(self, m: LightingModel, cfg):
+        super().__init__()
+        self.cfg = cfg
+        self.sun_irradiance_head = m.estimator.sun_irradiance_head
+
+    def forward(self, F_global: Tensor, b: dict[str, Tensor]) -> dict[str, Tensor]:
+        err = self.sun_irradiance_head(F_global)[:, 0].float() - b["log_irradiance"]
+        losses = {"irradiance": err.abs().mean()}
+        losses["total"] = losses["irradiance"]
+        with torch.no_grad():  # logged: the evaluation's statistic, median |log ratio| over the batch
+            losses["abs_log_median"] = err.abs().median()
+        return losses
+
+
+def stage3i_batch(pool: np.ndarray, targets: Tensor, cache, cfg, g: torch.Generator):
+    """Cached F_global of random (sample from ``pool``, variant) pairs and their ln irradiance targets."""
+    idx = pool[torch.randint(len(pool), (cfg.batch,), generator=g).numpy()]
+    vidx = torch.randint(len(cache.variants), (cfg.batch,), generator=g).numpy()
+    (F_global,) = cache.take(idx, vidx)
+    return F_global, {"log_irradiance": targets[torch.from_numpy(idx)]}
 
 
 def stage3g_batch(data: PackedDataset, cache, codes: dict[str, Tensor], cfg: Stage3GlobalConfig,

@@ -103,7 +103,8 @@ def render(req: RenderRequest, engine: EngineDep, accept: Annotated[str | None, 
         drawn = sun is not None and sun.above_horizon
         sun_dir = torch.tensor([sun.direction], dtype=torch.float32) if drawn else None
         has = torch.tensor([drawn])
-        dome = m.decode_dome(z_sky, z_sun, sun_dir, has)
+        irr = None if req.sun_irradiance is None else torch.tensor([req.sun_irradiance], dtype=torch.float32)
+        dome = m.decode_dome(z_sky, z_sun, sun_dir, has, irr)
         timing["dome"] = _ms(t0)
         P_local = None
         if (binary and N == 1) or want & {"panoramas", "sh", "previews"}:

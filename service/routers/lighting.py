@@ -166,7 +166,7 @@ def estimate(
             f = entry.features
             t0 = time.perf_counter()
             g = m.global_lighting(f)
-            dome = m.decode_dome(g.z_sky, g.z_sun, g.sun_dir, g.has_sun)
+            dome = m.decode_dome(g.z_sky, g.z_sun, g.sun_dir, g.has_sun, g.sun_irradiance)
             has_sun = bool(g.has_sun[0])
             E_sun = m.sun_light(g.z_sun, g.sun_dir, g.has_sun, dome=dome)
             timing["global"] = _ms(t0)
@@ -198,7 +198,9 @@ def estimate(
                                                  elevation_deg=finite(math.degrees(el)), probability=finite(p))
                                     for el, az, p in g.top_k(k)[0]])
                 sun_light = sun_light_out(g.sun_dir[0], E_sun[0])
+            irr = g.sun_irradiance
             glob = GlobalOut(sky_code=floats(g.z_sky[0]), sun_code=floats(g.z_sun[0]),
+                             sun_irradiance=finite(irr[0]) if irr is not None and has_sun else None,
                              no_sun_probability=finite(g.no_sun_prob[0]), sun=sun,
                              sky_dome_exr=exr_b64(dome.P_global[0], half) if "sky_dome" in want else None,
                              sky_dome_png=b64(panorama_png(dome.P_global[0])) if "previews" in want else None)

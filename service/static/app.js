@@ -289,7 +289,7 @@ async function runEstimate() {
 function showEstimate() {
   const est = state.est, g = est.global;
   state.codes = {
-    sky_code: g.sky_code, sun_code: g.sun_code,
+    sky_code: g.sky_code, sun_code: g.sun_code, sun_irradiance: g.sun_irradiance ?? null,
     local_codes: (est.pixels || []).map((p) => p.local_code),
     sun_visible: (est.pixels || []).map((p) => p.visibility_class !== "shadowed"),
   };
@@ -532,6 +532,7 @@ async function swapSky(file) {
     let sun = state.current?.sun ?? null;
     if ($("take-sun").checked) {
       state.codes.sun_code = other.global.sun_code;
+      state.codes.sun_irradiance = other.global.sun_irradiance ?? null;
       sun = other.global.sun ? { azimuth_deg: other.global.sun.azimuth_deg,
         elevation_deg: other.global.sun.elevation_deg } : null;
     }

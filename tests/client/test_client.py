@@ -100,6 +100,19 @@ class TestRender:
         w = render_request(est, sun_weight=[0.5, 1.0])
         assert w.sun_weight == [0.5, 1.0] and w.sun_visible is None
 
+    def test_sun_irradiance_passes_through(self, est):
+        """The estimate's sun irradiance (null for head-less weights) goes along unless the call sets its own."""
+        d = est.model_dump(mode="json", by_alias=True)
+        assert codes_from(d)["sun_irradiance"] == d["global"]["sun_irradiance"]
+        d["global"]["sun_irradiance"] = 12.5
+        assert codes_from(d)["sun_irradiance"] == 12.5
+        assert render_request(d).sun_irradiance == 12.5
+        assert render_request(d, sun_irradiance=3.0).sun_irradiance == 3.0
+        assert render_request(d, sun_irradiance=None).sun_irradiance is None
+        assert "sun_irradiance" not in render_request(d, sun_irradiance=None).model_dump(exclude_unset=True)
+        with pytest.raises(ValidationError, match="sun_irradiance"):
+            render_request(d, sun_irradiance=-1.0)
+
     def test_render_of_an_estimate_reproduces_its_panoramas(self, client, est):
         r = client.render(est, outputs=["panoramas"])
         assert len(r.panoramas) == len(est.panoramas) == 2

@@ -89,6 +89,19 @@ class TestRender:
         np.testing.assert_allclose(lit, full, rtol=1e-5, atol=1e-5)
         np.testing.assert_allclose(shadowed, none, rtol=1e-5, atol=1e-5)
 
+    def test_sun_irradiance_sets_the_suns_brightness_wherever_it_is(self, client, full, codes, h):
+        """The session weights have no irradiance head (estimate: null); a given irradiance is what the sun carries
+        at any position (sun_light integrates P_sun - P_sky over the patch, so it lies within the sky's share)."""
+        assert full["global"]["sun_irradiance"] is None
+        got = []
+        for az, el in ((-90, 10), (30, 40), (150, 80)):
+            j = h.strict_json(client.post("/v1/render", json=body(codes, sun={"azimuth_deg": az, "elevation_deg": el},
+                                                                  sun_irradiance=2000.0, outputs=["sun_light"])))
+            got.append(float(np.mean(j["sun_light"]["irradiance_rgb"])))
+        assert all(1900.0 < e <= 2000.0 + 1e-2 for e in got), got
+        j = h.strict_json(client.post("/v1/render", json=body(codes, sun_irradiance=0.0, outputs=["sun_light"])))
+        assert max(j["sun_light"]["irradiance_rgb"]) == 0.0
+
     def test_datetime(self, client, codes, h):
         # London, midsummer noon UTC: the sun is due south at ~62 deg; a camera facing south (heading 180) sees it ahead
         when = {"datetime": "2024-06-21T12:00:00Z", "latitude": 51.48, "longitude": 0.0, "heading_deg": 180.0}
@@ -141,6 +154,10 @@ class TestRenderErrors:
         ({"local_codes": [[0.0] * 64], "sun_weight": [0.5, 0.5]}, "sun_weight: 2 values for 1 local codes"),
         ({"local_codes": [[0.0] * 64], "sun_weight": [0.5], "sun_visible": [True]}, "give one of them"),
         ({"sun": None, "datetime": 1718971200, "latitude": 0.0, "longitude": 0.0}, "expected an ISO 8601"),
+        ({"sun_irradiance": -1.0}, "sun_irradiance"),
+        ({"sun_irradiance": 1e7}, "sun_irradiance"),
+        ({"sun_irradiance": True}, "expected a number, got bool"),
+        ({"sun_irradiance": "3"}, "expected a number, got str"),
     ])
     def test_bad_body(self, client, codes, change, needle):
         r = client.post("/v1/render", json=body(codes, **change))
@@ -228,3 +245,28 @@ class TestRenderShippedWeights:
             return np.abs(np.log1p(x) - np.log1p(y)).mean()
 
         assert dist(swapped, dome_b) < dist(dome_a, dome_b)
+
+    def test_the_estimates_sun_irradiance_round_trips(self, shipped, h, tmp_path):
+        """The shipped weights have the irradiance head: /v1/estimate reports it, /v1/render given it and the
+        estimate's sun reproduces the estimate's dome, and a moved sun keeps that brightness."""
+        found = None
+        for seed in range(6):
+            j = h.strict_json(shipped.post("/v1/estimate", files={"image": ("a.png", h.png_bytes(seed=seed), "image/png")},
+                                           data={"outputs": "global,sky_dome"}))
+            if j["global"]["sun"] is not None:
+                found = j["global"]
+                break
+        assert found is not None, "no test photo with a sun"
+        E = found["sun_irradiance"]
+        assert E is not None and 0 < E < 1e4
+        sun = {"azimuth_deg": found["sun"]["azimuth_deg"], "elevation_deg": found["sun"]["elevation_deg"]}
+        req = {"sky_code": found["sky_code"], "sun_code": found["sun_code"], "sun_irradiance": E}
+        r = h.strict_json(shipped.post("/v1/render", json={**req, "sun": sun}))
+        np.testing.assert_allclose(h.read_exr(r["sky_dome_exr"], tmp_path)[0],
+                                   h.read_exr(found["sky_dome_exr"], tmp_path)[0], rtol=1e-4, atol=1e-4)
+        lights = []
+        for el in (10.0, 45.0, 80.0):
+            r = h.strict_json(shipped.post("/v1/render", json={**req, "sun": {"azimuth_deg": 0.0, "elevation_deg": el},
+                                                               "outputs": ["sun_light"]}))
+            lights.append(float(np.mean(r["sun_light"]["irradiance_rgb"])))
+        assert max(lights) <= E * 1.001 and min(lights) > 0.8 * E, (lights, E)

@@ -145,6 +145,25 @@ def test_stage3g_pipeline(fake, home):
     assert changed == {"estimator.sun_code_head"}, changed
     log = [json.loads(x) for x in (run / "stage3e.jsonl").read_text().splitlines()]
     assert "loss/sun_energy" in log[-1] and "loss/pano_sky" not in log[-1] and math.isfinite(log[-1]["loss/sun_energy"])
+    # stage 3i: a new sun-irradiance head, started from the sun-code head's layers; nothing else moves
+    assert train_main(["stage3i", "--run", "g", "--data", str(fake), "--batch", "4", "--steps", "2",
+                       "--set", "n_shift=1"]) == 0
+    i3 = LightingModel.load(run / "model.pt")
+    assert i3.cfg.estimator.sun_irradiance_head and not e3.cfg.estimator.sun_irradiance_head
+    sd_i3 = i3.state_dict()
+    assert set(sd_i3) - set(sd_e3) == {k for k in sd_i3 if k.startswith("estimator.sun_irradiance_head.")}
+    assert all(torch.equal(sd_e3[k], sd_i3[k]) for k in sd_e3)
+    head, code = i3.estimator.sun_irradiance_head.state_dict(), i3.estimator.sun_code_head.state_dict()
+    assert head["layers.conv6.conv.weight"].shape[0] == 1
+    assert not torch.equal(head["layers.conv1.conv.weight"], code["layers.conv1.conv.weight"])  # it trained
+    torch.testing.assert_close(head["layers.conv1.conv.weight"], code["layers.conv1.conv.weight"], atol=0.05, rtol=0)
+    st = i3.meta["stages"]["stage3i"]
+    assert st["steps"] == 2 and st["sunny_photos"] == int(np.asarray(pack(fake).sunny).sum())
+    log = [json.loads(x) for x in (run / "stage3i.jsonl").read_text().splitlines()]
+    assert math.isfinite(log[-1]["loss/irradiance"]) and math.isfinite(log[-1]["loss/abs_log_median"])
+    with torch.no_grad():
+        g = i3.global_lighting(i3.encode(torch.rand(1, 3, 240, 320)))
+    assert g.sun_irradiance is not None and torch.isfinite(g.sun_irradiance).all()
 
 
 @pytest.mark.slow
