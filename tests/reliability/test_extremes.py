@@ -20,11 +20,11 @@ from PIL import Image
 
 from model.eval.metrics import sun_energy
 from model.exr import HALF_MAX, exr_bytes, exr_from_bytes
-from model.facade import CODE_LIMIT, DomeParts, LightingModel
+from model.facade import CODE_LIMIT, SUN_IRRADIANCE_MAX, DomeParts, LightingModel
 from model.lighting.frame import elaz_to_dir
 from model.lighting.panorama import DOME_H, PANO_H, PANO_W
 from model.lighting.sh import project_sh, sh_irradiance, sh_to_threejs
-from model.lighting.sun import splat_sun, sun_mask, sun_patch_scale
+from model.lighting.sun import patch_irradiance, splat_sun, sun_mask, sun_patch_scale
 from model.lighting.tonemap import H_MAX, T_MAX, display_tonemap, inverse_tonemap, tonemap
 from model.runtime import autocast
 from service.encoding import exr_of
@@ -229,6 +229,23 @@ def test_no_sun_and_set_sun(model):
         dome, P, M_sil, E = decode_all(model, *z, d)
         assert_sensible(dome, P, M_sil, E, bound=p_bound(model))
         assert dome.M_sun.sum().item() == 0 and E.abs().max().item() == 0.0
+
+
+@pytest.mark.parametrize("E", [0.0, 1e-6, 1.0, 1e3, SUN_IRRADIANCE_MAX])
+@pytest.mark.parametrize("el, az", [(0.2, 0.0), (45.0, 180.0), (89.9, -30.0)])
+def test_sun_irradiance_of_any_allowed_size(model, E, el, az):
+    """A given sun irradiance, from none to the largest accepted, at the horizon, the seam and the zenith: the patch
+    carries it, and the dome, the local panoramas, the engine light, SH and previews stay finite."""
+    g = torch.Generator().manual_seed(4)
+    z_sky, z_sun, z_local = (torch.randn(1, n, generator=g) for n in (16, 45, 64))
+    d = dir_of(el, az)
+    dome = model.decode_dome(z_sky, z_sun, d, None, torch.tensor([E]))
+    P, M_sil = model.render_local(z_local, z_sky, z_sun, d, dome=dome)
+    light = model.sun_light(z_sun, d, dome=dome)
+    assert finite(dome.P_global, P, M_sil, light) and dome.P_global.min() >= 0 and P.min() >= 0 and (light >= 0).all()
+    assert float(patch_irradiance(dome.P_sun, dome.M_sun).mean()) == pytest.approx(E, rel=1e-4, abs=1e-9)
+    assert finite(project_sh(P[0]), tonemap(dome.P_global))
+    Image.open(io.BytesIO(panorama_png(dome.P_global[0]))).load()
 
 
 @pytest.mark.parametrize("H", HDR_VALUES)

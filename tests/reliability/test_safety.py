@@ -20,7 +20,7 @@ SOURCE_DIRS = ("model", "service", "scripts")
 REQUEST_FIELDS = {
     "/v1/estimate": {"image", "pixels", "outputs", "encoding", "quality", "fit", "top_k"},
     "/v1/render": {"sky_code", "sun_code", "sun", "datetime", "latitude", "longitude", "heading_deg", "local_codes",
-                   "sun_visible", "sun_weight", "outputs", "encoding", "quality"},
+                   "sun_visible", "sun_weight", "sun_irradiance", "outputs", "encoding", "quality"},
 }
 """Every field a request can carry. None names a file; a new one must be checked for that before it is added here."""
 

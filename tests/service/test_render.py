@@ -195,6 +195,26 @@ class TestRenderErrors:
         assert r.status_code == 422
 
 
+def _sunny_street() -> bytes:
+    """A drawn sunny street (PNG): blue sky, a lit facade beside its shadowed side, a hard shadow on the pavement."""
+    import io
+
+    from PIL import Image
+
+    a = np.zeros((240, 320, 3), np.float32)
+    y = np.linspace(0, 1, 90)[:, None, None]
+    a[:90] = np.array([0.35, 0.55, 0.95]) * (1 - 0.4 * y) + 0.4 * y
+    a[90:] = [0.85, 0.8, 0.7]
+    a[20:200, :110] = [0.9, 0.75, 0.6]
+    a[20:200, 110:150] = [0.25, 0.22, 0.22]
+    for r in range(120, 240):
+        a[r, 150:min(320, int(150 + (r - 120) * 1.2))] = [0.2, 0.2, 0.24]
+    a += np.random.default_rng(0).normal(0, 0.02, a.shape)
+    buf = io.BytesIO()
+    Image.fromarray((np.clip(a, 0, 1) * 255).astype(np.uint8)).save(buf, format="PNG")
+    return buf.getvalue()
+
+
 @pytest.fixture(scope="module")
 def shipped():
     from fastapi.testclient import TestClient
@@ -249,14 +269,10 @@ class TestRenderShippedWeights:
     def test_the_estimates_sun_irradiance_round_trips(self, shipped, h, tmp_path):
         """The shipped weights have the irradiance head: /v1/estimate reports it, /v1/render given it and the
         estimate's sun reproduces the estimate's dome, and a moved sun keeps that brightness."""
-        found = None
-        for seed in range(6):
-            j = h.strict_json(shipped.post("/v1/estimate", files={"image": ("a.png", h.png_bytes(seed=seed), "image/png")},
-                                           data={"outputs": "global,sky_dome"}))
-            if j["global"]["sun"] is not None:
-                found = j["global"]
-                break
-        assert found is not None, "no test photo with a sun"
+        j = h.strict_json(shipped.post("/v1/estimate", files={"image": ("a.png", _sunny_street(), "image/png")},
+                                       data={"outputs": "global,sky_dome"}))
+        found = j["global"]
+        assert found["sun"] is not None, "the sunny street photo should have a sun"
         E = found["sun_irradiance"]
         assert E is not None and 0 < E < 1e4
         sun = {"azimuth_deg": found["sun"]["azimuth_deg"], "elevation_deg": found["sun"]["elevation_deg"]}
