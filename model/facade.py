@@ -44,8 +44,8 @@ VIS_LIT, VIS_SHADOW = 0.75, 0.25
 NO_SUN_THRESHOLD = 0.5
 """An image has no sun when the no-sun class has at least this probability."""
 SUN_IRRADIANCE_MAX = 1e6
-"""Largest sun irradiance decode_dome accepts (the training suns stay below e^7, about 1,100): far brighter suns
-would overflow float32 in the patch and in what is rendered from it."""
+"""Largest sun irradiance decode_dome accepts (train_s10's brightest sun: about 68): far brighter suns would
+overflow float32 in the patch and in what is rendered from it."""
 CODE_LIMIT = 1e6
 """Codes are clamped to [-CODE_LIMIT, CODE_LIMIT] before decoding: trained codes are O(1) to O(10), and a code
 near the float32 maximum (legal JSON for /v1/render) would overflow the decoders' first layer into NaN."""

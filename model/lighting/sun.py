@@ -11,8 +11,8 @@ from model.lighting.frame import dir_to_elaz, elaz_to_dir
 from model.lighting.panorama import DOME_H, PANO_H, PANO_W, dir_to_pixel, pano_directions, solid_angle
 from model.lighting.tonemap import inverse_tonemap
 
-__all__ = ["LOG_IRRADIANCE_RANGE", "patch_irradiance", "scale_sun_irradiance", "SUN_ROWS", "SUN_COLS", "N_CELLS", "NO_SUN", "N_CLASSES", "cell_to_elaz", "elaz_to_cell",
-           "cell_directions", "sun_class", "sun_mask", "cos_mask", "refine_sun", "mean_sun_direction",
+__all__ = ["SUN_ROWS", "SUN_COLS", "N_CELLS", "NO_SUN", "N_CLASSES", "cell_to_elaz", "elaz_to_cell",
+           "LOG_IRRADIANCE_RANGE", "patch_irradiance", "scale_sun_irradiance", "cell_directions", "sun_class", "sun_mask", "cos_mask", "refine_sun", "mean_sun_direction",
            "mirror_sun_probs", "top_k_cells", "splat_sun", "SUN_REF_ROW", "sun_patch_scale", "sun_radiance",
            "sun_patch_target"]
 
@@ -190,7 +190,7 @@ def sun_radiance(u: Tensor, sun_dir: Tensor, normalised: bool) -> Tensor:
 
 LOG_IRRADIANCE_RANGE = (-7.0, 9.0)
 """ln of the sun irradiance (mean RGB, SPEC §2.5 units x sr) that :func:`scale_sun_irradiance` is given by the
-model: the predictions are clamped here (training data: ln E about 2.0 +- 0.8, every sun below e^7)."""
+model: the predictions are clamped here (train_s10's 4,263 sunny photos: ln E from -1.0 to 4.2, mean 2.0, sd 0.8)."""
 
 
 def patch_irradiance(P_sun: Tensor, M_sun: Tensor) -> Tensor:

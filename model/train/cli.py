@@ -322,8 +322,8 @@ def cmd_stage3i(args, m: LightingModel, run: Path) -> None:
              "sunny_photos": int(len(pool)), "trunk_cache": str(cache.path), "trunk_cache_s": cache_s,
              "trainable_params": sum(p.numel() for p in params)}
     summary = train_loop("stage3i", mod, [{"params": params}], lambda g: S.stage3i_batch(pool, targets, cache, cfg, g),
-                         cfg, run, args.device, on_checkpoint=lambda step, s: _save_run_model(m, run, "stage3i", s, extra),
-                         max_minutes=args.max_minutes)
+                         cfg, run, args.device, max_minutes=args.max_minutes,
+                         on_checkpoint=lambda step, s: _save_run_model(m, run, "stage3i", s, extra))
     _save_run_model(m, run, "stage3i", summary, {**extra, "done": True})
 
 
@@ -409,7 +409,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--json", help="also write the sweep as JSON here")
     p.add_argument("--threads", type=int)
     p.add_argument("--no-progress", action="store_true", dest="no_progress")
-    for name in ("stage1", "stage1d", "stage2", "stage3g", "stage3", "stage3h", "stage3s", "stage3e", "stage3v", "stage3i", "all", "export"):
+    for name in ("stage1", "stage1d", "stage2", "stage3g", "stage3", "stage3h", "stage3s", "stage3e", "stage3v",
+                 "stage3i", "all", "export"):
         p = sub.add_parser(name)
         p.add_argument("--run", "--name", dest="run", required=True,
                        help="run name under $URBANLIGHT_HOME/runs, or a path (--name: the same, for torchrun)")
