@@ -183,6 +183,9 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--lon", type=float, default=None, help="longitude in degrees (with --datetime)")
     r.add_argument("--heading", type=float, default=None,
                    help="compass bearing of the camera's view, 0 = north, 90 = east (with --datetime)")
+    r.add_argument("--sun-irradiance", type=float, default=None, metavar="E", dest="sun_irradiance",
+                   help="the sun's irradiance (mean RGB, radiance x sr; 0 .. 1e6) to decode it with; default: the "
+                        "estimate's (global.sun_irradiance), which a moved sun keeps")
     r.add_argument("--quality", default=None, help="quality mode (default: the default)")
     r.add_argument("--out", type=Path, required=True, help="output folder")
 
@@ -707,6 +710,8 @@ def cmd_render(a: argparse.Namespace) -> int:
         if any(getattr(a, n) is not None for n in ("lat", "lon", "heading")):
             raise UsageError("--lat, --lon and --heading go with --datetime")
         kw["sun"] = None if a.no_sun else a.sun
+    if a.sun_irradiance is not None:
+        kw["sun_irradiance"] = a.sun_irradiance
     try:
         req = render_request(obj, outputs=["sky_dome", "panoramas", "sh", "previews", "sun_light"],
                              quality=a.quality, **kw)

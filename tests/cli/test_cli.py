@@ -151,6 +151,17 @@ class TestRender:
         assert s["sun"]["azimuth_deg"] == pytest.approx(-90) and s["sun"]["elevation_deg"] == pytest.approx(10)
         assert read_exr(tmp_path / "local_10_20.exr").shape == (64, 128, 3)
 
+    def test_render_sun_irradiance(self, out_inproc, tmp_path, capsys):
+        """--sun-irradiance sets the decoded sun's brightness (sun.json's sun_light integrates P_sun - P_sky)."""
+        codes = str(out_inproc / "a" / "sun.json")
+        assert main(["render", "--codes", codes, "--sun", "30,40", "--sun-irradiance", "3000", "--out",
+                     str(tmp_path / "e"), *RW]) == 0
+        light = json.loads((tmp_path / "e" / "sun.json").read_text())["sun_light"]["irradiance_rgb"]
+        assert 2900 < sum(light) / 3 <= 3000.01
+        assert main(["render", "--codes", codes, "--sun", "30,40", "--sun-irradiance=-1", "--out", str(tmp_path),
+                     *RW]) == 2
+        assert "sun_irradiance" in capsys.readouterr().err
+
     def test_render_url_no_sun_and_datetime(self, out_inproc, server_url, tmp_path):
         codes = str(out_inproc / "a" / "sun.json")
         assert main(["render", "--codes", codes, "--no-sun", "--out", str(tmp_path / "n"), "--url", server_url]) == 0
