@@ -205,16 +205,43 @@ def cmd_stage3(args, m: LightingModel, run: Path) -> None:
     _save_run_model(m, run, "stage3", summary, {**extra, "done": True})
 
 
-def set_sun_head(m: LightingModel, kind: str) -> None:
-    """Replace the model's sun-position head by a freshly initialised one of ``kind`` (recorded in its config)."""
+def _set_estimator_cfg(m: LightingModel, **changes):
+    """Change fields of the model's estimator config (on the model and on its estimator); returns the new config."""
     import dataclasses
 
+    est_cfg = dataclasses.replace(m.cfg.estimator, **changes)
+    m.cfg = dataclasses.replace(m.cfg, estimator=est_cfg)
+    m.estimator.cfg = est_cfg
+    return est_cfg
+
+
+def _check_cached_trunk(m: LightingModel, stage: str) -> None:
+    """The cached-feature stages need the stage-1/2 networks and a frozen pretrained trunk."""
+    if "stage2" not in m.meta.get("stages", {}):
+        raise SystemExit(f"{stage} needs the stage-1 and stage-2 networks: run stage1 and stage2 first")
+    if not m.cfg.estimator.freeze_backbone or m.cfg.estimator.backbone != "effnet_lite0":
+        raise SystemExit(f"{stage} needs a frozen pretrained trunk (--backbone effnet_lite0 with freeze_backbone)")
+
+
+def _feature_cache(m: LightingModel, data, n_shift: int, fused: bool):
+    """The trunk-feature cache of ``data`` (clean and ``n_shift`` camera-shifted photos, each mirrored), built or
+    resumed, and with ``fused`` its F_global cache; returns (cache, seconds it took)."""
+    from model.train.trunk_cache import build_fused_cache, build_trunk_cache, default_variants
+
+    sky_clip = m.meta["stages"]["stage1"].get("config", {}).get("sky_clip", 50.0)
+    t0 = time.time()
+    cache = build_trunk_cache(m, data, default_variants(n_shift), sky_clip=sky_clip)
+    if fused:
+        cache = build_fused_cache(m, cache)
+    return cache, round(time.time() - t0, 1)
+
+
+def set_sun_head(m: LightingModel, kind: str) -> None:
+    """Replace the model's sun-position head by a freshly initialised one of ``kind`` (recorded in its config)."""
     from model.nets.estimator_net import SUN_POSITION_HEADS
 
-    est_cfg = dataclasses.replace(m.cfg.estimator, sun_head=kind)
-    m.cfg = dataclasses.replace(m.cfg, estimator=est_cfg)
+    est_cfg = _set_estimator_cfg(m, sun_head=kind)
     est = m.estimator
-    est.cfg = est_cfg
     p = next(est.sun_position_head.parameters())
     est.sun_position_head = SUN_POSITION_HEADS[kind](est_cfg, est.backbone.out_channels, device=p.device,
                                                      dtype=p.dtype)
@@ -225,25 +252,15 @@ def cmd_stage3g(args, m: LightingModel, run: Path, heads_only: bool = False, par
     ``heads_only`` (stage 3h, after it) the fusion is frozen too and its output is cached, so only the global heads
     train, several times faster per sample. ``part`` "sun" (stage 3s) or "vis" (stage 3v) trains that one head
     alone on the cached F_global; "suncode" (stage 3e) the sun-code head alone, with the sun-energy term."""
-    from model.train.trunk_cache import build_fused_cache, build_trunk_cache, default_variants
-
     stage = {"sun": "stage3s", "vis": "stage3v", "suncode": "stage3e"}.get(part) or ("stage3h" if heads_only else "stage3g")
     heads_only = heads_only or part != "global"
 
-    if "stage2" not in m.meta.get("stages", {}):
-        raise SystemExit(f"{stage} needs the stage-1 and stage-2 networks: run stage1 and stage2 first")
-    if not m.cfg.estimator.freeze_backbone or m.cfg.estimator.backbone != "effnet_lite0":
-        raise SystemExit(f"{stage} needs a frozen pretrained trunk (--backbone effnet_lite0 with freeze_backbone)")
+    _check_cached_trunk(m, stage)
     cfg = stage_config(stage, **_overrides(args))
     data = pack(Path(args.data))
     codes = _codes(m, run, data, "stage2", local=False) if part in ("global", "suncode") else None
     sky_clip = m.meta["stages"]["stage1"].get("config", {}).get("sky_clip", 50.0)
-    variants = default_variants(cfg.n_shift)
-    t0 = time.time()
-    cache = build_trunk_cache(m, data, variants, sky_clip=sky_clip)
-    if heads_only:
-        cache = build_fused_cache(m, cache)
-    cache_s = round(time.time() - t0, 1)
+    cache, cache_s = _feature_cache(m, data, cfg.n_shift, fused=heads_only)
     if part == "sun" and cfg.new_head and m.cfg.estimator.sun_head != cfg.new_head:
         set_sun_head(m, cfg.new_head)  # a fresh head of that kind (a resumed run already has it)
     if part == "vis":
@@ -263,7 +280,7 @@ def cmd_stage3g(args, m: LightingModel, run: Path, heads_only: bool = False, par
     if heads_only and part == "global":
         mod.fusion.requires_grad_(False)
     params = [p for p in mod.parameters() if p.requires_grad]
-    extra = {"config": to_dict(cfg), "data": _data_seeds(data), "variants": len(variants),
+    extra = {"config": to_dict(cfg), "data": _data_seeds(data), "variants": len(cache.variants),
              "trunk_cache": str(cache.path), "trunk_cache_s": cache_s,
              "trainable_params": sum(p.numel() for p in params)}
     summary = train_loop(stage, mod, [{"params": params}], batch_fn, cfg, run, args.device,
@@ -275,14 +292,10 @@ def cmd_stage3g(args, m: LightingModel, run: Path, heads_only: bool = False, par
 def add_irradiance_head(m: LightingModel, mean_log: float) -> None:
     """Give the model a sun-irradiance head (recorded in its config): the sun-code head's layers copied, a new output
     layer (small weights, bias ``mean_log``, the training set's mean target)."""
-    import dataclasses
-
     from model.nets.estimator_net import CodeHead
 
-    est_cfg = dataclasses.replace(m.cfg.estimator, sun_irradiance_head=True)
-    m.cfg = dataclasses.replace(m.cfg, estimator=est_cfg)
+    est_cfg = _set_estimator_cfg(m, sun_irradiance_head=True)
     est = m.estimator
-    est.cfg = est_cfg
     p = next(est.sun_code_head.parameters())
     head = CodeHead(est_cfg, est.backbone.out_channels, 1, device=p.device, dtype=p.dtype)
     head.load_state_dict({k: v for k, v in est.sun_code_head.state_dict().items() if not k.startswith("layers.conv6.")},
@@ -295,12 +308,7 @@ def add_irradiance_head(m: LightingModel, mean_log: float) -> None:
 
 def cmd_stage3i(args, m: LightingModel, run: Path) -> None:
     """The explicit sun-irradiance head alone on the cached F_global of sunny photos (a fresh head on first run)."""
-    from model.train.trunk_cache import build_fused_cache, build_trunk_cache, default_variants
-
-    if "stage2" not in m.meta.get("stages", {}):
-        raise SystemExit("stage3i needs the stage-1 and stage-2 networks: run stage1 and stage2 first")
-    if not m.cfg.estimator.freeze_backbone or m.cfg.estimator.backbone != "effnet_lite0":
-        raise SystemExit("stage3i needs a frozen pretrained trunk (--backbone effnet_lite0 with freeze_backbone)")
+    _check_cached_trunk(m, "stage3i")
     cfg = stage_config("stage3i", **_overrides(args))
     data = pack(Path(args.data))
     targets = S.sun_irradiance_targets(data, cfg.eps)
@@ -308,10 +316,7 @@ def cmd_stage3i(args, m: LightingModel, run: Path) -> None:
     pool = np.nonzero(keep)[0]
     if not len(pool):
         raise SystemExit(f"{args.data}: no sunny photo with a measurable sun to train the irradiance head on")
-    sky_clip = m.meta["stages"]["stage1"].get("config", {}).get("sky_clip", 50.0)
-    t0 = time.time()
-    cache = build_fused_cache(m, build_trunk_cache(m, data, default_variants(cfg.n_shift), sky_clip=sky_clip))
-    cache_s = round(time.time() - t0, 1)
+    cache, cache_s = _feature_cache(m, data, cfg.n_shift, fused=True)
     if not m.cfg.estimator.sun_irradiance_head:  # a resumed run already has its head
         add_irradiance_head(m, float(targets[torch.from_numpy(pool)].mean()))
     mod = S.Stage3Irradiance(m, cfg)

@@ -402,7 +402,7 @@ def sun_irradiance_targets(data: PackedDataset, eps: float, batch: int = 256) ->
     sunny = torch.from_numpy(np.asarray(data.sunny, dtype=bool))
     for s in range(0, len(data), batch):
         sky = torch.from_numpy(np.array(data.sky[s:s + batch], dtype=np.float32)).permute(0, 3, 1, 2)
-        E = measured_energy(sky, sun_dir[s:s + batch], sunny[s:s + batch]).double().mean(-1).clamp_min(0.0)
+        E = measured_energy(sky, sun_dir[s:s + batch], sunny[s:s + batch]).double().mean(-1)  # >= 0
         out.append(torch.log(E + eps).float())
     return torch.cat(out) if out else torch.zeros(0)
 
