@@ -9,6 +9,8 @@ from pathlib import Path
 
 import numpy as np
 
+from model.splits import reserved_seed, reserved_split
+
 __all__ = ["check_dataset", "check_sample"]
 
 META_KEYS = ("sunny", "sun", "camera", "exposure_k", "pixels", "pixel_sun_visible", "pixel_normal", "scene_id",
@@ -130,21 +132,31 @@ def check_dataset(d: Path, target: int | None = None, read_arrays: bool = True) 
         return _check_domes(d, target)
     dirs = sorted(p for p in d.iterdir() if p.is_dir() and not p.name.startswith("."))
     tmp = [p for p in d.iterdir() if p.name.startswith(".tmp_")]
-    if target is None and man.get("runs"):
-        lights = man.get("config", {}).get("lightings", 1)
-        seeds = set()
-        for r in man["runs"]:
-            seeds.update(range(r["seeds"][0], r["seeds"][1]))
-        target = len(seeds) * lights
     errs: list[str] = []
-    stats = []
+    stats, names = [], []
     for p in dirs:
         e, st = check_sample(p, read_arrays)
         errs += e
         if st.get("meta"):
             stats.append(st)
+            names.append(p.name)
     metas = [s["meta"] for s in stats]
     n = len(metas)
+    # a training set may hold scenes reserved for evaluation (val_s9 was rendered into data/train): training packs
+    # leave them out, so the target and the count are of the other scenes; a set of reserved scenes only (held-out,
+    # validation) is counted whole
+    split = [reserved_split(nm) for nm in names]
+    reserved = Counter(s for s in split if s)
+    mixed = 0 < sum(reserved.values()) < n
+    counted = [m for m, s in zip(metas, split) if not (mixed and s)]
+    if target is None and man.get("runs"):
+        lights = man.get("config", {}).get("lightings", 1)
+        seeds = set()
+        for r in man["runs"]:
+            seeds.update(range(r["seeds"][0], r["seeds"][1]))
+        if not all(reserved_seed(s) for s in seeds):
+            seeds = {s for s in seeds if reserved_seed(s) is None}
+        target = len(seeds) * lights
     sunny = [m for m in metas if m.get("sunny")]
     conds = Counter(m.get("condition", "?") for m in metas)
     els = [m["sun"]["elevation_deg"] for m in sunny if m.get("sun")]
@@ -165,9 +177,16 @@ def check_dataset(d: Path, target: int | None = None, read_arrays: bool = True) 
             lke[bool(m.get("sunny"))].append(math.log(m["horizontal_illuminance_k"]))
     fit = {k: (round(float(np.mean(v)), 3), round(float(np.std(v)), 3), len(v)) for k, v in lke.items() if v}
     times = [m.get("render_seconds_scene") for m in metas if m.get("render_seconds_scene")]
-    tgt = target or n
-    text = [f"{d}: {n} samples from {len(scenes)} scenes (target {tgt}: {100 * n / max(tgt, 1):.1f}%, "
-            f"{max(0, tgt - n)} to go); {len(tmp)} unfinished tmp dirs",
+    nc = len(counted)
+    tgt = target or nc
+    c_scenes = Counter(m.get("scene_id") for m in counted)
+    c_pairs = sum(1 for v in c_scenes.values() if v >= 2)
+    line = (f"{nc} samples (target {tgt}: {100 * nc / max(tgt, 1):.1f}%, {max(0, tgt - nc)} to go) from "
+            f"{len(c_scenes)} scenes, {c_pairs} with >= 2 lightings")
+    text = [f"{d}: {n} samples from {len(scenes)} scenes" + ("" if mixed else f" (target {tgt}: "
+            f"{100 * n / max(tgt, 1):.1f}%, {max(0, tgt - n)} to go)") + f"; {len(tmp)} unfinished tmp dirs",
+            f"  training (scenes not reserved for evaluation): {line}; reserved, left out of training: "
+            f"{dict(reserved)}" if mixed else "",
             f"  lightings per scene: {dict(sorted(pairs.items()))}",
             f"  sunny {len(sunny)}/{n} = {len(sunny) / max(n, 1):.2f}; conditions {dict(conds)}",
             f"  sun elevation histogram (0-90 by 10, sunny): {hist}",
@@ -181,5 +200,6 @@ def check_dataset(d: Path, target: int | None = None, read_arrays: bool = True) 
             f"  errors: {len(errs)}"]
     text += [f"  ERROR {e}" for e in errs[:50]]
     return {"text": "\n".join(t for t in text if t), "errors": errs, "count": n, "target": tgt,
+            "counted": nc, "counted_scenes_paired": c_pairs, "reserved": dict(reserved),
             "sunny_fraction": len(sunny) / max(n, 1), "elevation_hist": hist, "conditions": dict(conds),
             "exposure_fit": {str(k): v for k, v in fit.items()}}

@@ -51,6 +51,20 @@ def test_generate_skips_reserved_scenes_in_a_training_set(renderer, tmp_path, ca
     assert sorted(p.name for p in (tmp_path / "train_x").iterdir() if p.is_dir()) == [f"{last + 1:07d}_0"]
     assert main([*args[:2], f"{last}:{last + 1}", *args[3:], "--out", str(tmp_path / "val_x")]) == 0  # asked for
     assert "reserved for evaluation" not in capsys.readouterr().out and (tmp_path / "val_x" / f"{last:07d}_0" / "meta.json").is_file()
+    # a validation scene rendered into the training directory (as val_s9 was): check counts it apart, and the
+    # target is the training scenes'
+    import shutil
+
+    shutil.copytree(tmp_path / "val_x" / f"{last:07d}_0", tmp_path / "train_x" / f"{last:07d}_0")
+    assert main(["check", str(tmp_path / "train_x"), "--json", str(tmp_path / "c.json")]) == 0
+    text = capsys.readouterr().out
+    assert "2 samples from 2 scenes" in text
+    assert "training (scenes not reserved for evaluation): 1 samples (target 1: 100.0%, 0 to go)" in text
+    assert "{'validation': 1}" in text
+    rep = json.loads((tmp_path / "c.json").read_text())
+    assert rep["count"] == 2 and rep["counted"] == 1 and rep["target"] == 1 and rep["reserved"] == {"validation": 1}
+    assert main(["check", str(tmp_path / "val_x")]) == 0  # evaluation scenes only: counted whole
+    assert "1 samples from 1 scenes (target 1: 100.0%" in capsys.readouterr().out
 
 
 def test_check_reports_missing_files(tmp_path, capsys):
