@@ -181,12 +181,11 @@ def check_dataset(d: Path, target: int | None = None, read_arrays: bool = True) 
     tgt = target or nc
     c_scenes = Counter(m.get("scene_id") for m in counted)
     c_pairs = sum(1 for v in c_scenes.values() if v >= 2)
-    line = (f"{nc} samples (target {tgt}: {100 * nc / max(tgt, 1):.1f}%, {max(0, tgt - nc)} to go) from "
-            f"{len(c_scenes)} scenes, {c_pairs} with >= 2 lightings")
-    text = [f"{d}: {n} samples from {len(scenes)} scenes" + ("" if mixed else f" (target {tgt}: "
-            f"{100 * n / max(tgt, 1):.1f}%, {max(0, tgt - n)} to go)") + f"; {len(tmp)} unfinished tmp dirs",
-            f"  training (scenes not reserved for evaluation): {line}; reserved, left out of training: "
-            f"{dict(reserved)}" if mixed else "",
+    progress = f"(target {tgt}: {100 * nc / max(tgt, 1):.1f}%, {max(0, tgt - nc)} to go)"  # nc == n unless mixed
+    text = [f"{d}: {n} samples from {len(scenes)} scenes" + ("" if mixed else f" {progress}")
+            + f"; {len(tmp)} unfinished tmp dirs",
+            f"  training (scenes not reserved for evaluation): {nc} samples {progress} from {len(c_scenes)} scenes, "
+            f"{c_pairs} with >= 2 lightings; reserved, left out of training: {dict(reserved)}" if mixed else "",
             f"  lightings per scene: {dict(sorted(pairs.items()))}",
             f"  sunny {len(sunny)}/{n} = {len(sunny) / max(n, 1):.2f}; conditions {dict(conds)}",
             f"  sun elevation histogram (0-90 by 10, sunny): {hist}",
