@@ -271,6 +271,7 @@ class EffNetLite0Backbone(nn.Module):
         dd = {"device": device, "dtype": dtype}
         self.out_channels = cfg.channels(512)
         self.frozen = bool(cfg.freeze_backbone)
+        self.keep_trunk_stats = False  # set by unfreeze_trunk: a fine-tuned trunk keeps its BN statistics
         self.register_buffer("mean", torch.tensor(INPUT_MEAN, **dd).view(1, 3, 1, 1), persistent=False)
         self.register_buffer("std", torch.tensor(INPUT_STD, **dd).view(1, 3, 1, 1), persistent=False)
         self.trunk = EfficientNetLite0(**dd)
@@ -283,12 +284,24 @@ class EffNetLite0Backbone(nn.Module):
             self.trunk.eval()
 
     def train(self, mode: bool = True) -> EffNetLite0Backbone:
-        """Set the mode; a frozen trunk stays in eval mode and has ``requires_grad`` reset to False here too."""
+        """Set the mode; a frozen trunk stays in eval mode and has ``requires_grad`` reset to False here too; a trunk
+        being fine-tuned (:meth:`unfreeze_trunk`) stays in eval mode (its BN statistics) but trains."""
         super().train(mode)
-        if self.frozen:
+        if self.frozen or self.keep_trunk_stats:
             self.trunk.eval()
+        if self.frozen:
             self.trunk.requires_grad_(False)
         return self
+
+    def unfreeze_trunk(self) -> None:
+        """Let a frozen pretrained trunk train (stage 3t) with its ImageNet BN statistics kept: gradients reach its
+        weights, and ``.train()`` leaves its BN layers in eval mode (a batch of 8-16 photos would be a poor
+        estimate of them). The model's config still says ``freeze_backbone``, so the trunk is frozen again when the
+        saved model is loaded, with its fine-tuned weights (and a new trunk-cache key)."""
+        self.frozen = False
+        self.keep_trunk_stats = True
+        self.trunk.requires_grad_(True)
+        self.trunk.eval()
 
     def features(self, image: Tensor) -> list[Tensor]:
         """Trunk features at strides 8, 16, 32: (B, 40, 30, 40), (B, 112, 15, 20), (B, 320, 8, 10)."""

@@ -5,6 +5,7 @@
     python -m model.train stage2 --run small-v1 --data DIR
     python -m model.train stage3g --run small-v1 --data DIR   (frozen pretrained trunk only: global heads on cached features)
     python -m model.train stage3 --run small-v1 --data DIR
+    python -m model.train stage3t --run small-v1 --data DIR   (stage 3 with the frozen pretrained trunk fine-tuned too: a GPU)
     python -m model.train stage3h --run small-v1 --data DIR   (after stage3: global heads only, on cached F_global)
     python -m model.train stage3s --run small-v1 --data DIR   (a fresh "compact" sun-position head alone, on cached F_global)
     python -m model.train stage3e --run small-v1 --data DIR   (the sun-code head alone, with the measured sun energy)
@@ -57,12 +58,23 @@ def _overrides(args) -> dict:
     return o
 
 
-def _load_run_model(run: Path, preset: str | None, seed: int, backbone: str | None = None) -> LightingModel:
+def _load_run_model(run: Path, preset: str | None, seed: int, backbone: str | None = None,
+                    start_from: str | None = None) -> LightingModel:
     path = run / "model.pt"
     if path.exists():
         m = LightingModel.load(path)
         if preset and m.preset != preset:
             raise SystemExit(f"{path} holds preset {m.preset!r}, not {preset!r}; use another --run")
+        return m
+    if start_from:  # a new run that continues from trained weights (its stages' records come along)
+        src = None if start_from == "default" else Path(start_from)
+        if src is not None and not src.is_file():
+            raise SystemExit(f"--from {start_from}: no such weights file")
+        m = LightingModel.load(src)
+        if preset and m.preset != preset:
+            raise SystemExit(f"--from {start_from} holds preset {m.preset!r}, not {preset!r}")
+        m.meta.setdefault("stages", {})
+        m.meta["started_from"] = str(src or "default (the shipped weights)")
         return m
     if not preset:
         raise SystemExit(f"{path} does not exist: start with stage1 and --preset")
@@ -183,26 +195,43 @@ def cmd_stage2(args, m: LightingModel, run: Path) -> None:
     _save_run_model(m, run, "stage2", summary, {**extra, "done": True})
 
 
-def cmd_stage3(args, m: LightingModel, run: Path) -> None:
+def cmd_stage3(args, m: LightingModel, run: Path, trunk: bool = False) -> None:
+    """The full stage 3; with ``trunk`` (stage 3t) a frozen pretrained trunk is fine-tuned too, at a lower rate."""
+    stage = "stage3t" if trunk else "stage3"
     if "stage2" not in m.meta.get("stages", {}):
-        raise SystemExit("stage3 needs the stage-1 and stage-2 networks: run stage1 and stage2 first")
-    cfg = stage_config("stage3", **_overrides(args))
+        raise SystemExit(f"{stage} needs the stage-1 and stage-2 networks: run stage1 and stage2 first")
+    est_cfg = m.cfg.estimator
+    if trunk and (est_cfg.backbone != "effnet_lite0" or not est_cfg.freeze_backbone):
+        raise SystemExit("stage3t fine-tunes a frozen pretrained trunk (--backbone effnet_lite0); this model's "
+                         f"backbone ({est_cfg.backbone}, freeze_backbone={est_cfg.freeze_backbone}) trains in stage3")
+    cfg = stage_config(stage, **_overrides(args))
     data = pack(Path(args.data))
     codes = _codes(m, run, data, "stage2")
+    irradiance = None
+    if cfg.w_irradiance and est_cfg.sun_irradiance_head:
+        targets = S.sun_irradiance_targets(data, cfg.irradiance_eps)
+        ok = torch.from_numpy(np.asarray(data.sunny, dtype=bool)) & (targets > math.log(cfg.min_irradiance + cfg.irradiance_eps))
+        irradiance = (targets, ok)
     st = m.meta["stages"]
     mod = S.Stage3(m, cfg, sky_clip=st["stage1"].get("config", {}).get("sky_clip", 50.0),
                    local_clip=st["stage2"].get("config", {}).get("local_clip", 4.0))
     for p in mod.parameters():
         p.requires_grad_(True)
+    if trunk:
+        m.estimator.backbone.unfreeze_trunk()
     mod.train()  # a frozen pretrained trunk switches its parameters off again here
-    params = [p for p in mod.parameters() if p.requires_grad]
+    trunk_ids = {id(p) for p in m.estimator.backbone.trunk.parameters()} if trunk else set()
+    params = [p for p in mod.parameters() if p.requires_grad and id(p) not in trunk_ids]
+    groups = [{"params": params}]
+    if trunk:
+        groups.append({"params": list(m.estimator.backbone.trunk.parameters()), "lr": cfg.lr * cfg.trunk_lr_mult})
     extra = {"config": to_dict(cfg), "data": _data_seeds(data),
-             "trainable_params": sum(p.numel() for p in params)}
-    summary = train_loop("stage3", mod, [{"params": params}],
-                         lambda g: S.stage3_batch(data, codes, cfg, g), cfg, run, args.device,
-                         on_checkpoint=lambda step, s: _save_run_model(m, run, "stage3", s, extra),
+             "trainable_params": sum(p.numel() for grp in groups for p in grp["params"])}
+    summary = train_loop(stage, mod, groups,
+                         lambda g: S.stage3_batch(data, codes, cfg, g, irradiance), cfg, run, args.device,
+                         on_checkpoint=lambda step, s: _save_run_model(m, run, stage, s, extra),
                          max_minutes=args.max_minutes)
-    _save_run_model(m, run, "stage3", summary, {**extra, "done": True})
+    _save_run_model(m, run, stage, summary, {**extra, "done": True})
 
 
 def _set_estimator_cfg(m: LightingModel, **changes):
@@ -414,7 +443,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--json", help="also write the sweep as JSON here")
     p.add_argument("--threads", type=int)
     p.add_argument("--no-progress", action="store_true", dest="no_progress")
-    for name in ("stage1", "stage1d", "stage2", "stage3g", "stage3", "stage3h", "stage3s", "stage3e", "stage3v",
+    for name in ("stage1", "stage1d", "stage2", "stage3g", "stage3", "stage3t", "stage3h", "stage3s", "stage3e", "stage3v",
                  "stage3i", "all", "export"):
         p = sub.add_parser(name)
         p.add_argument("--run", "--name", dest="run", required=True,
@@ -428,7 +457,10 @@ def main(argv: list[str] | None = None) -> int:
             p.add_argument("--fp16", help="comma-separated networks stored as float16 (to fit the 25 MB limit), "
                                           "e.g. visibility_head,sun_position_head")
             continue
-        p.add_argument("--preset", help="model preset (needed when the run is new)")
+        p.add_argument("--preset", help="model preset (needed when the run is new, unless --from)")
+        p.add_argument("--from", dest="start_from", metavar="WEIGHTS",
+                       help="a new run starts from this checkpoint ('default' = the shipped weights) instead of "
+                            "random weights; ignored when the run exists")
         p.add_argument("--backbone", choices=["sold", "effnet_lite0"],
                        help="estimator backbone when the run is new (default: the preset's, sold)")
         p.add_argument("--data", help="scene dataset directory (sample layout of SPEC §3)")
@@ -456,7 +488,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.threads:
         torch.set_num_threads(args.threads)
     dist_setup(args.device)
-    m = _load_run_model(run, args.preset, args.seed or 0, args.backbone)
+    m = _load_run_model(run, args.preset, args.seed or 0, args.backbone, args.start_from)
     todo = ["stage1", "stage2", "stage3"] if args.cmd == "all" else [args.cmd]
     if args.cmd == "all" and m.cfg.estimator.freeze_backbone and m.cfg.estimator.backbone == "effnet_lite0":
         todo.insert(2, "stage3g")
@@ -464,6 +496,7 @@ def main(argv: list[str] | None = None) -> int:
         if args.cmd == "all" and _stage_done(m, stage, stage_config(stage, **_overrides(args)).steps):
             continue
         {"stage1": cmd_stage1, "stage1d": cmd_stage1d, "stage2": cmd_stage2, "stage3g": cmd_stage3g, "stage3": cmd_stage3,
+         "stage3t": lambda a, mm, r: cmd_stage3(a, mm, r, trunk=True),
          "stage3h": lambda a, mm, r: cmd_stage3g(a, mm, r, heads_only=True),
          "stage3s": lambda a, mm, r: cmd_stage3g(a, mm, r, part="sun"),
          "stage3v": lambda a, mm, r: cmd_stage3g(a, mm, r, part="vis"),

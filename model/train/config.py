@@ -5,7 +5,7 @@ from __future__ import annotations
 
 from dataclasses import asdict, dataclass, fields, replace
 
-__all__ = ["Stage1Config", "Stage1SunDecoderConfig", "Stage2Config", "Stage3Config", "STAGE_CONFIGS", "stage_config"]
+__all__ = ["Stage1Config", "Stage1SunDecoderConfig", "Stage2Config", "Stage3Config", "Stage3TrunkConfig", "STAGE_CONFIGS", "stage_config"]
 
 
 @dataclass(frozen=True)
@@ -130,6 +130,32 @@ class Stage3Config(_Common):
     """Fraction of the batch whose renderer input uses the predicted global codes and sun (exposure bias)."""
     photo_aug_p: float = 0.8
     """Probability of a camera-pipeline perturbation of the input photo (tone curve, WB, noise, JPEG-like blur)."""
+    w_sun_cos: float = 0.0
+    """Weight of the expected-direction cosine term on the sun-position head (as stage 3s; 0 = the paper's loss)."""
+    w_irradiance: float = 0.0
+    """Weight of L1 on ln(E + irradiance_eps) for the explicit sun-irradiance head, where the model has one (as
+    stage 3i: sunny photos whose measured sun is at least min_irradiance)."""
+    irradiance_eps: float = 1e-3
+    min_irradiance: float = 1e-2
+
+
+@dataclass(frozen=True)
+class Stage3TrunkConfig(Stage3Config):
+    """Stage 3t: the full stage 3 with the frozen pretrained trunk fine-tuned too (its BN statistics kept), from a
+    trained model (e.g. the shipped one): every estimator network trains at once, so the fusion and heads follow the
+    trunk. Defaults fit a fine-tune of a model whose heads came from the cached-feature stages: a lower learning
+    rate, the trunk at a tenth of it, and the sun-position and irradiance losses those stages trained with
+    (stage 3s's wide soft target and cosine term, stage 3i's L1). Meant for a GPU: a step of 16 photos costs
+    several seconds on a 2-core CPU."""
+
+    steps: int = 20000
+    batch: int = 16
+    lr: float = 1e-4
+    trunk_lr_mult: float = 0.1
+    """The trunk's learning rate is lr x this (pretrained features move slowly)."""
+    sun_sigma_deg: float = 15.0
+    w_sun_cos: float = 1.0
+    w_irradiance: float = 1.0
 
 
 @dataclass(frozen=True)
@@ -242,7 +268,7 @@ class Stage3IrradianceConfig(_Common):
     """Camera-shifted variants per photo in the cache (as stages 3g/3h/3s/3e/3v: the same cache is reused)."""
 
 
-STAGE_CONFIGS = {"stage1": Stage1Config, "stage1d": Stage1SunDecoderConfig, "stage2": Stage2Config, "stage3": Stage3Config,
+STAGE_CONFIGS = {"stage1": Stage1Config, "stage1d": Stage1SunDecoderConfig, "stage2": Stage2Config, "stage3": Stage3Config, "stage3t": Stage3TrunkConfig,
                  "stage3g": Stage3GlobalConfig, "stage3h": Stage3GlobalConfig, "stage3s": Stage3SunConfig, "stage3e": Stage3SunCodeConfig, "stage3v": Stage3VisConfig,
                  "stage3i": Stage3IrradianceConfig}
 

@@ -87,6 +87,9 @@ def train_loop(stage: str, module: nn.Module, param_groups: list[dict], batch_fn
     run_dir.mkdir(parents=True, exist_ok=True)
     precision = choose_precision(cfg.precision, device)
     module.to(device).train()
+    frozen = getattr(module, "_frozen", ())  # a stage's frozen networks, kept out of its parameters: same device
+    for net in (frozen.values() if isinstance(frozen, dict) else frozen):
+        net.to(device)
     opt = torch.optim.Adam(param_groups, lr=cfg.lr, weight_decay=cfg.weight_decay)
     planned = [cfg.steps]  # mutable: a time budget may shorten the run (and its schedule)
     sched = torch.optim.lr_scheduler.LambdaLR(

@@ -229,6 +229,12 @@ class Stage3(nn.Module):
             "sun_code": c.w_sun_code * code_l2(z_sun, b["z_sun"], w),
             "local_code": c.w_local_code * code_l2(z_local, b["z_local"]),
         }
+        if c.w_sun_cos:
+            losses["sun_cos"] = c.w_sun_cos * expected_direction_loss(logits, sun_dir, sunny)
+        if c.w_irradiance and "log_irradiance" in b and est.cfg.sun_irradiance_head:
+            ok = b["irradiance_ok"].float()
+            err = (est.sun_log_irradiance(F_global).float() - b["log_irradiance"]).abs()
+            losses["irradiance"] = c.w_irradiance * (err * ok).sum() / ok.sum().clamp_min(1)
         # L_pano through the frozen decoders (gradients reach the codes, not the decoders)
         G = b["sky"]
         M = sun_mask(sun_dir, present=sunny)
@@ -257,7 +263,10 @@ class Stage3(nn.Module):
         return losses
 
 
-def stage3_batch(data: PackedDataset, codes: dict[str, Tensor], cfg: Stage3Config, g: torch.Generator):
+def stage3_batch(data: PackedDataset, codes: dict[str, Tensor], cfg: Stage3Config, g: torch.Generator,
+                 irradiance: tuple[Tensor, Tensor] | None = None):
+    """Random samples with their code labels and the exposure-bias mask; with ``irradiance`` = (ln E targets (N,),
+    usable (N,) bool) from :func:`sun_irradiance_targets`, those of the batch too."""
     idx = torch.randint(len(data), (cfg.batch,), generator=g).numpy()
     b = data.batch(idx)
     if cfg.photo_aug_p > 0:
@@ -266,6 +275,8 @@ def stage3_batch(data: PackedDataset, codes: dict[str, Tensor], cfg: Stage3Confi
             b["image"][flip] = camera_shift(b["image"][flip], g)
     ii = torch.from_numpy(idx)
     b["z_sky"], b["z_sun"], b["z_local"] = codes["z_sky"][ii], codes["z_sun"][ii], codes["z_local"][ii]
+    if irradiance is not None:
+        b["log_irradiance"], b["irradiance_ok"] = irradiance[0][ii], irradiance[1][ii]
     g_pred_mask = torch.rand(len(idx), generator=g) < cfg.predicted_codes_p
     return b, g_pred_mask
 
