@@ -489,6 +489,8 @@ def main(argv: list[str] | None = None) -> int:
         torch.set_num_threads(args.threads)
     dist_setup(args.device)
     m = _load_run_model(run, args.preset, args.seed or 0, args.backbone, args.start_from)
+    if is_main():
+        run.mkdir(parents=True, exist_ok=True)  # a run given as a path: code caches are written before any stage
     todo = ["stage1", "stage2", "stage3"] if args.cmd == "all" else [args.cmd]
     if args.cmd == "all" and m.cfg.estimator.freeze_backbone and m.cfg.estimator.backbone == "effnet_lite0":
         todo.insert(2, "stage3g")

@@ -73,9 +73,10 @@ def test_stage3t_fine_tunes_the_trunk_and_keeps_it_frozen_on_load(fake, home):
     assert len(lrs) == 2 and lrs[1] == pytest.approx(lrs[0] * 0.1)
 
     # --from: a new run continues from a weights file, with its stages' records; an existing run ignores it
-    assert train_main(["stage3t", "--run", "t2", "--from", str(run / "model.pt"), "--data", str(fake),
+    new_run = home / "elsewhere" / "t2"  # a run given as a path that does not exist yet
+    assert train_main(["stage3t", "--run", str(new_run), "--from", str(run / "model.pt"), "--data", str(fake),
                        "--batch", "2", "--steps", "1"]) == 0
-    t2 = LightingModel.load(home / "runs" / "t2" / "model.pt")
+    t2 = LightingModel.load(new_run / "model.pt")
     assert t2.meta["started_from"] == str(run / "model.pt")
     assert {"stage1", "stage2", "stage3t"} <= set(t2.meta["stages"]) and t2.meta["stages"]["stage3t"]["steps"] == 1
     with pytest.raises(SystemExit, match="no such weights file"):
