@@ -23,7 +23,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import sys
 import time
 from pathlib import Path
@@ -210,8 +209,7 @@ def cmd_stage3(args, m: LightingModel, run: Path, trunk: bool = False) -> None:
     irradiance = None
     if cfg.w_irradiance and est_cfg.sun_irradiance_head:
         targets = S.sun_irradiance_targets(data, cfg.irradiance_eps)
-        ok = torch.from_numpy(np.asarray(data.sunny, dtype=bool)) & (targets > math.log(cfg.min_irradiance + cfg.irradiance_eps))
-        irradiance = (targets, ok)
+        irradiance = (targets, S.irradiance_usable(data, targets, cfg.min_irradiance, cfg.irradiance_eps))
     st = m.meta["stages"]
     mod = S.Stage3(m, cfg, sky_clip=st["stage1"].get("config", {}).get("sky_clip", 50.0),
                    local_clip=st["stage2"].get("config", {}).get("local_clip", 4.0))
@@ -341,8 +339,7 @@ def cmd_stage3i(args, m: LightingModel, run: Path) -> None:
     cfg = stage_config("stage3i", **_overrides(args))
     data = pack(Path(args.data))
     targets = S.sun_irradiance_targets(data, cfg.eps)
-    keep = np.asarray(data.sunny, dtype=bool) & (targets.numpy() > math.log(cfg.min_irradiance + cfg.eps))
-    pool = np.nonzero(keep)[0]
+    pool = np.nonzero(S.irradiance_usable(data, targets, cfg.min_irradiance, cfg.eps).numpy())[0]
     if not len(pool):
         raise SystemExit(f"{args.data}: no sunny photo with a measurable sun to train the irradiance head on")
     cache, cache_s = _feature_cache(m, data, cfg.n_shift, fused=True)

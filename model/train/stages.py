@@ -418,6 +418,12 @@ def sun_irradiance_targets(data: PackedDataset, eps: float, batch: int = 256) ->
     return torch.cat(out) if out else torch.zeros(0)
 
 
+def irradiance_usable(data: PackedDataset, targets: Tensor, min_irradiance: float, eps: float) -> Tensor:
+    """(N,) bool: the sunny samples whose measured sun (``targets`` from :func:`sun_irradiance_targets`) is at least
+    ``min_irradiance``, those the irradiance loss trains on (a sun at the horizon behind haze is left out)."""
+    return torch.from_numpy(np.asarray(data.sunny, dtype=bool)) & (targets > math.log(min_irradiance + eps))
+
+
 class Stage3Irradiance(nn.Module):
     """Stage 3i: the explicit sun-irradiance head alone on cached F_global, L1 on ln(E + eps) (sunny photos)."""
 
