@@ -13,12 +13,15 @@ from PIL import Image, ImageOps, UnidentifiedImageError
 
 from model.errors import InputError
 
-__all__ = ["NET_W", "NET_H", "MAX_IMAGE_PIXELS", "IMAGE_FORMATS", "FittedImage", "decode_image", "fit_image",
-           "load_image_tensor"]
+__all__ = ["NET_W", "NET_H", "MAX_IMAGE_PIXELS", "MAX_ASPECT_RATIO", "IMAGE_FORMATS", "FittedImage", "decode_image",
+           "fit_image", "decode_fitted", "load_image_tensor"]
 
 NET_W, NET_H = 320, 240
 MAX_IMAGE_PIXELS = 40_000_000
 """Uploads with more pixels than this are refused (decompression-bomb guard)."""
+MAX_ASPECT_RATIO = 32.0
+"""Default limit of :func:`decode_fitted` on the longer side over the shorter one (a 40,000,000x1 strip is refused
+from its header)."""
 FIT_METHODS = ("resize", "crop", "pad")
 IMAGE_FORMATS = ("JPEG", "PNG", "WEBP", "GIF", "BMP", "TIFF")
 """Decoders Pillow may use for uploads (JPEG includes the multi-picture MPO files of phones); no others are tried."""
@@ -58,11 +61,11 @@ class FittedImage:
                 "formula": "x_net = (x + 0.5 - offset_x) * scale_x - 0.5; y likewise"}
 
 
-def decode_image(data: bytes, max_pixels: int = MAX_IMAGE_PIXELS) -> Image.Image:
-    """Decode JPEG/PNG/WebP/... bytes into an RGB PIL image, EXIF orientation applied.
+def _open_checked(data: bytes, max_pixels: int, max_aspect: float | None = None) -> Image.Image:
+    """Parse an upload's header (nothing decoded yet) and check its size: pixel count and, if given, aspect ratio.
 
     Raises:
-        InputError: empty data, not an image, truncated, too many pixels, or a degenerate size.
+        InputError: empty data, not an image of IMAGE_FORMATS, too many pixels, too extreme an aspect ratio.
     """
     if not data:
         raise InputError("image: empty upload")
@@ -70,23 +73,46 @@ def decode_image(data: bytes, max_pixels: int = MAX_IMAGE_PIXELS) -> Image.Image
         with warnings.catch_warnings():
             warnings.simplefilter("error", Image.DecompressionBombWarning)
             im = Image.open(io.BytesIO(data), formats=IMAGE_FORMATS)
-            w, h = im.size
-            if w * h > max_pixels:
-                raise InputError(f"image: {w}x{h} = {w * h} pixels exceeds the limit of {max_pixels}")
-            im.load()
-    except InputError:
-        raise
     except (Image.DecompressionBombError, Image.DecompressionBombWarning):
         raise InputError(f"image: too many pixels (decompression-bomb guard, limit {max_pixels})") from None
     except UnidentifiedImageError:
         raise InputError("image: not a recognised image format (JPEG, PNG or WebP expected; also read: "
                          f"{', '.join(IMAGE_FORMATS)})") from None
     except (OSError, SyntaxError, ValueError) as e:
-        raise InputError(f"image: could not be decoded ({e}); truncated or corrupt file?") from None
+        raise InputError(f"image: could not be decoded ({str(e)[:80]}); truncated or corrupt file?") from None
+    w, h = im.size
+    if w < 1 or h < 1:
+        raise InputError("image: has no pixels")
+    if w * h > max_pixels:
+        raise InputError(f"image: {w}x{h} = {w * h} pixels exceeds the limit of {max_pixels}")
+    if max_aspect is not None and max(w, h) > max_aspect * min(w, h):
+        raise InputError(f"image: {w}x{h} has an aspect ratio of {max(w, h) / min(w, h):,.1f}:1, beyond the "
+                         f"limit of {max_aspect:g}:1 (longest side over shortest)")
+    return im
+
+
+def _load(im: Image.Image, max_pixels: int) -> None:
+    """Decode the pixels of an opened upload (its first frame), mapping every failure to an InputError."""
     try:
-        im = ImageOps.exif_transpose(im)
+        with warnings.catch_warnings():
+            warnings.simplefilter("error", Image.DecompressionBombWarning)
+            im.load()
+    except (Image.DecompressionBombError, Image.DecompressionBombWarning):
+        raise InputError(f"image: too many pixels (decompression-bomb guard, limit {max_pixels})") from None
+    except (OSError, SyntaxError, ValueError) as e:
+        raise InputError(f"image: could not be decoded ({str(e)[:80]}); truncated or corrupt file?") from None
+
+
+def _oriented(im: Image.Image) -> Image.Image:
+    """EXIF orientation applied (a broken EXIF block leaves the image as stored)."""
+    try:
+        return ImageOps.exif_transpose(im)
     except Exception:  # a broken EXIF block must not fail the request
-        pass
+        return im
+
+
+def _to_rgb(im: Image.Image) -> Image.Image:
+    """Any Pillow mode -> RGB: 16/32-bit grey scaled to 8 bits, transparency composited on white."""
     if im.mode in ("I;16", "I;16B", "I;16L", "I"):
         a = np.asarray(im, dtype=np.float64)
         # 16-bit modes always scale by 65535 (a dark 16-bit image must stay dark); only 32-bit "I" is ambiguous
@@ -96,7 +122,18 @@ def decode_image(data: bytes, max_pixels: int = MAX_IMAGE_PIXELS) -> Image.Image
         im = im.convert("RGBA")
         bg = Image.new("RGBA", im.size, (255, 255, 255, 255))
         im = Image.alpha_composite(bg, im)
-    im = im.convert("RGB")
+    return im.convert("RGB")
+
+
+def decode_image(data: bytes, max_pixels: int = MAX_IMAGE_PIXELS) -> Image.Image:
+    """Decode JPEG/PNG/WebP/... bytes into an RGB PIL image, EXIF orientation applied.
+
+    Raises:
+        InputError: empty data, not an image, truncated, too many pixels, or a degenerate size.
+    """
+    im = _open_checked(data, max_pixels)
+    _load(im, max_pixels)
+    im = _to_rgb(_oriented(im))
     if im.width < 1 or im.height < 1:
         raise InputError("image: has no pixels")
     return im
@@ -145,3 +182,87 @@ def load_image_tensor(path) -> torch.Tensor:
     if im.size != (NET_W, NET_H):
         im = im.resize((NET_W, NET_H), Image.BICUBIC)
     return torch.from_numpy(np.asarray(im, dtype=np.float32).copy()).permute(2, 0, 1) / 255.0
+
+
+FIT_OVERSAMPLE = 2
+""":func:`decode_fitted` keeps at least this many decoded pixels per network pixel along each axis before the final
+resample (a JPEG is decoded at 1/2, 1/4 or 1/8 scale, other formats are box-reduced right after decoding)."""
+_TRANSPOSE = {2: Image.Transpose.FLIP_LEFT_RIGHT, 3: Image.Transpose.ROTATE_180, 4: Image.Transpose.FLIP_TOP_BOTTOM,
+              5: Image.Transpose.TRANSPOSE, 6: Image.Transpose.ROTATE_270, 7: Image.Transpose.TRANSVERSE,
+              8: Image.Transpose.ROTATE_90}
+
+
+def _fit_region(W: int, H: int, method: str) -> tuple[int, int, int, int]:
+    """(offset_x, offset_y, width, height) of the region of a W x H image mapped onto the grid (see fit_image)."""
+    if method == "crop":
+        cw, ch = (W, round(W * 3 / 4)) if W * 3 <= H * 4 else (round(H * 4 / 3), H)
+        cw, ch = max(1, min(cw, W)), max(1, min(ch, H))
+        return (W - cw) // 2, (H - ch) // 2, cw, ch
+    if method == "pad":
+        pw, ph = (W, math.ceil(W * 3 / 4)) if W * 3 >= H * 4 else (math.ceil(H * 4 / 3), H)
+        return -((pw - W) // 2), -((ph - H) // 2), pw, ph
+    return 0, 0, W, H
+
+
+def _orientation(im: Image.Image) -> int:
+    try:
+        o = int(im.getexif().get(0x0112, 1))
+    except Exception:  # a broken EXIF block counts as none
+        return 1
+    return o if o in _TRANSPOSE else 1
+
+
+def decode_fitted(data: bytes, method: str = "resize", max_pixels: int = MAX_IMAGE_PIXELS,
+                  max_aspect: float | None = MAX_ASPECT_RATIO) -> FittedImage:
+    """Decode an upload straight to the 320x240 grid, at a cost bounded by the output rather than the upload.
+
+    The header is checked first (pixel count, aspect ratio: InputError beyond them). Each axis is then reduced by
+    the largest integer factor that leaves at least FIT_OVERSAMPLE decoded pixels per network pixel of the fitted
+    region: JPEGs decode at 1/2, 1/4 or 1/8 scale (DCT scaling), other formats are box-reduced right after
+    decoding; EXIF orientation, mode conversion and the fit run on the reduced image. The mapping (width, height,
+    scale, offset) is that of :func:`fit_image` on the full upload; an image too small to reduce gives exactly the
+    result of ``fit_image(decode_image(data), method)``.
+    """
+    if method not in FIT_METHODS:
+        raise InputError(f"fit: unknown method {str(method)[:20]!r}; expected one of {FIT_METHODS}")
+    im = _open_checked(data, max_pixels, max_aspect)
+    w, h = im.size
+    orient = _orientation(im)
+    swap = orient in (5, 6, 7, 8)
+    W, H = (h, w) if swap else (w, h)
+    ox, oy, sw, sh = _fit_region(W, H, method)
+    kx, ky = max(1, sw // (FIT_OVERSAMPLE * NET_W)), max(1, sh // (FIT_OVERSAMPLE * NET_H))
+    if method == "pad":
+        kx = ky = min(kx, ky)
+    if kx == 1 and ky == 1:
+        _load(im, max_pixels)
+        return fit_image(_to_rgb(_oriented(im)), method)
+    rkx, rky = (ky, kx) if swap else (kx, ky)  # in the stored image's axes
+    im.draft(im.mode, (max(1, -(-w // rkx)), max(1, -(-h // rky))))  # JPEG: decode at a reduced DCT scale
+    _load(im, max_pixels)
+    scale = max(1, round(w / im.width))
+    if im.mode in ("P", "PA"):
+        im = im.convert("RGBA" if im.mode == "PA" or "transparency" in im.info else "RGB")
+    elif im.mode == "1":
+        im = im.convert("L")
+    elif im.mode.startswith("I;16"):
+        im = im.convert("I")
+    fx, fy = max(1, rkx // scale), max(1, rky // scale)
+    if fx > 1 or fy > 1:
+        im = im.reduce((fx, fy))
+    tx, ty = scale * fx, scale * fy
+    if orient != 1:
+        im = im.transpose(_TRANSPOSE[orient])
+    if swap:
+        tx, ty = ty, tx
+    im = _to_rgb(im)
+    if method == "pad":
+        src = _letterbox(im, max(1, round(sw / tx)), max(1, round(sh / ty)), round(-ox / tx), round(-oy / ty))
+        box = None
+    else:
+        src, box = im, (ox / tx, oy / ty, min(im.width, (ox + sw) / tx), min(im.height, (oy + sh) / ty))
+    bw, bh = (src.width, src.height) if box is None else (box[2] - box[0], box[3] - box[1])
+    net = src.resize((NET_W, NET_H), Image.BICUBIC if bw * bh < NET_W * NET_H else Image.LANCZOS, box=box)
+    t = torch.from_numpy(np.asarray(net, dtype=np.float32).copy()).permute(2, 0, 1) / 255.0
+    return FittedImage(image=t.contiguous(), width=W, height=H, method=method, scale_x=NET_W / sw,
+                       scale_y=NET_H / sh, offset_x=float(ox), offset_y=float(oy))

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import base64
+import json
 import math
 
 import numpy as np
@@ -11,10 +12,31 @@ from torch import Tensor
 
 from model.exr import HALF_MAX, exr_bytes
 
-__all__ = ["EXR_MEDIA_TYPE", "F32_MAX", "finite", "floats", "b64", "exr_of", "wants_exr", "json_safe"]
+__all__ = ["EXR_MEDIA_TYPE", "F32_MAX", "EXCERPT_CHARS", "excerpt", "finite", "floats", "b64", "exr_of", "wants_exr",
+           "json_safe"]
 
 EXR_MEDIA_TYPE = "image/x-exr"
 F32_MAX = float(np.finfo(np.float32).max)
+EXCERPT_CHARS = 40
+"""Most characters of a refused value quoted back in an error message."""
+
+
+def excerpt(value, limit: int = EXCERPT_CHARS) -> str:
+    """A refused value as error messages quote it: as JSON, ASCII-escaped, at most ``limit`` characters of it.
+
+    Example:
+        >>> excerpt("x" * 100, 5)
+        '"xxxxx"... (100 characters)'
+    """
+    if not isinstance(value, str):  # a JSON value (number, boolean, list, ...) is quoted as JSON
+        try:
+            text = json.dumps(value, ensure_ascii=True, allow_nan=True, default=str)
+        except (ValueError, RecursionError):
+            text = "(a value)"
+        return text if len(text) <= limit else f"{text[:limit]}... ({len(text)} characters)"
+    quoted = json.dumps(value[:limit], ensure_ascii=True)
+    return quoted if len(value) <= limit else f"{quoted}... ({len(value)} characters)"
+
 
 
 def finite(v: float) -> float:

@@ -23,9 +23,10 @@ from model import LightingModel
 from model.addons import sh_addon_path
 from model.errors import CheckpointError, InputError
 from model.facade import ImageFeatures
-from model.imaging import FittedImage, decode_image, fit_image
+from model.imaging import FittedImage, decode_fitted
 from model.modes import MODES, ModeRunner, QualityMode
 from model.runtime import choose_precision
+from service.encoding import excerpt
 from service.settings import Settings
 
 __all__ = ["Overloaded", "Admission", "CachedImage", "FeatureCache", "Engine", "Qualities", "load_models",
@@ -127,6 +128,12 @@ class FeatureCache:
                 self._d.popitem(last=False)
 
 
+def _public_source(spec: str) -> str:
+    """How answers name an extra mode's checkpoint: ``preset:NAME`` as is, a file by its name only (never its
+    folder: nothing the server says locates a file on its machine)."""
+    return spec if spec.startswith("preset:") else Path(spec).name
+
+
 class Qualities(Mapping):
     """The quality modes a service offers, by name: ``fast``, ``balanced``, ``best`` over ``settings.weights`` plus
     ``settings.extra_qualities``. A mode's :class:`~model.modes.ModeRunner` is made on first use; modes over the same
@@ -139,7 +146,8 @@ class Qualities(Mapping):
         base_mode = lambda mode: dataclasses.replace(mode, compile=mode.compile or settings.compile)  # noqa: E731
         self._specs: dict[str, tuple[QualityMode, str]] = {n: (base_mode(md), "default") for n, md in MODES.items()}
         for name, spec in settings.extra_qualities.items():
-            mode = dataclasses.replace(MODES["best"], name=name, description=f"Custom model {spec} (best path).")
+            mode = dataclasses.replace(MODES["best"], name=name,
+                                       description=f"Custom model {_public_source(spec)} (best path).")
             self._specs[name] = (base_mode(mode), spec)
             if not spec.startswith("preset:") and not Path(spec).is_file():
                 raise CheckpointError(f"extra quality {name!r}: {spec}: no such checkpoint file")
@@ -200,7 +208,7 @@ class Qualities(Mapping):
         mode, source = self._specs[name]
         r = self._runners.get(name)
         out = mode.to_dict()
-        out.update(source="weights" if source == "default" else source, loaded=r is not None,
+        out.update(source="weights" if source == "default" else _public_source(source), loaded=r is not None,
                    default=name == self.settings.default_quality,
                    precision=choose_precision(mode.precision, self.settings.device))
         if r is not None:
@@ -239,7 +247,7 @@ class Engine:
         if q == LEGACY_DEFAULT and q not in self.models:
             q = self.default_quality
         if q not in self.models:
-            raise InputError(f"quality: unknown mode {q!r}; this server offers {list(self.models)} (and "
+            raise InputError(f"quality: unknown mode {excerpt(q)}; this server offers {list(self.models)} (and "
                              f"{LEGACY_DEFAULT!r}, the former name of the default {self.default_quality!r})")
         return q, self.models[q]
 
@@ -251,6 +259,10 @@ class Engine:
 
     def image(self, data: bytes, fit: str, quality: str, timing: dict[str, float]) -> tuple[CachedImage, bool, str]:
         """Decode + fit + encode an upload, or take its features from the cache.
+
+        Runs in a worker thread inside an inference slot: decoding is bounded by the output size
+        (:func:`model.imaging.decode_fitted`: the header's pixel count and aspect ratio are checked first, then the
+        image is decoded reduced), so no upload holds the event loop or more than one slot.
 
         Returns:
             (entry, cache_hit, sha256 of the bytes). Stage times in ms are added to ``timing``.
@@ -264,11 +276,9 @@ class Engine:
             return hit, True, sha
         _, m = self.model(quality)
         t0 = time.perf_counter()
-        im = decode_image(data, max_pixels=self.settings.max_image_pixels)
-        timing["decode"] = (time.perf_counter() - t0) * 1e3
-        t0 = time.perf_counter()
-        fitted = fit_image(im, method=fit)
-        timing["fit"] = (time.perf_counter() - t0) * 1e3
+        fitted = decode_fitted(data, fit, max_pixels=self.settings.max_image_pixels,
+                               max_aspect=self.settings.max_aspect_ratio)
+        timing["decode"] = (time.perf_counter() - t0) * 1e3  # decoding, EXIF orientation and the fit, together
         t0 = time.perf_counter()
         features = m.encode(fitted.image[None])
         timing["encode"] = (time.perf_counter() - t0) * 1e3

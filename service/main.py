@@ -9,7 +9,9 @@ places busy -> 503 with ``Retry-After``. A 500 means a bug, never bad input.
 
 from __future__ import annotations
 
+import json
 import logging
+import re
 from contextlib import asynccontextmanager
 
 import anyio.to_thread
@@ -79,11 +81,33 @@ class BodyLimitMiddleware:
         await self.app(scope, limited, send)
 
 
+_FILE_FIELDS = {"image"}
+
+
+def _plain_message(msg: str, loc: list[str]) -> str:
+    """A validation message in the API's words: no Python type or class names, at most 200 characters."""
+    if "UploadFile" in msg or (loc and loc[0] in _FILE_FIELDS and "<class" in msg):
+        return "expected a file: a multipart part with a filename (-F image=@photo.jpg)"
+    msg = re.sub(r",?\s*received:\s*<class '[^']*'>", "", msg)
+    msg = re.sub(r"<class '[^']*'>", "a value", msg)
+    msg = re.sub(r"\s+or instance of \w+", "", msg)
+    msg = msg.removeprefix("Value error, ")
+    return msg[:200]
+
+
+def _loc_part(p) -> str:
+    """One part of an error location (a field name may be the client's own: escaped, at most 40 characters)."""
+    text = str(p)
+    short = json.dumps(text[:40], ensure_ascii=True)[1:-1]
+    return short if len(text) <= 40 else f"{short}... ({len(text)} characters)"
+
+
 def _validation_detail(exc: RequestValidationError) -> tuple[str, list[dict]]:
     errors = []
     for e in exc.errors():
-        loc = [str(p) for p in e.get("loc", ()) if p not in ("body", "query", "header", "form")]
-        errors.append({"loc": loc, "msg": str(e.get("msg", "")), "type": str(e.get("type", ""))})
+        loc = [_loc_part(p) for p in e.get("loc", ()) if p not in ("body", "query", "header", "form")]
+        errors.append({"loc": loc, "msg": _plain_message(str(e.get("msg", "")), loc),
+                       "type": str(e.get("type", ""))})
     msg = "; ".join(f"{'.'.join(e['loc']) or 'request'}: {e['msg']}" for e in errors) or "invalid request"
     return msg, errors
 

@@ -8,6 +8,7 @@ import torch
 from torch import Tensor
 
 from model import LightingModel
+from model.errors import InputError
 from model.facade import DomeParts
 from model.imaging import NET_H, NET_W, FittedImage
 from model.lighting.sh import dir_to_threejs, project_sh, sh_to_threejs
@@ -15,11 +16,71 @@ from service.encoding import b64, exr_of, floats
 from service.previews import panorama_png, sphere_png
 from service.schemas import ModelIdentity, PixelPreviews, SHOut, SunLight
 
-__all__ = ["RENDER_CHUNK", "identity", "wrap_deg", "in_view", "sun_light_out", "sh_outs", "previews_out", "exr_b64",
+__all__ = ["RENDER_CHUNK", "response_bytes", "check_response_size", "identity", "wrap_deg", "in_view", "sun_light_out", "sh_outs", "previews_out", "exr_b64",
            "render_panoramas", "pixel_panoramas", "repeat_dome"]
 
 RENDER_CHUNK = 64
 """Local panoramas are decoded in batches of this many pixels (bounds peak memory)."""
+
+
+def _b64_len(raw: int) -> int:
+    return 4 * -(-raw // 3)
+
+
+_EXR_OVERHEAD = 2048
+"""Header and chunk table of one EXR file (bytes, generous); ZIP never grows a block: it stores it raw instead."""
+_PNG_OVERHEAD = 512
+
+
+def _exr_json(w: int, h: int, half: bool) -> int:
+    return _b64_len(w * h * 3 * (2 if half else 4) + _EXR_OVERHEAD) + 32
+
+
+def _png_json(w: int, h: int, channels: int) -> int:
+    return _b64_len(h * (w * channels + 1) + _PNG_OVERHEAD) + 32
+
+
+_FLOAT_JSON = 26
+"""Characters of one float in the JSON answer, at most (repr of a float64 plus a separator)."""
+_BASE = 16_384
+"""The answer without any pixel, panorama or preview: identity, image info, codes, sun, timings (generous)."""
+_PIXEL = 64 * _FLOAT_JSON + 512
+_SH = 54 * _FLOAT_JSON + 128
+_PREVIEWS = _png_json(128, 64, 3) + _png_json(64, 64, 4)
+
+
+def response_bytes(n: int, outputs: set[str], half: bool) -> int:
+    """An upper bound on the size of a JSON answer with ``n`` pixels (estimate) or local codes (render) and these
+    outputs (names of either endpoint; ``local`` and ``global`` as in /v1/estimate)."""
+    per = 0
+    if "local" in outputs or {"panoramas", "sh", "previews"} & outputs:
+        per += _PIXEL
+    if "panoramas" in outputs:
+        per += _exr_json(128, 64, half)
+    if "sh" in outputs:
+        per += _SH
+    if "previews" in outputs:
+        per += _PREVIEWS
+    once = _BASE
+    if "sky_dome" in outputs:
+        once += _exr_json(128, 32, half)
+    if "previews" in outputs:
+        once += _png_json(128, 32, 3)
+    if "visibility" in outputs:
+        once += _png_json(NET_W, NET_H, 1)
+    return once + n * per
+
+
+def check_response_size(n: int, outputs: set[str], half: bool, limit: int, what: str) -> None:
+    """InputError when the answer could exceed ``limit`` bytes (``max_response_bytes``), before any work."""
+    size = response_bytes(n, outputs, half)
+    if size > limit:
+        per = response_bytes(1, outputs, half) - response_bytes(0, outputs, half)
+        most = max(0, (limit - response_bytes(0, outputs, half)) // per) if per else 0
+        raise InputError(
+            f"{what}: {n} with outputs {sorted(outputs)} would make an answer of up to {size} bytes, above the "
+            f"limit of {limit} bytes (max_response_bytes); ask for at most {most}, for fewer outputs (panoramas and "
+            "previews are the large ones), or for encoding exr-half")
 
 
 def identity(m: LightingModel, quality: str) -> ModelIdentity:
@@ -93,7 +154,7 @@ def pixel_panoramas(m, loc, g, has_sun: bool, dome: DomeParts) -> Tensor:
     mode computed them (``loc.sh_log``), else through the renderer (:func:`render_panoramas`)."""
     if getattr(loc, "sh_log", None) is not None and hasattr(m, "local_panoramas"):
         return m.local_panoramas(loc, g, dome)
-    return render_panoramas(m, loc.z_local[0], g.z_sky, g.z_sun, g.sun_dir, has_sun, loc.sun_on[0], dome)
+    return render_panoramas(m, loc.z_local[0], g.z_sky, g.z_sun, g.sun_dir, has_sun, loc.sun_weight[0], dome)
 
 
 def render_panoramas(m: LightingModel, z_local: Tensor, z_sky: Tensor, z_sun: Tensor, sun_dir: Tensor | None,
@@ -102,8 +163,8 @@ def render_panoramas(m: LightingModel, z_local: Tensor, z_sky: Tensor, z_sun: Te
 
     Args:
         z_local: (N, 64).  z_sky: (1, 16).  z_sun: (1, 45).  sun_dir: (1, 3) toward the sun or None.
-        has_sun: whether the scene has a sun.  sun_on: (N,) bool (False drops the direct sun: a shadowed point)
-            or the fraction of the sun kept, float in [0, 1].
+        has_sun: whether the scene has a sun.  sun_on: (N,) the sun's weight per pixel: bool (True = the whole
+            sun, False = none: a shadowed point) or the fraction of the sun kept, float in [0, 1] (SPEC §2.3).
         dome: the image's decoded dome (batch 1).
 
     Returns:

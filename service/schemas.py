@@ -13,25 +13,42 @@ from __future__ import annotations
 import datetime as dt
 from typing import Annotated, Literal
 
-from pydantic import BaseModel, BeforeValidator, ConfigDict, Field
+from pydantic import BaseModel, BeforeValidator, ConfigDict, Field, WithJsonSchema
 
 from model.config import Z_LOCAL, Z_SKY, Z_SUN
 from model.facade import SUN_IRRADIANCE_MAX
+from service.encoding import excerpt
 
 __all__ = [
-    "FiniteFloat", "Encoding", "FitMethod", "EstimateOutput", "RenderOutput", "ESTIMATE_OUTPUTS", "ErrorResponse",
+    "FiniteFloat", "Encoding", "FitMethod", "EstimateOutput", "RenderOutput", "ESTIMATE_OUTPUTS", "RENDER_OUTPUTS",
+    "split_outputs", "ErrorResponse",
     "ModelIdentity", "FitInfo", "ImageInfo", "SunCandidate", "SunOut", "GlobalOut", "SunLight", "SHOut",
     "PixelPreviews", "PixelOut", "VisibilityOut", "EstimateResponse", "SunPosition", "RenderRequest",
     "RenderSun", "RenderResponse", "QualityModeInfo", "ModelCardResponse", "Limits", "HealthResponse",
     "InferenceStatus",
 ]
 
+def _kind(v) -> str:
+    """A JSON value's kind in words (error messages name no Python type)."""
+    if isinstance(v, bool):
+        return "a boolean"
+    if isinstance(v, (int, float)):
+        return "a number"
+    if isinstance(v, (str, bytes)):
+        return "a string"
+    if isinstance(v, (list, tuple)):
+        return "a list"
+    if isinstance(v, dict):
+        return "an object"
+    return "null" if v is None else "another value"
+
+
 def _not_of(kinds: tuple[type, ...], what: str):
     """A before-validator refusing values pydantic's lax mode would coerce (true -> 1.0, "2" -> 2.0, 0 -> false,
     a number -> a datetime): the JSON schema says which type a field takes, and a request of another is a 422."""
     def check(v):
         if isinstance(v, kinds):
-            raise ValueError(f"expected {what}, got {type(v).__name__} {v!r}")
+            raise ValueError(f"expected {what}, got {_kind(v)} {excerpt(v)}")
         return v
     return BeforeValidator(check)
 
@@ -40,7 +57,17 @@ FiniteFloat = Annotated[float, _not_of((bool, str, bytes), "a number"), Field(al
 """A float that must be a JSON number (not a boolean or a string) and finite (NaN and ±inf are a 422)."""
 def _only_bool(v):
     if not isinstance(v, bool):
-        raise ValueError(f"expected true or false, got {type(v).__name__} {v!r}")
+        raise ValueError(f"expected true or false, got {_kind(v)} {excerpt(v)}")
+    return v
+
+
+def split_outputs(v):
+    """``outputs`` as a list of names or one comma-separated string ("sky_dome, sh"); one that names nothing
+    (",,,", "", []) is refused."""
+    if isinstance(v, str):
+        v = [p.strip() for p in v.split(",") if p.strip()]
+    if isinstance(v, (list, tuple)) and not v:
+        raise ValueError("names no output; give at least one name, as a list or comma-separated")
     return v
 
 
@@ -54,6 +81,7 @@ FitMethod = Literal["resize", "crop", "pad"]
 EstimateOutput = Literal["global", "local", "visibility", "sh", "previews", "sky_dome", "panoramas"]
 RenderOutput = Literal["sky_dome", "panoramas", "sh", "previews", "sun_light"]
 ESTIMATE_OUTPUTS: tuple[str, ...] = ("global", "local", "visibility", "sh", "previews", "sky_dome", "panoramas")
+RENDER_OUTPUTS: tuple[str, ...] = ("sky_dome", "panoramas", "sh", "previews", "sun_light")
 
 _strict = ConfigDict(extra="forbid")
 
@@ -225,7 +253,14 @@ class RenderRequest(BaseModel):
     sun_weight: list[Annotated[FiniteFloat, Field(ge=0.0, le=1.0)]] | None = Field(
         None, description="Per local code, the fraction of the direct sun kept, 0..1 (1 = sun_visible true, "
                           "0 = false; between: a partly shaded point); instead of sun_visible.")
-    outputs: list[RenderOutput] = Field(default_factory=lambda: ["sky_dome", "panoramas", "sun_light"])
+    outputs: Annotated[list[RenderOutput], BeforeValidator(split_outputs),
+                       WithJsonSchema({"anyOf": [{"type": "array", "minItems": 1,
+                                                  "items": {"enum": list(RENDER_OUTPUTS), "type": "string"}},
+                                                 {"type": "string", "pattern": r".*[A-Za-z].*"}],
+                                       "title": "Outputs"})] = Field(
+        default_factory=lambda: ["sky_dome", "panoramas", "sun_light"],
+        description="A list of names or one comma-separated string (\"sky_dome,sh\"): sky_dome, panoramas, sh, "
+                    "previews, sun_light; one that names nothing is a 422.")
     encoding: Encoding = "exr"
     quality: str | None = None
 
@@ -251,11 +286,20 @@ class RenderResponse(BaseModel):
 
 
 class Limits(BaseModel):
+    """The limits of this server (settings ``URBANLIGHT_*``, service/settings.py)."""
+
     max_body_bytes: int
     max_image_pixels: int
+    max_aspect_ratio: float = Field(description="Longest over shortest side of an upload (else 422).")
     max_pixels_per_request: int
+    max_response_bytes: int = Field(description="Largest answer, estimated from the pixels and outputs asked for "
+                                                "before any work (else 422).")
     max_concurrency: int
     queue_size: int
+    header_timeout_s: float = Field(description="Request line and headers within this (else 408, closed).")
+    body_timeout_s: float = Field(description="The whole body within this of the headers (else 408, closed).")
+    keep_alive_timeout_s: float = Field(description="An idle keep-alive connection is closed after this.")
+    max_header_bytes: int = Field(description="Request line plus headers (else 400, closed).")
 
 
 class QualityModeInfo(BaseModel):

@@ -48,6 +48,9 @@ class Settings(BaseSettings):
     """Largest request body; beyond it a 413."""
     max_image_pixels: int = 40_000_000
     """Largest decoded image (width x height); beyond it a 422 (decompression-bomb guard)."""
+    max_aspect_ratio: float = 32.0
+    """Longest over shortest side of an upload; beyond it a 422, decided on the header before any pixel is decoded
+    (a 40,000,000 x 1 strip never reaches the decoder). Panoramas of 360 degrees are 2:1 to 8:1."""
     max_pixels_per_request: int = 256
     """Most pixel positions in one /v1/estimate, or local codes in one /v1/render; beyond it a 422."""
     max_concurrency: int = 1
@@ -61,6 +64,24 @@ class Settings(BaseSettings):
     requests drains in about 10 s on 2 CPU cores)."""
     retry_after_s: int = 2
     """Value of the Retry-After header of a 503."""
+    max_response_bytes: int = 8 * 1024 * 1024
+    """Largest JSON answer, estimated before any work from the pixels (or local codes) and the outputs asked for
+    (an upper bound per panorama, preview and SH block); beyond it a 422 that names the cap. 256 pixels with every
+    output would be about 50 MB."""
+    header_timeout_s: float = 10.0
+    """A request line and headers must arrive within this many seconds of the connection opening (or of the
+    previous answer); else a 408 and the connection is closed."""
+    body_timeout_s: float = 30.0
+    """A request body must arrive in full within this many seconds of its headers (25 MiB at 7 Mbit/s); else a 408
+    and the connection is closed."""
+    keep_alive_timeout_s: float = 5.0
+    """An idle keep-alive connection is closed after this many seconds without a new request (uvicorn's
+    ``timeout_keep_alive``)."""
+    send_timeout_s: float = 30.0
+    """A client that stops reading its answer is disconnected once the answer has waited this long to be sent."""
+    max_header_bytes: int = 16384
+    """Request line plus headers at most this large (h11's incomplete-event limit); beyond it a 400 and the
+    connection is closed."""
     cache_size: int = 32
     """Per-image features kept (LRU keyed by image sha256, fit method and quality mode); 0 disables."""
     top_k: int = 3

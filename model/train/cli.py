@@ -33,6 +33,7 @@ import torch
 from model.facade import LightingModel
 from model.nets import build_info_encoders
 from model.provenance import scene_ranges
+from model.redact import redact_meta
 from model.runtime import cpu_info
 from model.train import stages as S
 from model.train.config import stage_config, to_dict
@@ -362,6 +363,7 @@ def cmd_export(args, run: Path) -> None:
     m = LightingModel.load(run / "model.pt")
     out = Path(args.out)
     m.meta["exported_at"] = time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())
+    m.meta = redact_meta(m.meta)  # shipped files name no folder, user or CPU of this machine (model/redact.py)
     fp16 = tuple(p for p in (args.fp16 or "").split(",") if p)
     m.save(out, fp16_parts=fp16)
     stages = m.meta.get("stages", {})
@@ -394,7 +396,7 @@ def cmd_export(args, run: Path) -> None:
         card["notes"] = args.notes
     for path in args.extra or []:  # more measured results (e.g. a backbone comparison), merged as given
         card.update(json.loads(Path(path).read_text()))
-    out.with_suffix(".json").write_text(json.dumps(card, indent=2) + "\n")
+    out.with_suffix(".json").write_text(json.dumps(redact_meta(card), indent=2) + "\n")
     print(f"wrote {out} ({out.stat().st_size / 1e6:.1f} MB) and {out.with_suffix('.json')}")
 
 

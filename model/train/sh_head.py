@@ -32,6 +32,7 @@ from model.lighting.sh_order import project_sh_order
 from model.lighting.tonemap import tonemap
 from model.nets.estimator_net import gather_patches
 from model.nets.sh_head import LOCAL_CLIP, SH_ORDER, SKY_CLIP, SHHead
+from model.redact import redact_meta
 from model.train.data import PackedDataset, pack
 from model.train.paths import home
 from model.train.stages import clip_local
@@ -252,13 +253,14 @@ def main(argv: list[str] | None = None) -> int:
             "val_mse_first": hist["val_first"], "val_mse_last": hist["val_last"], "best_step": hist.get("best_step"),
             "n_train_probes": hist["n_train"], "n_val_probes": hist["n_val"],
             "train_loss": hist["train"][-1][1], "threads": torch.get_num_threads()}
+    meta = redact_meta(meta)  # the file names no folder of this machine (model/redact.py)
     save_sh_head(out, head, m, meta)
     card = {**meta, "kind": "urbanlight SH add-on (Ours_SH, supplement §7.5)", "file": out.name,
             "file_mb": round(out.stat().st_size / 1e6, 3),
             "domain": f"order-{SH_ORDER} SH of tonemap(min(clip_local(P, M_sil, {LOCAL_CLIP}), {SKY_CLIP})), "
                       "basis of model/lighting/sh_order.py; the decoded sun is added at inference",
             "params": sum(p.numel() for p in head.parameters())}
-    out.with_suffix(".json").write_text(json.dumps(card, indent=2) + "\n")
+    out.with_suffix(".json").write_text(json.dumps(redact_meta(card), indent=2) + "\n")
     print(json.dumps({k: card[k] for k in ("file", "file_mb", "val_mse_first", "val_mse_last", "extract_s",
                                            "train_s")}, indent=2))
     return 0

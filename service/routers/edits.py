@@ -13,7 +13,8 @@ from model.errors import InputError
 from model.lighting.frame import elaz_to_dir
 from service.deps import EngineDep
 from service.encoding import exr_response, EXR_MEDIA_TYPE, b64, finite, floats, wants_exr
-from service.outputs import exr_b64, identity, previews_out, render_panoramas, sh_outs, sun_light_out, wrap_deg
+from service.outputs import (check_response_size, exr_b64, identity, previews_out, render_panoramas, sh_outs,
+                             sun_light_out, wrap_deg)
 from service.previews import panorama_png
 from service.schemas import RenderRequest, RenderResponse, RenderSun
 
@@ -93,6 +94,8 @@ def render(req: RenderRequest, engine: EngineDep, accept: Annotated[str | None, 
         raise HTTPException(406, f"Accept: {EXR_MEDIA_TYPE} returns one panorama; this request has {N} local codes")
     want = set(req.outputs)
     half = req.encoding == "exr-half"
+    if not binary:
+        check_response_size(N, want, half, settings.max_response_bytes, "local_codes")
 
     t_wait = time.perf_counter()
     with engine.slot():

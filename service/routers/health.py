@@ -4,12 +4,15 @@ from __future__ import annotations
 
 from fastapi import APIRouter, Request
 
+from model.redact import redact_meta
+
 from service.deps import EngineDep, ModelDep
 from service.encoding import json_safe
 from service.outputs import identity
 from service.schemas import HealthResponse, InferenceStatus, Limits, ModelCardResponse, QualityModeInfo
+from service.settings import Settings
 
-__all__ = ["router"]
+__all__ = ["router", "limits_of"]
 
 router = APIRouter(tags=["health"])
 
@@ -26,13 +29,23 @@ async def healthz(engine: EngineDep, request: Request) -> HealthResponse:
 
 @router.get("/v1/model", response_model=ModelCardResponse)
 def model_card(engine: EngineDep, m: ModelDep) -> ModelCardResponse:
-    """Identity, quality modes, parameter count, the model card (checkpoint meta and config) and the limits."""
+    """Identity, quality modes, parameter count, the model card (checkpoint meta and config) and the limits.
+
+    Everything in it names no folder, user or CPU of any machine: the checkpoint's meta is redacted by
+    :mod:`model.redact` (absolute paths become relative names, machine keys are dropped), and so is the answer.
+    """
     s = engine.settings
-    return ModelCardResponse(
+    card = dict(m.card)
+    card["meta"] = redact_meta(card.get("meta") or {}, this_machine=True)
+    out = ModelCardResponse(
         model=identity(m, engine.default_quality), qualities=list(engine.models),
         modes=([QualityModeInfo(**engine.models.describe(q)) for q in engine.models]
                if hasattr(engine.models, "describe") else []),
-        parameters=sum(p.numel() for p in m.parameters()), card=json_safe(m.card),
-        limits=Limits(max_body_bytes=s.max_body_bytes, max_image_pixels=s.max_image_pixels,
-                      max_pixels_per_request=s.max_pixels_per_request, max_concurrency=s.max_concurrency,
-                      queue_size=s.queue_size))
+        parameters=sum(p.numel() for p in m.parameters()), card=json_safe(card),
+        limits=limits_of(s))
+    return ModelCardResponse.model_validate(redact_meta(out.model_dump(), this_machine=True, top=False))
+
+
+def limits_of(s: Settings) -> Limits:
+    """The limits of ``s`` as ``GET /v1/model`` reports them."""
+    return Limits(**{k: getattr(s, k) for k in Limits.model_fields})

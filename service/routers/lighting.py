@@ -8,12 +8,13 @@ import time
 from typing import Annotated
 
 import torch
-from fastapi import APIRouter, File, Form, Header, HTTPException, UploadFile
+from fastapi import APIRouter, Depends, File, Form, Header, HTTPException, Request, UploadFile
 
 from model.errors import InputError
 from service.deps import EngineDep
-from service.encoding import exr_response, EXR_MEDIA_TYPE, b64, finite, floats, wants_exr
-from service.outputs import exr_b64, identity, in_view, pixel_panoramas, previews_out, sh_outs, sun_light_out
+from service.encoding import exr_response, EXR_MEDIA_TYPE, b64, excerpt, finite, floats, wants_exr
+from service.outputs import (check_response_size, exr_b64, identity, in_view, pixel_panoramas, previews_out, sh_outs,
+                             sun_light_out)
 from service.previews import mask_png, panorama_png
 from service.schemas import (
     ESTIMATE_OUTPUTS,
@@ -37,26 +38,54 @@ DEFAULT_OUTPUTS = "global,local"
 _IMPLIES = {"sky_dome": "global", "sh": "local", "panoramas": "local"}
 
 
-def parse_outputs(text: str) -> set[str]:
-    """Comma-separated or JSON-list output names -> set, with implied sections added.
+def parse_outputs(text: str | list[str] | None) -> set[str]:
+    """Output names -> set, with implied sections added: a comma-separated string, a JSON list, or several such
+    values (a repeated form field). Nothing given means the default; values that name nothing (",,,") are an
+    InputError, as are unknown names.
 
     Example:
         >>> sorted(parse_outputs("sky_dome, sh"))
         ['global', 'local', 'sh', 'sky_dome']
+        >>> sorted(parse_outputs(["global", "visibility"]))
+        ['global', 'visibility']
     """
-    text = (text or "").strip()
-    if text.startswith("["):
-        items = _load_json(text, "outputs", "a list of names")
-        if not isinstance(items, list) or not all(isinstance(i, str) for i in items):
-            raise InputError("outputs: expected a list of names")
-    else:
-        items = [i.strip() for i in text.split(",") if i.strip()]
+    texts = [t for t in ([text] if isinstance(text, str) or text is None else text) if (t or "").strip()]
+    if not texts:
+        texts = [DEFAULT_OUTPUTS]
+    items: list[str] = []
+    for t in texts:
+        t = t.strip()
+        if t.startswith("["):
+            got = _load_json(t, "outputs", "a list of names")
+            if not isinstance(got, list) or not all(isinstance(i, str) for i in got):
+                raise InputError("outputs: expected a list of names")
+            items += [i.strip() for i in got if i.strip()]
+        else:
+            items += [i.strip() for i in t.split(",") if i.strip()]
+    if not items:
+        raise InputError(f"outputs: names no output; choose one or more of {list(ESTIMATE_OUTPUTS)}")
     bad = [i for i in items if i not in ESTIMATE_OUTPUTS]
     if bad:
-        raise InputError(f"outputs: unknown {bad}; choose from {list(ESTIMATE_OUTPUTS)}")
+        raise InputError(f"outputs: unknown {', '.join(excerpt(b, 30) for b in bad[:3])}"
+                         f"{f' and {len(bad) - 3} more' if len(bad) > 3 else ''}; choose from {list(ESTIMATE_OUTPUTS)}")
     out = set(items)
     out |= {_IMPLIES[i] for i in items if i in _IMPLIES}
     return out
+
+
+SINGLE_FIELDS = ("image", "pixels", "encoding", "quality", "fit", "top_k")
+"""Form fields of /v1/estimate given at most once (``outputs`` may repeat: its values are joined)."""
+
+
+async def form_outputs(request: Request) -> list[str]:
+    """Dependency of /v1/estimate: refuses a single-valued field given twice (two ``image`` parts would otherwise
+    leave one silently unused) and returns every ``outputs`` value. The form is FastAPI's, parsed once."""
+    form = await request.form()
+    for name in SINGLE_FIELDS:
+        n = len(form.getlist(name))
+        if n > 1:
+            raise InputError(f"{name}: given {n} times; send it once")
+    return [v for v in form.getlist("outputs") if isinstance(v, str)]
 
 
 def _load_json(text: str, field: str, expected: str):
@@ -122,6 +151,7 @@ def _ms(t0: float) -> float:
                         406: {"description": "image/x-exr asked for more than one panorama"}})
 def estimate(
     engine: EngineDep,
+    all_outputs: Annotated[list[str], Depends(form_outputs)],
     image: Annotated[UploadFile, File(description="JPEG, PNG or WebP (also GIF, BMP, TIFF), any aspect; at most "
                                                   "max_image_pixels pixels (else 422) in a body of at most "
                                                   "max_body_bytes (else 413): see the limits above and "
@@ -129,8 +159,11 @@ def estimate(
     pixels: Annotated[str, Form(description="JSON [[x, y], ...] in the uploaded image's pixel coordinates "
                                             "(integers = pixel centres); may be empty; at most "
                                             "max_pixels_per_request points (else 422).")] = "[]",
-    outputs: Annotated[str, Form(description="Comma-separated: global, local, visibility, sh, previews, sky_dome, "
-                                             "panoramas (sky_dome implies global; sh and panoramas imply local).")]
+    outputs: Annotated[str, Form(description="Comma-separated or a JSON list, or the field repeated: global, "
+                                             "local, visibility, sh, previews, sky_dome, panoramas (sky_dome "
+                                             "implies global; sh and panoramas imply local); one that names "
+                                             "nothing is a 422. Pixels x outputs are capped by "
+                                             "max_response_bytes (else 422).")]
     = DEFAULT_OUTPUTS,
     encoding: Annotated[Encoding, Form(description="Panoramas in JSON: 'exr' (float32) or 'exr-half' "
                                                    "(float16, clamped to 65504).")] = "exr",
@@ -143,7 +176,7 @@ def estimate(
     t_start = time.perf_counter()
     timing: dict[str, float] = {}
     settings = engine.settings
-    want = parse_outputs(outputs)
+    want = parse_outputs(all_outputs if all_outputs else outputs)
     xy_img = parse_pixels(pixels, settings.max_pixels_per_request)
     N = xy_img.shape[0]
     binary = wants_exr(accept)
@@ -152,6 +185,8 @@ def estimate(
                                  "(send one pixel, or none for the sky dome, or ask for JSON)")
     q, m = engine.model(quality)
     half = encoding == "exr-half"
+    if not binary:
+        check_response_size(N, want, half, settings.max_response_bytes, "pixels")
     k = top_k or settings.top_k
     data = image.file.read()
 

@@ -67,7 +67,8 @@ VALID_IMAGES = {  # id: (bytes builder, reported (width, height))
     "webp-alpha": (lambda: encode(photo(W, H, "RGBA"), "WEBP"), (W, H)),
     "exif-orientation-6": (exif_rotated, (H, W)),
     "exif-orientation-8": (lambda: exif_rotated(8), (H, W)),
-    "extreme-aspect-pad": (lambda: encode(photo(30000, 1)), (30000, 1)),
+    "extreme-aspect-pad": (lambda: encode(photo(3200, 100)), (3200, 100)),  # at the 32:1 limit
+    "extreme-aspect-tall": (lambda: encode(photo(50, 1600)), (50, 1600)),
 }
 
 BAD_IMAGES = {  # id: (bytes builder, status, words of the detail)
@@ -80,6 +81,8 @@ BAD_IMAGES = {  # id: (bytes builder, status, words of the detail)
     "bomb-20000x20000-png": (lambda: png_header_only(20000, 20000), 422, ["image", "4000000"]),
     "bomb-4001x1000-png": (lambda: png_header_only(4001, 1000), 422, ["image", "exceeds the limit of 4000000"]),
     "svg": (lambda: b'<svg xmlns="http://www.w3.org/2000/svg" width="10" height="10"/>', 422, ["image"]),
+    "aspect-30000x1-png": (lambda: encode(photo(30000, 1)), 422, ["image", "30000x1", "aspect ratio", "32:1"]),
+    "aspect-1x3301-header": (lambda: png_header_only(1, 3301), 422, ["image", "aspect ratio", "limit of 32:1"]),
     "eps-not-decoded": (lambda: b"%!PS-Adobe-3.0 EPSF-3.0\n%%BoundingBox: 0 0 10 10\n", 422, ["image"]),
 }
 
@@ -88,7 +91,7 @@ BAD_IMAGES = {  # id: (bytes builder, status, words of the detail)
 def test_odd_but_valid_images(post, name):
     """Unusual modes, formats and sizes decode; EXIF rotation is applied before the size is reported."""
     build, (w, h) = VALID_IMAGES[name]
-    fit = "pad" if name == "extreme-aspect-pad" else "resize"
+    fit = "pad" if name.startswith("extreme-aspect") else "resize"
     r = post(build(), pixels=json.dumps([[0, 0], [w - 0.5, h - 0.5]]), fit=fit)
     j = assert_clean_200(r)
     assert (j["image"]["width"], j["image"]["height"]) == (w, h)

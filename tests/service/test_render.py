@@ -144,20 +144,20 @@ class TestRenderErrors:
         ({"latitude": 10.0}, "only used with 'datetime'"),
         ({"unknown_field": 1}, "unknown_field"),
         # values of another JSON type that pydantic's lax mode would coerce (the schema fuzzer found true -> 1.0)
-        ({"sun": {"azimuth_deg": 0, "elevation_deg": True}}, "expected a number, got bool"),
-        ({"sun": {"azimuth_deg": "12", "elevation_deg": 10}}, "expected a number, got str"),
+        ({"sun": {"azimuth_deg": 0, "elevation_deg": True}}, "expected a number, got a boolean"),
+        ({"sun": {"azimuth_deg": "12", "elevation_deg": 10}}, "expected a number, got a string"),
         ({"sky_code": [False] + [0.0] * 15}, "sky_code.0"),
-        ({"local_codes": [[0.0] * 64], "sun_visible": [0]}, "expected true or false, got int"),
+        ({"local_codes": [[0.0] * 64], "sun_visible": [0]}, "expected true or false, got a number"),
         ({"local_codes": [[0.0] * 64], "sun_visible": ["yes"]}, "sun_visible.0"),
         ({"local_codes": [[0.0] * 64], "sun_weight": [1.5]}, "sun_weight.0"),
-        ({"local_codes": [[0.0] * 64], "sun_weight": [True]}, "expected a number, got bool"),
+        ({"local_codes": [[0.0] * 64], "sun_weight": [True]}, "expected a number, got a boolean"),
         ({"local_codes": [[0.0] * 64], "sun_weight": [0.5, 0.5]}, "sun_weight: 2 values for 1 local codes"),
         ({"local_codes": [[0.0] * 64], "sun_weight": [0.5], "sun_visible": [True]}, "give one of them"),
         ({"sun": None, "datetime": 1718971200, "latitude": 0.0, "longitude": 0.0}, "expected an ISO 8601"),
         ({"sun_irradiance": -1.0}, "sun_irradiance"),
         ({"sun_irradiance": 1e7}, "sun_irradiance"),
-        ({"sun_irradiance": True}, "expected a number, got bool"),
-        ({"sun_irradiance": "3"}, "expected a number, got str"),
+        ({"sun_irradiance": True}, "expected a number, got a boolean"),
+        ({"sun_irradiance": "3"}, "expected a number, got a string"),
     ])
     def test_bad_body(self, client, codes, change, needle):
         r = client.post("/v1/render", json=body(codes, **change))
