@@ -3,7 +3,8 @@
 Convention:
     - the camera sits at (0, 0, height) of the lighting frame (SPEC §2.1) after the city is moved
       with :func:`model.synth.city.to_camera_frame`: forward projected on the ground is +y, right is +x,
-      z up; pitch > 0 looks up; no roll.
+      z up; pitch > 0 looks up; roll > 0 lowers the camera's right side (the scene turns counter-clockwise in
+      the image).
     - pixel (x, y), x right, y down; the ray of integer pixel (x, y) passes through the continuous image
       position (x + 0.5, y + 0.5) of an image spanning [0, W) x [0, H) (SPEC §2.4).
 """
@@ -17,7 +18,8 @@ import numpy as np
 
 from model.synth.city import CityScene
 
-__all__ = ["Camera", "sample_camera", "camera_rays", "project"]
+__all__ = ["Camera", "sample_camera", "camera_rays", "project", "view_stats", "view_ok", "FOV_H_DEG", "PITCH_DEG",
+           "ROLL_DEG", "HEIGHT_M"]
 
 WIDTH, HEIGHT = 320, 240
 
@@ -34,6 +36,7 @@ class Camera:
     heading_city: float = 0.0  # azimuth (radians, ccw from the city's +x) of forward, for bookkeeping
     x_city: float = 0.0
     y_city: float = 0.0
+    roll_deg: float = 0.0
 
     @property
     def origin(self) -> np.ndarray:
@@ -42,13 +45,17 @@ class Camera:
     def basis(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(right, forward, up) unit vectors of the camera in the lighting frame."""
         p = math.radians(self.pitch_deg)
-        right = np.array([1.0, 0.0, 0.0])
+        r = math.radians(self.roll_deg)
+        right0 = np.array([1.0, 0.0, 0.0])
         fwd = np.array([0.0, math.cos(p), math.sin(p)])
-        up = np.array([0.0, -math.sin(p), math.cos(p)])
+        up0 = np.array([0.0, -math.sin(p), math.cos(p)])
+        right = math.cos(r) * right0 - math.sin(r) * up0
+        up = math.sin(r) * right0 + math.cos(r) * up0
         return right, fwd, up
 
     def meta(self) -> dict:
-        return {"fov_h_deg": self.fov_h_deg, "pitch_deg": self.pitch_deg, "height_m": self.height_m}
+        return {"fov_h_deg": self.fov_h_deg, "pitch_deg": self.pitch_deg, "height_m": self.height_m,
+                "roll_deg": self.roll_deg}
 
     def with_resolution(self, width: int, height: int) -> "Camera":
         d = asdict(self)
@@ -86,11 +93,23 @@ def _free(x, y, obstacles, margin):
     return True
 
 
+FOV_H_DEG = (40.0, 90.0)
+PITCH_DEG = (-20.0, 25.0)
+ROLL_DEG = (-5.0, 5.0)
+HEIGHT_M = (1.2, 2.2)
+MIN_SKY_FRACTION = 0.05
+"""A view a person would take shows some sky: the camera is re-drawn until at least this fraction of pixels is sky."""
+MIN_MEDIAN_DEPTH_M = 5.0
+"""... and the median depth over all pixels (sky counted as infinitely far) is at least this."""
+
+
 def sample_camera(scene: CityScene, seed: int, attempt: int = 0) -> Camera:
     """A random camera in the scene's open area (deterministic in seed and attempt).
 
-    Position: uniform in a walkable rectangle, at least 0.8 m from obstacles; heading: half uniform,
-    half along the street (±35°); hfov 50–70°, height 1.4–2.0 m, pitch −15..+10°.
+    Position: uniform in a walkable rectangle, at least 0.8 m from obstacles; heading: a quarter uniform,
+    three quarters along a street (±35°); hfov 40–90° (uniform in the focal length's log), height 1.2–2.2 m,
+    pitch −20..+25° (triangular, mode +3°: people tilt up to show buildings and sky more often than down),
+    roll ±5°. Later attempts (the view was rejected) tilt up a little more.
     """
     rng = np.random.default_rng([int(seed), 0xCA, int(attempt)])
     rects = scene.walkable
@@ -102,11 +121,28 @@ def sample_camera(scene: CityScene, seed: int, attempt: int = 0) -> Camera:
         x, y = c * lx - s * ly, s * lx + c * ly
         if _free(x, y, scene.obstacles, 0.8):
             break
-    if rng.random() < 0.5:
+    if rng.random() < 0.25:
         heading = float(rng.uniform(-math.pi, math.pi))
     else:
         heading = scene.main_axis + (math.pi if rng.random() < 0.5 else 0.0) + (0.5 * math.pi if (
             len(rects) > 1 and rng.random() < 0.3) else 0.0) + math.radians(float(rng.uniform(-35, 35)))
-    return Camera(fov_h_deg=float(rng.uniform(50, 70)), pitch_deg=float(rng.uniform(-15, 10)),
-                  height_m=float(rng.uniform(1.4, 2.0)), heading_city=float(heading), x_city=float(x),
-                  y_city=float(y))
+    t_lo, t_hi = (math.log(math.tan(math.radians(v) / 2)) for v in FOV_H_DEG)
+    fov = math.degrees(2 * math.atan(math.exp(float(rng.uniform(t_lo, t_hi)))))
+    lo, hi = PITCH_DEG
+    pitch = float(rng.triangular(lo, 3.0, hi)) + 4.0 * min(int(attempt), 3)
+    return Camera(fov_h_deg=fov, pitch_deg=float(min(pitch, hi)), height_m=float(rng.uniform(*HEIGHT_M)),
+                  heading_city=float(heading), x_city=float(x), y_city=float(y),
+                  roll_deg=float(rng.uniform(*ROLL_DEG)))
+
+
+def view_stats(t: np.ndarray) -> dict:
+    """Sky fraction and median depth (m; sky = inf) of a view from its primary-ray hit distances t (inf = sky)."""
+    t = np.asarray(t, np.float64).ravel()
+    sky = ~np.isfinite(t)
+    med = float(np.median(np.where(sky, np.inf, t)))
+    return {"sky_fraction": float(sky.mean()), "median_depth_m": med if math.isfinite(med) else 1e4}
+
+
+def view_ok(stats: dict) -> bool:
+    """Whether a view shows the street a person would photograph (:data:`MIN_SKY_FRACTION`, :data:`MIN_MEDIAN_DEPTH_M`)."""
+    return stats["sky_fraction"] >= MIN_SKY_FRACTION and stats["median_depth_m"] >= MIN_MEDIAN_DEPTH_M

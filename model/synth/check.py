@@ -36,7 +36,7 @@ def check_sample(d: Path, read_arrays: bool = True) -> tuple[list[str], dict]:
         if k not in m:
             errs.append(f"{d.name}: meta lacks {k}")
     n = len(m.get("pixels", []))
-    if n < 4:
+    if n < 4 and m.get("kind") != "photo":
         errs.append(f"{d.name}: {n} pixels (< 4)")
     files = ["image.png", "sky.exr", "visibility.png"] + [f"local_{i}.exr" for i in range(n)] + \
         [f"local_{i}_mask.png" for i in range(n)]
@@ -89,9 +89,10 @@ def check_sample(d: Path, read_arrays: bool = True) -> tuple[list[str], dict]:
         ec = int(math.floor((az + 180) / 360 * 128)) % 128
         if abs(r - er) > 1 or min(abs(c - ec), 128 - abs(c - ec)) > 1:
             errs.append(f"{d.name}: brightest sky pixel ({r},{c}) is not the sun's ({er},{ec})")
-    st.update(sky_max=float(sky.max()), sky_mean=float(sky.mean()), local_mean=float(np.mean([a.mean() for a in loc])),
-              local_max=float(max(a.max() for a in loc)), img_mean=float(img.mean() / 255),
+    st.update(sky_max=float(sky.max()), sky_mean=float(sky.mean()), img_mean=float(img.mean() / 255),
               vis_frac=float((vis > 127).mean()))
+    if loc:
+        st.update(local_mean=float(np.mean([a.mean() for a in loc])), local_max=float(max(a.max() for a in loc)))
     return errs, st
 
 
@@ -122,8 +123,50 @@ def _check_domes(d: Path, target: int | None) -> dict:
     return {"text": text, "errors": errs, "count": n, "target": target, "sunny_fraction": sunny / max(n, 1)}
 
 
-def check_dataset(d: Path, target: int | None = None, read_arrays: bool = True) -> dict:
-    """Validate every sample directory under ``d`` and return {'text', 'errors', ...} statistics."""
+def photo_noise(dirs: list[Path], n: int = 300, seed: int = 0) -> dict:
+    """Noise level (``model.synth.denoise.noise_level`` of the 8-bit photo decoded to linear) of up to ``n`` photos
+    drawn at random: median, 99th percentile, max, and the median per sky condition."""
+    from PIL import Image
+
+    from model.synth.denoise import noise_level
+
+    rng = np.random.default_rng(seed)
+    pick = [dirs[i] for i in sorted(rng.choice(len(dirs), size=min(n, len(dirs)), replace=False))] if dirs else []
+    levels, by = [], {}
+    for p in pick:
+        x = np.asarray(Image.open(p / "image.png").convert("RGB"), np.float32) / 255
+        lin = np.where(x <= 0.04045, x / 12.92, ((x + 0.055) / 1.055) ** 2.4).astype(np.float32)
+        lv = noise_level(lin)
+        levels.append(lv)
+        try:
+            cond = json.loads((p / "meta.json").read_text()).get("condition", "?")
+        except (OSError, json.JSONDecodeError):
+            cond = "?"
+        by.setdefault(cond, []).append(lv)
+    if not levels:
+        return {"n": 0}
+    return {"n": len(levels), "median": float(np.median(levels)), "p99": float(np.percentile(levels, 99)),
+            "max": float(np.max(levels)), "by_condition": {k: float(np.median(v)) for k, v in sorted(by.items())}}
+
+
+def view_distribution(metas: list[dict]) -> dict:
+    """Share of photos with >= 5 % sky and with a median depth under 5 m (from each meta's ``view``), and quartiles."""
+    v = [m["view"] for m in metas if m.get("view")]
+    if not v:
+        return {"n": 0}
+    sky = np.array([x["sky_fraction"] for x in v])
+    dep = np.array([x["median_depth_m"] for x in v])
+    return {"n": len(v), "sky_ge_5pct": float(np.mean(sky >= 0.05)), "median_depth_lt_5m": float(np.mean(dep < 5.0)),
+            "sky_fraction_quartiles": [float(q) for q in np.percentile(sky, [25, 50, 75])],
+            "median_depth_quartiles_m": [float(q) for q in np.percentile(np.minimum(dep, 1e4), [25, 50, 75])]}
+
+
+def check_dataset(d: Path, target: int | None = None, read_arrays: bool = True, noise_samples: int = 0,
+                  study: Path | None = None) -> dict:
+    """Validate every sample directory under ``d`` and return {'text', 'errors', ...} statistics.
+
+    ``noise_samples`` > 0 measures the noise level of that many photos (:func:`photo_noise`); ``study`` is the JSON of
+    ``python -m model.synth denoise-study`` (the photos against high-spp references), whose summary is reported."""
     d = Path(d)
     man = {}
     if (d / "manifest.json").is_file():
@@ -197,8 +240,34 @@ def check_dataset(d: Path, target: int | None = None, read_arrays: bool = True) 
             f"  ln(k*E_h) (mean, std, n) by sunny, for domes.EXPOSURE_FIT: {fit}",
             f"  render seconds per scene: median {np.median(times):.2f}" if times else "",
             f"  errors: {len(errs)}"]
+    views = view_distribution(metas)
+    kinds = Counter(m.get("kind", "full") for m in metas)
+    domains = Counter(m.get("domain", "train") for m in metas)
+    skies = Counter(m.get("sky_model", "hosek") for m in metas)
+    denoised = sum(bool(m.get("render", {}).get("denoised")) for m in metas)
+    text.insert(2, f"  kinds {dict(kinds)}; domains {dict(domains)}; sky models {dict(skies)}; "
+                   f"tone curves {dict(Counter(m.get('tone_curve', 'srgb') for m in metas))}; denoised {denoised}/{n}")
+    if views.get("n"):
+        text.insert(3, f"  views ({views['n']}): >= 5% sky {views['sky_ge_5pct']:.3f} (target >= 0.80); median depth "
+                       f"< 5 m {views['median_depth_lt_5m']:.3f} (target <= 0.05); sky fraction quartiles "
+                       f"{[round(q, 3) for q in views['sky_fraction_quartiles']]}, median depth quartiles (m) "
+                       f"{[round(q, 1) for q in views['median_depth_quartiles_m']]}")
+    noise = photo_noise(dirs, noise_samples) if noise_samples else {"n": 0}
+    if noise.get("n"):
+        text.append(f"  noise level (b) of {noise['n']} photos: median {noise['median']:.4f}, p99 {noise['p99']:.4f} "
+                    f"(target <= 0.03), max {noise['max']:.4f}; by condition "
+                    + ", ".join(f"{k} {v:.4f}" for k, v in noise["by_condition"].items()))
+    st = None
+    if study is not None and Path(study).is_file():
+        st = json.loads(Path(study).read_text())
+        for name, v in st.get("summary", {}).items():
+            text.append(f"  denoise study (a), {len(st['rows'])} scenes vs {st['ref_spp']} spp, {name}: mean abs. rel. "
+                        f"error {v['mare']:.4f} (target <= 0.05), sun-lit {v['mare_sun'] or float('nan'):.4f}, shadow "
+                        f"{v['mare_shadow'] or float('nan'):.4f}, {v['seconds']:.2f} s a photo")
     text += [f"  ERROR {e}" for e in errs[:50]]
     return {"text": "\n".join(t for t in text if t), "errors": errs, "count": n, "target": tgt,
+            "kinds": dict(kinds), "domains": dict(domains), "views": views, "noise": noise,
+            "denoise_study": st["summary"] if st else None,
             "counted": nc, "counted_scenes_paired": c_pairs, "reserved": dict(reserved),
             "sunny_fraction": len(sunny) / max(n, 1), "elevation_hist": hist, "conditions": dict(conds),
             "exposure_fit": {str(k): v for k, v in fit.items()}}

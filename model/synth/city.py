@@ -671,20 +671,55 @@ def _street(b: _Builder, rng, axis_len, road_w, sw, yaw, style, hrange, cross=No
                     _car(b, rng, p[0], p[1], yaw + (0 if rng.random() < 0.9 else math.pi))
 
 
-def generate_city(seed: int) -> CityScene:
-    """A random street, crossing or square scene from a scene seed (deterministic)."""
+LAYOUTS = {"train": ("street", "crossing", "square"), "ood": ("alley",)}
+"""Layout families of each data domain: the out-of-domain sets add narrow alleys between tall walls, which no
+training scene has (half of their scenes are alleys, the rest the training families with OOD materials)."""
+
+
+def _ood_materials(mats: list[Material], rng: np.random.Generator) -> list[Material]:
+    """The reserved OOD material set: facades, trim and shopfronts repainted in saturated pastel hues and the ground
+    in ochre or terracotta paving, keeping each texture's own luminance pattern and roughness."""
+    out = []
+    for spec, m in zip(SLOTS, mats):
+        if spec.kind in ("facade", "trim", "shopfront", "ground", "pavement"):
+            lum = np.clip(m.color @ np.array([0.2126, 0.7152, 0.0722], np.float32), 0, 1)[..., None]
+            if spec.kind in ("ground", "pavement"):
+                h, sat, val = float(rng.uniform(0.02, 0.1)), float(rng.uniform(0.35, 0.6)), float(rng.uniform(0.5, 0.8))
+            else:
+                h, sat, val = float(rng.uniform(0, 1)), float(rng.uniform(0.3, 0.6)), float(rng.uniform(0.65, 0.95))
+            tint = np.asarray(_hsv(h, sat, val), np.float32)
+            color = np.clip(lum * tint / max(_lum_of(tint), 1e-4), 0, 1)  # the texel's luminance, the tint's chroma
+            m = Material(**{**m.__dict__, "color": color.astype(np.float32), "desc": m.desc + ":ood-paint"})
+        out.append(m)
+    return out
+
+
+def _lum_of(rgb) -> float:
+    r = np.asarray(rgb, np.float64)
+    return float(0.2126 * r[0] + 0.7152 * r[1] + 0.0722 * r[2])
+
+
+def generate_city(seed: int, domain: str = "train") -> CityScene:
+    """A random street, crossing or square scene from a scene seed (deterministic). ``domain`` "ood" draws the
+    reserved layout family and material set (:data:`LAYOUTS`, :func:`_ood_materials`) for the out-of-domain sets."""
+    if domain not in LAYOUTS:
+        raise ValueError(f"domain must be one of {sorted(LAYOUTS)}, got {domain!r}")
     rng = np.random.default_rng([int(seed), 0xC1])
+    ood_rng = np.random.default_rng([int(seed), 0x00D])
     b = _Builder()
     layout = str(rng.choice(["street", "crossing", "square"], p=[0.45, 0.3, 0.25]))
     style = str(rng.choice(["residential", "commercial", "mixed"]))
     hr = [(4.0, 14.0), (8.0, 30.0), (15.0, 70.0)][rng.choice(3, p=[0.35, 0.45, 0.2])]
     road_w = float(rng.uniform(5, 16))
     sw = float(rng.uniform(1.5, 5.0))
+    if domain == "ood" and ood_rng.random() < 0.5:
+        layout, hr = "alley", (10.0, 40.0)
+        road_w, sw = float(ood_rng.uniform(2.5, 4.5)), float(ood_rng.uniform(0.6, 1.2))
     yaw = float(rng.uniform(-math.pi, math.pi))
     walk: list[tuple[float, float, float, float]] = []
     b.add("ground", [0, 0, -0.5], [1500, 1500, 0.5])
     L = 140.0
-    if layout in ("street", "crossing"):
+    if layout in ("street", "crossing", "alley"):
         cross = None
         if layout == "crossing":
             cross = (float(rng.uniform(-25, 25)), float(rng.uniform(6, 14)))
@@ -734,6 +769,8 @@ def generate_city(seed: int) -> CityScene:
             b.add(f"facade{int(rng.integers(0, 6))}", [r * math.cos(ang), r * math.sin(ang), hh / 2],
                   [s[0], s[1], hh / 2], _rz(float(rng.uniform(0, 3.14))))
     mats = _materials(rng)
+    if domain == "ood":
+        mats = _ood_materials(mats, ood_rng)
     # obstacles/walkable are in the city frame; walkable rectangles are in the street frame (rotated by yaw)
     return CityScene(b.boxes, mats, walk, b.obstacles, layout, yaw,
                      {"style": style, "road_w": road_w, "sidewalk_w": sw, "height_range": hr, "dropped": b.dropped,

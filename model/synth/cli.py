@@ -93,7 +93,8 @@ def cmd_generate(a) -> int:
                   "a directory not named train*", flush=True)
         mine = kept
     w, h = (int(v) for v in a.size.lower().split("x"))
-    cfg = GenConfig(quality=a.quality, lightings=a.lightings, n_pixels=a.pixels, width=w, height=h)
+    cfg = GenConfig(quality=a.quality, lightings=a.lightings, n_pixels=a.pixels, width=w, height=h,
+                    photo_only=a.photo_only)
     _write_manifest(out, "samples", cfg.to_json(), seeds, {"shard": f"{k}/{n}"})
     todo = [s for s in mine if not all(sample_complete(out / sample_name(s, li), cfg.n_pixels)
                                        for li in range(cfg.lightings))]
@@ -152,7 +153,8 @@ def cmd_domes(a) -> int:
 def cmd_check(a) -> int:
     from model.synth.check import check_dataset
 
-    rep = check_dataset(Path(a.dir).expanduser(), target=a.target)
+    rep = check_dataset(Path(a.dir).expanduser(), target=a.target, noise_samples=a.noise_samples,
+                        study=Path(a.study).expanduser() if a.study else None)
     print(rep["text"])
     if a.json:
         Path(a.json).write_text(json.dumps({k: v for k, v in rep.items() if k != "text"}, indent=1))
@@ -166,7 +168,7 @@ def cmd_bench(a) -> int:
     from model.synth.render import Renderer
 
     R = Renderer(a.quality, threads=a.threads)
-    cfg = GenConfig(quality=a.quality, lightings=2)
+    cfg = GenConfig(quality=a.quality, lightings=2, photo_only=a.photo_only)
     render_scene(R, 2_000_000, cfg)  # warm-up: kernels compile
     times, cpu = [], []
     with tempfile.TemporaryDirectory() as td:
@@ -179,7 +181,7 @@ def cmd_bench(a) -> int:
             cpu.append((time.process_time() - c) / cfg.lightings)
     import numpy as np
 
-    print(json.dumps({"quality": a.quality, "variant": R.variant, "s_per_sample_median": float(np.median(times)),
+    print(json.dumps({"quality": a.quality, "photo_only": bool(a.photo_only), "variant": R.variant, "s_per_sample_median": float(np.median(times)),
                       "s_per_sample_mean": float(np.mean(times)), "s_per_sample_max": float(np.max(times)),
                       "cpu_s_per_sample": float(np.median(cpu)),
                       "samples": a.n * cfg.lightings, "cpu": cpu_model(), "threads": a.threads or os.cpu_count(),
@@ -203,6 +205,9 @@ def main(argv=None) -> int:
     g.add_argument("--shard", default=None, help="k/n: render seeds with seed %% n == k")
     g.add_argument("--threads", type=int, default=None)
     g.add_argument("--contact-sheet", default=None)
+    g.add_argument("--photo-only", action="store_true",
+                   help="photo-only samples (image, sky dome, visibility, meta; no probes): for the networks that "
+                        "learn from the photo alone; write them to their own directory")
     g.add_argument("--size", default="320x240", help=argparse.SUPPRESS)  # tiny renders in tests
     g.set_defaults(fn=cmd_generate)
     d = sub.add_parser("domes", help="sky domes only (stage 1), npz shards")
@@ -216,12 +221,22 @@ def main(argv=None) -> int:
     c.add_argument("dir")
     c.add_argument("--target", type=int, default=None, help="target sample count (default from the seeds)")
     c.add_argument("--json", default=None)
+    c.add_argument("--noise-samples", type=int, default=0,
+                   help="measure the render-noise level of this many photos (e.g. 300; ~0.4 s each)")
+    c.add_argument("--study", default=None, help="JSON of `denoise-study` to report beside the set")
     c.set_defaults(fn=cmd_check)
     b = sub.add_parser("bench", help="seconds per sample on this machine")
     b.add_argument("--quality", default="default", choices=list(QUALITY_NAMES),
                    help="render settings; default: chosen for this machine's CPU class (model.synth.render)")
     b.add_argument("--n", type=int, default=4, help="scenes (x2 lightings)")
+    b.add_argument("--photo-only", action="store_true", help="time photo-only samples (no probes)")
     b.add_argument("--threads", type=int, default=None)
     b.set_defaults(fn=cmd_bench)
+    ds = sub.add_parser("denoise-study", help="clean photos against high-spp references of the same views")
+    ds.add_argument("--seeds", required=True, help="A:B scene seeds (use development seeds, e.g. 2000600:2000610)")
+    ds.add_argument("--ref-spp", type=int, default=1024)
+    ds.add_argument("--threads", type=int, default=None)
+    ds.add_argument("--json", default=None)
+    ds.set_defaults(fn=lambda a: __import__("model.synth.study", fromlist=["main_study"]).main_study(a))
     a = ap.parse_args(argv)
     return a.fn(a)

@@ -30,6 +30,10 @@ PROBE_OFFSET = 0.10
 """Probes sit 10 cm off the surface along its normal."""
 EXPOSURE_PERCENTILE = 97.0
 EXPOSURE_TARGET = 0.9
+EXPOSURE_PERCENTILE_RANGE = (90.0, 99.5)
+EXPOSURE_EV_RANGE = (-1.0, 1.0)
+"""Auto-exposure of a render: the luminance percentile p (uniform in this range) of k·L is brought to 0.9, then
+k is scaled by 2**ev with ev uniform in EXPOSURE_EV_RANGE; drawn per sample, the same for every sky condition."""
 
 
 @dataclass
@@ -42,6 +46,7 @@ class GenConfig:
     width: int = 320
     height: int = 240
     condition: str | None = None  # force clear/partly/overcast (tests, development)
+    photo_only: bool = False  # image, sky dome, visibility and meta only: no probes (SPEC §3 photo-only samples)
 
     def to_json(self) -> dict:
         return asdict(self)
@@ -73,10 +78,31 @@ def luminance(rgb: np.ndarray) -> np.ndarray:
     return 0.2126 * rgb[..., 0] + 0.7152 * rgb[..., 1] + 0.0722 * rgb[..., 2]
 
 
-def exposure(img: np.ndarray) -> float:
-    """k such that the 97th percentile of the luminance of k·img is 0.9."""
-    q = float(np.percentile(luminance(img), EXPOSURE_PERCENTILE))
-    return EXPOSURE_TARGET / q if q > 1e-12 else 1.0
+def exposure(img: np.ndarray, percentile: float = EXPOSURE_PERCENTILE, ev: float = 0.0) -> float:
+    """k such that the ``percentile`` of the luminance of k·img is 0.9, times 2**ev."""
+    q = float(np.percentile(luminance(img), percentile))
+    return (EXPOSURE_TARGET / q if q > 1e-12 else 1.0) * 2.0 ** float(ev)
+
+
+def exposure_rule(seed: int, lighting: int) -> dict:
+    """The randomised auto-exposure rule of one sample (:data:`EXPOSURE_PERCENTILE_RANGE`, :data:`EXPOSURE_EV_RANGE`)."""
+    rng = np.random.default_rng([int(seed), 0xE7, int(lighting)])
+    return {"percentile": float(rng.uniform(*EXPOSURE_PERCENTILE_RANGE)), "ev": float(rng.uniform(*EXPOSURE_EV_RANGE))}
+
+
+TONE_CURVES = {"train": "srgb", "ood": "filmic"}
+"""How each domain writes the photo: training data as SPEC §2.5's sRGB(clip(k·L)); the OOD sets through a filmic
+curve (Narkowicz's ACES fit) that neither the renders nor the training-time augmentations use."""
+
+
+def tone_map(x: np.ndarray, curve: str) -> np.ndarray:
+    """LDR photo in [0, 1] (sRGB-encoded) from linear k·L (H, W, 3)."""
+    x = np.clip(np.asarray(x, np.float64), 0.0, None)
+    if curve == "filmic":
+        x = np.clip(x * (2.51 * x + 0.03) / (x * (2.43 * x + 0.59) + 0.14), 0.0, 1.0)
+    elif curve != "srgb":
+        raise ValueError(f"unknown tone curve {curve!r}")
+    return srgb_encode(torch.from_numpy(np.clip(x, 0.0, 1.0))).numpy()
 
 
 def splat(pano: np.ndarray, sun_dir: np.ndarray, irradiance: np.ndarray) -> np.ndarray:
@@ -164,24 +190,39 @@ def render_scene(R, seed: int, cfg: GenConfig, lightings: list[int] | None = Non
     ``scene`` replaces the generated city (a city.CityScene in its own frame; tests). Each returned dict
     also carries ``_city`` (the scene in the lighting frame) and ``_camera`` for checks; they are not written.
     """
+    from model.splits import domain_of
     from model.synth.render import get_quality
 
     q = get_quality(cfg.quality)
+    domain = domain_of(seed)
     t0 = time.time()
-    sc = city.generate_city(seed) if scene is None else scene
+    sc = city.generate_city(seed, domain) if scene is None else scene
     cam = scw = hits = None
-    for attempt in range(8):
+    best = None
+    ys, xs = np.mgrid[0:cfg.height, 0:cfg.width]
+    for attempt in range(12):
         cam = camera.sample_camera(sc, seed, attempt).with_resolution(cfg.width, cfg.height)
         scw = city.to_camera_frame(sc, (cam.x_city, cam.y_city), cam.heading_city)
         R.set_city(scw)
-        ys, xs = np.mgrid[0:cfg.height, 0:cfg.width]
         dirs = camera.camera_rays(cam, xs.ravel() + 0.5, ys.ravel() + 0.5)
         hits = R.trace(cam.origin[None], dirs)
         near = np.mean(hits["t"] < 2.5)
         back = np.mean(hits["backface"])
         usable = np.mean(np.isfinite(hits["t"]) & (hits["t"] < 80.0))
-        if near < 0.35 and back < 0.02 and usable > 0.15:
+        view = camera.view_stats(hits["t"])
+        sane = near < 0.35 and back < 0.02 and usable > 0.15
+        if sane and camera.view_ok(view):
+            best = None
             break
+        score = (sane, camera.view_ok(view), min(view["sky_fraction"], 0.05) + min(view["median_depth_m"], 5) / 100)
+        if best is None or score > best[0]:
+            best = (score, attempt)
+    if best is not None:  # no attempt passed every rule: take the best one
+        cam = camera.sample_camera(sc, seed, best[1]).with_resolution(cfg.width, cfg.height)
+        scw = city.to_camera_frame(sc, (cam.x_city, cam.y_city), cam.heading_city)
+        R.set_city(scw)
+        hits = R.trace(cam.origin[None], camera.camera_rays(cam, xs.ravel() + 0.5, ys.ravel() + 0.5))
+        view = camera.view_stats(hits["t"])
     origin = cam.origin
     H, W = cfg.height, cfg.width
     p_hit = hits["p"]
@@ -193,7 +234,7 @@ def render_scene(R, seed: int, cfg: GenConfig, lightings: list[int] | None = Non
     pixels = None
     results = []
     for li in order:
-        sp = sky.sample_sky(seed, li, cfg.condition)
+        sp = sky.sample_sky(seed, li, cfg.condition, domain)
         s = sky.sun_vector(sp.sun_el, sp.sun_az)
         hw, esun = R.hosek_wilkie(s, sp.turbidity, sp.albedo)
         out = sky.compose(sp, R.env_directions(), hw, esun)
@@ -211,17 +252,18 @@ def render_scene(R, seed: int, cfg: GenConfig, lightings: list[int] | None = Non
                 vis[idx[~occ]] = 1.0
         vis = vis.reshape(H, W)
         if li == 0:
-            pixels = _choose_pixels(rng, hits, vis, sunny, cam, cfg.n_pixels, R, origin)
+            pixels = [] if cfg.photo_only else _choose_pixels(rng, hits, vis, sunny, cam, cfg.n_pixels, R, origin)
         if li not in lights:  # (lighting 0 only chose the pixels)
             continue
         rseed = (int(seed) * 7919 + li * 104729 + 17) & 0x7FFFFFFF
-        img = R.render_image(cam, q.image_spp, rseed)
-        k = exposure(img)
+        img = R.render_photo(cam, rseed, q)
+        rule = exposure_rule(seed, li)
+        k = exposure(img, rule["percentile"], rule["ev"])
         dome = sky.dome(out["env"], ss=4)
         if sunny:
             dome = splat(dome, s, e_sun)
         results.append(dict(li=li, sp=sp, out=out, s=s, sunny=sunny, e_sun=e_sun, vis=vis, img=img, k=k,
-                            dome=dome, rseed=rseed, env=out["env"]))
+                            dome=dome, rseed=rseed, env=out["env"], rule=rule))
     # probes: geometry-only parts once, radiance per lighting
     pix = np.array(pixels, np.int64).reshape(-1, 2)
     ii = pix[:, 1] * W + pix[:, 0]
@@ -234,16 +276,18 @@ def render_scene(R, seed: int, cfg: GenConfig, lightings: list[int] | None = Non
         h = R.trace(o[None], pano_dirs.reshape(-1, 3))
         masks.append(h["hit"].reshape(64, 128))
     samples = []
+    curve = TONE_CURVES[domain]
     for res in results:
         li = res["li"]
-        R.set_lighting(res["env"], res["s"], res["e_sun"])
+        if len(O):
+            R.set_lighting(res["env"], res["s"], res["e_sun"])
         locals_, pvis = probe_labels(R, O, res["s"], res["e_sun"], res["sunny"], res["k"], q.probe_spp,
                                      res["rseed"] + 1)
         k = res["k"]
         sun_meta = None
         if res["sunny"]:
             sun_meta = {"azimuth_deg": math.degrees(res["sp"].sun_az), "elevation_deg": math.degrees(res["sp"].sun_el)}
-        img_ldr = srgb_encode(torch.from_numpy(np.clip(k * res["img"], 0, 1))).numpy()
+        img_ldr = tone_map(k * res["img"], curve)
         meta = {
             "sunny": bool(res["sunny"]),
             "sun": sun_meta,
@@ -271,14 +315,22 @@ def render_scene(R, seed: int, cfg: GenConfig, lightings: list[int] | None = Non
                       "materials": [m.desc for m in scw.materials]},
             "visibility_sky_value": 0,
             "generator_version": GENERATOR_VERSION,
+            "kind": "photo" if cfg.photo_only else "full",
+            "domain": domain,
+            "sky_model": res["sp"].sky_model,
+            "tone_curve": curve,
+            "exposure_rule": res["rule"],
+            "view": view,
             "quality": cfg.quality,
-            "render": {"image_spp": q.image_spp, "probe_spp": q.probe_spp, "max_depth": q.max_depth},
+            "render": {"image_spp": q.image_spp, "probe_spp": q.probe_spp, "max_depth": q.max_depth,
+                       "denoised": bool(q.denoise), "aov_spp": int(q.aov_spp) if q.denoise else 0},
             "variant": R.variant,
             "image_size": [W, H],
         }
         samples.append({"name": sample_name(seed, li), "image": img_ldr, "sky": res["dome"] * k,
                         "locals": locals_, "masks": masks, "visibility": res["vis"], "meta": meta,
-                        "_city": scw, "_camera": cam, "_sun_irradiance_raw": res["e_sun"]})
+                        "_city": scw, "_camera": cam, "_sun_irradiance_raw": res["e_sun"], "_linear": res["img"],
+                        "_hit": hits["hit"].reshape(H, W)})
     for smp in samples:  # not in meta.json: files stay byte-identical for a seed
         smp["seconds"] = (time.time() - t0) / max(len(samples), 1)
     return samples

@@ -37,24 +37,26 @@ class Quality:
     max_depth: int
     env_res: tuple[int, int] = (256, 512)  # (H, W) of the sky envmap
     vis_ss: int = 1  # visibility supersampling per axis (1 = the pixel centre)
+    denoise: bool = False  # the photo denoised by OIDN with albedo and normal AOVs (model.synth.denoise)
+    aov_spp: int = 32  # samples per pixel of the albedo / normal AOVs that guide the denoiser
 
 
 QUALITIES = {
+    "clean": Quality(16, 16, 3, denoise=True),
+    "clean-high": Quality(64, 64, 4, denoise=True),
     "preview": Quality(8, 8, 3),
-    "standard": Quality(16, 32, 3),  # "default" of generator 0.2 (the first ~3,000 training samples)
+    "standard": Quality(16, 32, 3),  # the noisy photos of generator 0.2-0.3 (kept to reproduce old sets)
     "high": Quality(64, 128, 4),
     "test": Quality(2, 2, 3, env_res=(32, 64)),
+    "test-clean": Quality(2, 2, 3, env_res=(32, 64), denoise=True, aov_spp=2),
 }
 
 DEFAULT_BY_MACHINE = {
-    # Intel AVX-512 class, measured (python -m model.synth bench, 2 cores, idle): image 16 spp + probes 32 spp
-    # took 1.6 s per sample, over the <= 1.0 s budget; the render is ~90 % of it and linear in spp, so halve both.
-    "avx512": Quality(8, 16, 3),
-    # AVX2-only class, measured on a 2-core AMD EPYC (python -m model.synth bench, median of 6, idle): 8/16 spp at
-    # depth 3 took 2.64 s per sample, inside the <= 3 s budget (4/8 spp at depth 3: 1.77 s; 4/8 at depth 2: 1.35 s;
-    # 16/32 at depth 3: 4.35 s). The same settings as the Intel class keep the two classes' data alike: fewer spp
-    # would only add noise, but depth 2 drops the one indirect bounce that lights the shadows (a bias).
-    "avx2": Quality(8, 16, 3),
+    # Every class renders clean photos: 16 spp path-traced, denoised with 32-spp albedo/normal AOVs. Measured on a
+    # 2-core AMD EPYC (Zen 4, AVX-512) against a 1,024-spp render of the same scene: mean absolute relative error
+    # 0.045 (0.047 without the clean-AOV flag; 0.052 from 8 spp), the un-denoised 16-spp photo 0.163.
+    "avx512": QUALITIES["clean"],
+    "avx2": QUALITIES["clean"],
 }
 
 
@@ -382,6 +384,7 @@ class Renderer:
         pd["n_probes"] = self.n_probes
         self.probe_sensor = mi.load_dict(pd, parallel=False)
         self.hw = HosekWilkie(variant=self.variant, threads=threads)
+        self.aov_integrator = mi.load_dict({"type": "aov", "aovs": "al:albedo,nn:sh_normal"})
         self._shape_ids = None
         self._env_dirs = None
 
@@ -547,6 +550,28 @@ class Renderer:
         t = math.tan(math.radians(cam.fov_h_deg) / 2)
         self.cam_sensor.set_pose(cam.origin, right, fwd, up, t, t * self.height / self.width)
         return self._render(self.cam_sensor, spp, seed)
+
+    def render_aovs(self, cam, spp: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
+        """Albedo (H, W, 3) in [0, 1] and shading normal (H, W, 3) in [-1, 1] of the camera view (0 where it sees sky)."""
+        right, fwd, up = cam.basis()
+        t = math.tan(math.radians(cam.fov_h_deg) / 2)
+        self.cam_sensor.set_pose(cam.origin, right, fwd, up, t, t * self.height / self.width)
+        img = self.mi.render(self.scene, sensor=self.cam_sensor, integrator=self.aov_integrator, spp=int(spp),
+                             seed=int(seed) & 0x7FFFFFFF)
+        a = np.array(img, dtype=np.float32)
+        return np.clip(a[..., 0:3], 0.0, 1.0), np.clip(a[..., 3:6], -1.0, 1.0)
+
+    def render_photo(self, cam, seed: int, quality: Quality | str | None = None) -> np.ndarray:
+        """The camera image at ``quality`` (default: the renderer's): path-traced, then denoised when the quality
+        says so."""
+        q = self.quality if quality is None else get_quality(quality)
+        img = self.render_image(cam, q.image_spp, seed)
+        if not q.denoise:
+            return img
+        from model.synth.denoise import denoise
+
+        albedo, normal = self.render_aovs(cam, q.aov_spp, seed + 1)
+        return denoise(img, albedo, normal)
 
     def render_probes(self, origins: np.ndarray, spp: int, seed: int) -> np.ndarray:
         """Linear HDR 128x64 panoramas (P, 64, 128, 3) from ``origins`` (P, 3) (SPEC §2.2 grid, lighting frame),

@@ -21,7 +21,7 @@ from dataclasses import asdict, dataclass, field
 
 import numpy as np
 
-__all__ = ["SkyParams", "sample_sky", "sun_vector", "envmap_directions", "envmap_lookup", "compose", "dome",
+__all__ = ["SkyParams", "sample_sky", "cie_sky", "cie_colour_sky", "SKY_MODELS", "CIE_TYPES", "sun_vector", "envmap_directions", "envmap_lookup", "compose", "dome",
            "preetham", "CONDITIONS", "SUNNY_MIN_TRANSMITTANCE"]
 
 CONDITIONS = ("clear", "partly", "overcast")
@@ -59,6 +59,8 @@ class SkyParams:
     overcast_level: float  # overcast horizontal illuminance relative to the clear sky + sun
     overcast_tint: tuple[float, float, float]
     cloud_soft: float = 0.6  # width of the density ramp above the coverage threshold (noise std units)
+    sky_model: str = "hosek"  # "hosek" (training) or "cie" (the CIE general sky, reserved for the OOD sets)
+    cie_type: int = 0  # CIE standard general sky type (1-15) when sky_model == "cie"
     extra: dict = field(default_factory=dict)
 
     def to_json(self) -> dict:
@@ -73,8 +75,19 @@ def sun_vector(el: float, az: float) -> np.ndarray:
     return np.array([math.cos(el) * math.sin(az), math.cos(el) * math.cos(az), math.sin(el)])
 
 
-def sample_sky(seed: int, lighting: int, condition: str | None = None) -> SkyParams:
-    """Random lighting ``lighting`` of scene ``seed`` (deterministic). ``condition`` forces clear/partly/overcast."""
+SKY_MODELS = {"train": "hosek", "ood": "cie"}
+"""The sky model of each data domain: training renders the Hosek–Wilkie sky (with a Preetham mix, clouds and CIE
+overcast); the out-of-domain sets alone use the CIE standard general sky, whose luminance and colour training never
+sees."""
+CIE_TYPES = {"clear": (11, 12, 13, 14, 15), "partly": (7, 8, 9, 10), "overcast": (1, 2, 3, 4)}
+"""CIE general sky types drawn for each condition of the OOD domain."""
+
+
+def sample_sky(seed: int, lighting: int, condition: str | None = None, domain: str = "train") -> SkyParams:
+    """Random lighting ``lighting`` of scene ``seed`` (deterministic). ``condition`` forces clear/partly/overcast;
+    ``domain`` "ood" draws the reserved CIE sky model (:data:`SKY_MODELS`)."""
+    if domain not in SKY_MODELS:
+        raise ValueError(f"domain must be one of {sorted(SKY_MODELS)}, got {domain!r}")
     rng = np.random.default_rng([int(seed), 0x5C, int(lighting)])
     cond = condition or str(rng.choice(CONDITIONS, p=CONDITION_P))
     # sun elevation: uniform in sin(el) over [2°, 88°] mixed with uniform in el (more low suns)
@@ -87,7 +100,7 @@ def sample_sky(seed: int, lighting: int, condition: str | None = None) -> SkyPar
         coverage = float(rng.uniform(0.3, 0.85))
     else:
         coverage = 1.0
-    return SkyParams(
+    p = SkyParams(
         condition=cond, sun_el=el, sun_az=az,
         turbidity=float(rng.uniform(1.7, 7.0) if cond != "overcast" else rng.uniform(3, 9)),
         albedo=float(rng.uniform(0.05, 0.4)),
@@ -110,6 +123,11 @@ def sample_sky(seed: int, lighting: int, condition: str | None = None) -> SkyPar
         overcast_tint=tuple(float(x) for x in np.exp(rng.normal(0.0, 0.04, 3))),
         cloud_soft=float(rng.uniform(0.4, 1.3)),
     )
+    if domain == "ood":  # drawn after the training parameters, so a seed's other parameters do not change
+        p.sky_model = SKY_MODELS["ood"]
+        p.cie_type = int(rng.choice(CIE_TYPES[cond]))
+        p.preetham_w = 0.0
+    return p
 
 
 # ------------------------------------------------------------------------------------------- grids
@@ -205,6 +223,50 @@ def preetham(d: np.ndarray, sun: np.ndarray, T: float) -> np.ndarray:
     return np.maximum(rgb, 0.0)
 
 
+_CIE_ABCDE = {
+    1: (4.0, -0.70, 0, -1.0, 0.00), 2: (4.0, -0.70, 2, -1.5, 0.15), 3: (1.1, -0.8, 0, -1.0, 0.00),
+    4: (1.1, -0.8, 2, -1.5, 0.15), 5: (0.0, -1.0, 0, -1.0, 0.00), 6: (0.0, -1.0, 2, -1.5, 0.15),
+    7: (0.0, -1.0, 5, -2.5, 0.30), 8: (0.0, -1.0, 10, -3.0, 0.45), 9: (-1.0, -0.55, 2, -1.5, 0.15),
+    10: (-1.0, -0.55, 5, -2.5, 0.30), 11: (-1.0, -0.55, 10, -3.0, 0.45), 12: (-1.0, -0.32, 10, -3.0, 0.45),
+    13: (-1.0, -0.32, 16, -3.0, 0.30), 14: (-1.0, -0.15, 16, -3.0, 0.30), 15: (-1.0, -0.15, 24, -2.8, 0.15),
+}
+"""(a, b, c, d, e) of the 15 CIE standard general skies (ISO 15469:2004 / CIE S 011/E:2003)."""
+
+
+def cie_sky(d: np.ndarray, sun: np.ndarray, sky_type: int) -> np.ndarray:
+    """CIE standard general sky: relative luminance in directions d (*, 3) (1 at the zenith), 0 below the horizon."""
+    a, b, c, dd, e = _CIE_ABCDE[int(sky_type)]
+    cz = np.clip(d[..., 2], 1e-3, 1.0)
+    zs = math.acos(min(max(float(sun[2]), -1.0), 1.0))
+    chi = np.arccos(np.clip((d * sun).sum(-1), -1, 1))
+
+    def phi(cos_z):
+        return 1 + a * np.exp(b / cos_z)
+
+    def f(x):
+        return 1 + c * (np.exp(dd * x) - math.exp(dd * math.pi / 2)) + e * np.cos(x) ** 2
+
+    lum = f(chi) * phi(cz) / (f(np.float64(zs)) * phi(np.float64(1.0)))
+    return np.where(d[..., 2] > 0, np.maximum(lum, 0.0), 0.0)
+
+
+def cie_colour_sky(d: np.ndarray, sun: np.ndarray, sky_type: int) -> np.ndarray:
+    """A coloured CIE sky (linear RGB, relative): the CIE luminance with a colour that runs from a deep zenith blue to
+    a pale horizon and whitens toward the sun and with the type's turbidity (types 1-6 are grey)."""
+    lum = cie_sky(d, sun, sky_type)
+    el = np.clip(d[..., 2], 0, 1)
+    clearness = 0.0 if sky_type <= 6 else (0.5 if sky_type <= 10 else 1.0)
+    zen = np.array([0.32, 0.55, 1.0])
+    hor = np.array([0.85, 0.9, 1.0])
+    t = np.sqrt(el)[..., None]
+    col = hor * (1 - t) + zen * t
+    near_sun = np.exp(-np.arccos(np.clip((d * sun).sum(-1), -1, 1)) / 0.35)[..., None]
+    col = col * (1 - near_sun) + np.array([1.0, 0.97, 0.92]) * near_sun
+    col = np.ones(3) * (1 - clearness) + col * clearness
+    col = col / _lum(col)[..., None]
+    return lum[..., None] * col
+
+
 def _hg(cos_g, g):
     return (1 - g * g) / (4 * math.pi * np.power(1 + g * g - 2 * g * cos_g, 1.5))
 
@@ -277,6 +339,9 @@ def compose(p: SkyParams, dirs: np.ndarray, hw: np.ndarray, sun_irr_hw: np.ndarr
     sky[~up] = 0
     w_up = solid * up
     mean_lum = float((_lum(sky) * w_up).sum() / max(w_up.sum(), 1e-9))
+    if p.sky_model == "cie":  # the CIE sky's shape and colour at the Hosek–Wilkie sky's mean luminance
+        cie = cie_colour_sky(dirs, s, p.cie_type)
+        sky = cie * (mean_lum / max(float((_lum(cie) * w_up).sum() / max(w_up.sum(), 1e-9)), 1e-9))
     # second model
     if p.preetham_w > 0:
         pr = preetham(dirs, s, p.preetham_t)
@@ -305,7 +370,12 @@ def compose(p: SkyParams, dirs: np.ndarray, hw: np.ndarray, sun_irr_hw: np.ndarr
         zc = np.clip(dirs[..., 2], 0, 1)
         k = 1.0 / (zc + 0.08)
         mod = _sample_grid(grid, dirs[..., 0] * k / p.cloud_scale, dirs[..., 1] * k / p.cloud_scale)
-        prof = lz * (1 + 2 * zc) / 3 * np.exp(0.18 * mod * np.clip(zc / 0.15, 0, 1))
+        if p.sky_model == "cie":  # the CIE type's gradation at the same horizontal illuminance
+            shape = cie_sky(dirs, s, p.cie_type)
+            e_shape = float((shape * dirs[..., 2].clip(0) * solid).sum())
+            prof = shape * (eh / max(e_shape, 1e-9)) * np.exp(0.18 * mod * np.clip(zc / 0.15, 0, 1))
+        else:
+            prof = lz * (1 + 2 * zc) / 3 * np.exp(0.18 * mod * np.clip(zc / 0.15, 0, 1))
         glow = 1 + 0.6 * p.cloud_forward * _hg(cos_g, 0.3) * 4 * math.pi / 3
         sky = prof[..., None] * glow[..., None] * np.asarray(p.overcast_tint)[None, None, :]
         sky[~up] = 0

@@ -38,10 +38,10 @@ def cfg_factory():
 
 @pytest.fixture(scope="session")
 def sunny_sample(renderer, cfg_factory):
-    """One clear-sky sample (seed 2000011) with its city in the lighting frame."""
+    """One clear-sky sample (seed 2000611) with its city in the lighting frame."""
     from model.synth.generate import render_scene
 
-    s = render_scene(renderer, 2_000_011, cfg_factory(condition="clear"))[0]
+    s = render_scene(renderer, 2_000_611, cfg_factory(condition="clear"))[0]
     assert s["meta"]["sunny"], "a clear sky must be sunny"
     return s
 
@@ -50,4 +50,4 @@ def sunny_sample(renderer, cfg_factory):
 def overcast_sample(renderer, cfg_factory):
     from model.synth.generate import render_scene
 
-    return render_scene(renderer, 2_000_012, cfg_factory(condition="overcast"))[0]
+    return render_scene(renderer, 2_000_612, cfg_factory(condition="overcast"))[0]

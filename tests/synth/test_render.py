@@ -105,11 +105,14 @@ class TestSunnySample:
     def test_exposure(self, sunny_sample):
         from model.synth.generate import luminance
 
-        # image = sRGB(clip(k L)): undo the encoding on the stored 8-bit values
+        # image = sRGB(clip(k L)): undo the encoding on the stored 8-bit values; the rule's percentile of k·L is
+        # 0.9 * 2**ev (clipped at 1 when the rule over-exposes)
         img = sunny_sample["image"]
+        rule = sunny_sample["meta"]["exposure_rule"]
+        assert 90 <= rule["percentile"] <= 99.5 and -1 <= rule["ev"] <= 1
         lin = np.where(img <= 0.04045, img / 12.92, ((img + 0.055) / 1.055) ** 2.4)
-        q = np.percentile(luminance(lin), 97)
-        assert abs(q - 0.9) < 0.08
+        q = np.percentile(luminance(lin), rule["percentile"])
+        assert abs(q - min(0.9 * 2 ** rule["ev"], 1.0)) < 0.08 * max(1.0, 2 ** rule["ev"])
 
     def test_probe_sun_energy_and_shadow(self, sunny_sample):
         m = sunny_sample["meta"]
@@ -205,8 +208,8 @@ class TestOvercast:
         assert max(m["sun_irradiance"]) == 0
         sky_ = overcast_sample["sky"]
         assert sky_.max() < 5 * np.median(sky_)  # no spike
-        for pano in overcast_sample["locals"]:
-            assert pano.max() < 20 * np.median(pano) + 1
+        for pano in overcast_sample["locals"]:  # nothing is brighter than the brightest sky without a sun
+            assert pano.max() < 1.5 * sky_.max()
 
 
 def test_same_seed_identical_files(renderer, cfg_factory, tmp_path):

@@ -71,7 +71,8 @@ class TestCamera:
     def test_ranges(self):
         for s in range(50):
             cam = camera.sample_camera(_city(s % 3), s)
-            assert 50 <= cam.fov_h_deg <= 70 and 1.4 <= cam.height_m <= 2.0 and -15 <= cam.pitch_deg <= 10
+            assert 40 <= cam.fov_h_deg <= 90 and 1.2 <= cam.height_m <= 2.2 and -20 <= cam.pitch_deg <= 25
+            assert -5 <= cam.roll_deg <= 5
 
     def test_rays_and_projection(self):
         cam = camera.Camera(60.0, -8.0, 1.6)

@@ -1,0 +1,26 @@
+#!/usr/bin/env bash
+# Render the clean data sets in order, resumably (each `generate` skips finished samples), into $URBANLIGHT_HOME/data.
+#   nohup nice -n 5 bash scripts/render_queue.sh > "$URBANLIGHT_HOME/logs/render_queue.log" 2>&1 &
+# Evaluation sets first (val_ood, heldout_v2, test_ood, val_v4), then training data in alternating chunks of
+# photo-only samples (one lighting per scene) and full samples (two lightings per scene, for the pair losses).
+# DRY_RUN=1 prints the commands instead of running them.
+set -uo pipefail
+cd "$(dirname "$0")/.."
+PY=${PYTHON:-.venv/bin/python}
+H=${URBANLIGHT_HOME:-$HOME/.cache/urbanlight}
+D="$H/data"
+run() {  # out seeds lightings [flags...]
+  local out=$1 seeds=$2 lights=$3; shift 3
+  local cmd=("$PY" -m model.synth generate --out "$D/$out" --seeds "$seeds" --lightings "$lights" "$@")
+  if [ "${DRY_RUN:-0}" = 1 ]; then echo "${cmd[*]}"; return 0; fi
+  echo "== $(date -u +%FT%TZ) $out $seeds x$lights $*"
+  "${cmd[@]}" || echo "!! $out $seeds exited $?"
+}
+run val_ood 2000000:2000300 1
+run heldout_v2 1000000:1000500 1
+run test_ood 2000300:2000600 1
+run val_v4 1576:1826 1
+for i in $(seq 0 19); do
+  run train_photo_v4 $((100000 + 2000 * i)):$((102000 + 2000 * i)) 1 --photo-only
+  run train_full_v4 $((250 * i)):$((250 * i + 250)) 2
+done
