@@ -1,6 +1,6 @@
 """Training data: the sample layout of SPEC §3 packed into memory-mapped arrays, and dome shards for stage 1.
 
-A dataset directory holds one sub-directory per sample (``image.png``, ``sky.exr``, ``local_{i}.exr``,
+A dataset directory holds one sub-directory per sample (photo-only sets: no probes, packed with P = 0) (``image.png``, ``sky.exr``, ``local_{i}.exr``,
 ``local_{i}_mask.png``, ``visibility.png``, ``meta.json``). :func:`pack` converts the finished samples into a
 cache of flat arrays (float16 HDR clipped to H_MAX, uint8 images and masks) so that a training step reads
 memory, not files; it is rebuilt when the set of finished samples changes.
@@ -48,6 +48,12 @@ def sun_dir_from_meta(meta: dict) -> np.ndarray:
         return np.array([0.0, 0.0, 1.0], dtype=np.float32)
     d = elaz_to_dir(torch.tensor(math.radians(s["elevation_deg"])), torch.tensor(math.radians(s["azimuth_deg"])))
     return d.numpy().astype(np.float32)
+
+
+def _is_photo_only(d: Path) -> bool:
+    """A photo-only sample (SPEC §3): image, sky dome, visibility and meta, no probes."""
+    m = read_meta(d)
+    return m.get("kind") == "photo" or not m.get("pixels")
 
 
 def _f16(x: np.ndarray) -> np.ndarray:
@@ -135,14 +141,22 @@ def pack(root: Path, cache: Path | None = None, limit: int | None = None, progre
     names = [d.name for d in dirs]
     cache = Path(cache or root / ".packed") / _pack_key(names)
     done = cache / "done.json"
-    N, P = len(dirs), N_PROBES
+    if done.exists():
+        P = int(json.loads(done.read_text()).get("probes", N_PROBES))
+    else:
+        photo = [_is_photo_only(d) for d in dirs]
+        if any(photo) and not all(photo):
+            raise ValueError(f"{root}: {sum(photo)} photo-only and {len(photo) - sum(photo)} full samples in one set; "
+                             "photo-only samples belong in their own directory")
+        P = 0 if all(photo) else N_PROBES
+    N = len(dirs)
     shapes = {"image": ((N, 240, 320, 3), np.uint8), "sky": ((N, 32, 128, 3), np.float16),
               "local": ((N, P, 64, 128, 3), np.float16), "mask": ((N, P, 64, 128), np.uint8),
               "vis": ((N, 240, 320), np.uint8)}
     if not done.exists():
         cache.mkdir(parents=True, exist_ok=True)
-        arrs = {k: np.lib.format.open_memmap(cache / f"{k}.npy", mode="w+", dtype=dt, shape=sh)
-                for k, (sh, dt) in shapes.items()}
+        arrs = {k: (np.lib.format.open_memmap(cache / f"{k}.npy", mode="w+", dtype=dt, shape=sh) if np.prod(sh)
+                    else np.zeros(sh, dt)) for k, (sh, dt) in shapes.items()}
         small = {"pixels": np.zeros((N, P, 2), np.int64), "pixel_vis": np.zeros((N, P), bool),
                  "sun_dir": np.zeros((N, 3), np.float32), "sunny": np.zeros(N, bool),
                  "scene_id": np.zeros(N, np.int64), "exposure": np.zeros(N, np.float32)}
@@ -161,18 +175,21 @@ def pack(root: Path, cache: Path | None = None, limit: int | None = None, progre
                 arrs["mask"][i, j] = (np.asarray(Image.open(mp).convert("L")) > 127) if mp.exists() else 0
             vp = d / "visibility.png"
             arrs["vis"][i] = (np.asarray(Image.open(vp).convert("L")) > 127) if vp.exists() else 0
-            small["pixels"][i] = np.asarray(m["pixels"][:P], dtype=np.int64)
+            small["pixels"][i] = np.asarray(m["pixels"][:P], dtype=np.int64).reshape(P, 2)
             small["pixel_vis"][i] = np.asarray(m.get("pixel_sun_visible", [False] * P)[:P], dtype=bool)
             small["sun_dir"][i] = sun_dir_from_meta(m)
             small["sunny"][i] = bool(m.get("sunny"))
             small["scene_id"][i] = int(m.get("scene_id", i))
             small["exposure"][i] = float(m.get("exposure_k", 1.0))
-        for a in arrs.values():
-            a.flush()
+        for k, a in arrs.items():
+            if isinstance(a, np.memmap):
+                a.flush()
+            else:  # an empty array (photo-only: no probes) cannot be memory-mapped
+                np.save(cache / f"{k}.npy", a)
         np.savez(cache / "small.npz", **small)
-        done.write_text(json.dumps({"root": str(root), "names": names}))
+        done.write_text(json.dumps({"root": str(root), "names": names, "probes": P}))
     small = np.load(cache / "small.npz")
-    mm = {k: np.load(cache / f"{k}.npy", mmap_mode="r") for k in shapes}
+    mm = {k: np.load(cache / f"{k}.npy", mmap_mode="r" if np.prod(sh) else None) for k, (sh, _) in shapes.items()}
     return PackedDataset(root=root, names=names, **mm, **{k: small[k] for k in small.files})
 
 
