@@ -21,6 +21,7 @@ from typing import Any
 
 __all__ = [
     "BACKBONES",
+    "DECODERS",
     "DOME_H",
     "DOME_W",
     "F_GLOBAL_H",
@@ -40,6 +41,7 @@ __all__ = [
     "PATCH_WINDOWS",
     "PRESETS",
     "SUN_COLS",
+    "SPHERE_DECODER_NOTES",
     "SUN_ROWS",
     "Z_LOCAL",
     "Z_SKY",
@@ -89,6 +91,24 @@ LOCAL_HEADS = ("code",)
 """Implemented local heads. "sh" (Ours_SH, supplement §7.5) is planned, not implemented."""
 SUN_HEADS = ("paper", "compact")
 """Implemented sun-position heads (``EstimatorNetConfig.sun_head``)."""
+DECODERS = ("paper", "sphere")
+"""Decoder architectures of groups 1 and 2 (``GlobalAEConfig.decoder``, ``LocalAEConfig.decoder``): "paper" = the
+supplement's layer lists (reference notes §2.3–2.6), "sphere" = the same stages with FiLM code conditioning after
+every norm and sphere padding (``model.nets.blocks.sphere_pad``); see :data:`SPHERE_DECODER_NOTES`."""
+SPHERE_DECODER_NOTES = (
+    "Departure from the supplement's layer lists (decoder='sphere'): every 3x3 conv pads as the sphere continues "
+    "(columns wrap in azimuth; the zenith edge, and both poles of a 64-row local panorama, pad with the edge rows "
+    "mirrored and turned by 180 degrees; the dome's horizon edge replicates its last row); every bilinear up-sampling "
+    "interpolates across the seam; after every InstanceNorm a FiLM layer (Linear(code, 2C)) scales and shifts each "
+    "channel by the code, so a normalisation cannot erase the code. D_sky: FC seed and layer list as the paper, "
+    "plus a code-predicted RGB level added to its output. D_sun: the tiled z_sun is no longer an input (a constant "
+    "map carries nothing through a norm or a wrapped padding): its input is [M_sun, sin(elevation) of the row], the "
+    "code enters by FiLM and a code-predicted RGB level, and its output is multiplied by M_sun (exactly zero outside "
+    "the sun's patch, so it commutes with azimuth rolls of M_sun). R_app: z_sun is no longer tiled into the shading "
+    "entry (conv5 takes [content, M_cos]); the content path is FiLM-conditioned on [z_local, z_sky] and the shading "
+    "path on [z_local, z_sky, z_sun]. D_sil: FiLM on z_local. Nearest up-sampling is already seam-exact."
+)
+"""What ``decoder="sphere"`` changes, recorded in the preset and in every checkpoint's config by the field."""
 PATCH_WINDOWS = ("centred", "legacy")
 """Row window of the 3x3 patch: "centred" = rows [R-1, R+2) (ours), "legacy" = rows [R-3, R) (original)."""
 
@@ -146,9 +166,12 @@ class GlobalAEConfig:
     """D_sun's patch is radiance times Omega(sun's row) / Omega(reference row) (model.lighting.sun.sun_patch_scale):
     the decoded sun then carries the same irradiance wherever it is placed, as a delta light does. The paper's
     decoder outputs radiance (False)."""
+    decoder: str = "paper"
+    """D_sky / D_sun architecture: "paper" (the supplement's) or "sphere" (:data:`SPHERE_DECODER_NOTES`)."""
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "width", _check_width("GlobalAEConfig", self.width))
+        _check_choice("GlobalAEConfig", "decoder", self.decoder, DECODERS)
 
     def channels(self, c: int) -> int:
         """Scaled channel count of the paper's ``c``."""
@@ -161,9 +184,12 @@ class LocalAEConfig:
 
     width: float = 1.0
     """Multiplier on the paper's channel lists; channels = make_divisible(c * width, 8)."""
+    decoder: str = "paper"
+    """D_sil / R_app architecture: "paper" (the supplement's) or "sphere" (:data:`SPHERE_DECODER_NOTES`)."""
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "width", _check_width("LocalAEConfig", self.width))
+        _check_choice("LocalAEConfig", "decoder", self.decoder, DECODERS)
 
     def channels(self, c: int) -> int:
         """Scaled channel count of the paper's ``c``."""
@@ -266,7 +292,16 @@ def _preset(name: str, width: float) -> UrbanLightConfig:
 PRESETS: dict[str, UrbanLightConfig] = {
     n: _preset(n, w) for n, w in {"paper": 1.0, "base": 0.5, "small": 0.25, "tiny": 0.125}.items()
 }
-"""Named presets. ``paper`` = the published widths (speed reference only, SPEC §5)."""
+PRESETS["small-v2"] = UrbanLightConfig(
+    name="small-v2",
+    global_ae=GlobalAEConfig(width=0.25, sun_solid_angle_norm=True, decoder="sphere"),
+    local_ae=LocalAEConfig(width=0.25, decoder="sphere"),
+    estimator=EstimatorNetConfig(width=0.25, backbone="effnet_lite0", sun_head="compact", sun_irradiance_head=True),
+)
+"""Named presets. ``paper`` = the published widths (speed reference only, SPEC §5). ``small-v2``: the shipped
+``urbanlight-small`` architecture (width 0.25; the estimator with the effnet_lite0 trunk, the compact sun head and
+the sun-irradiance head; the solid-angle-normalised sun) with the "sphere" decoders of groups 1 and 2, whose
+departure from the supplement's layer lists is :data:`SPHERE_DECODER_NOTES`."""
 
 
 def _replace_group(key: str, group: Any, value: Any) -> Any:

@@ -498,7 +498,42 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
     p.add_argument("--threads", type=int, default=None, help="torch CPU threads")
     p.add_argument("--no-progress", action="store_true")
+    p.add_argument("--autoencoders", action="store_true",
+                   help="score the stage-1 autoencoder instead (model.eval.autoencoders): --data is a directory of "
+                        "dome shards or of samples (default $URBANLIGHT_HOME/data/domes_val)")
+    p.add_argument("--baseline-domes", type=Path, default=None,
+                   help="with --autoencoders: training domes for the mean-lighting and PCA baselines "
+                        "(default $URBANLIGHT_HOME/data/domes if it exists, else the evaluated domes)")
     return p
+
+
+def autoencoders_main(args, argv) -> int:
+    """``--autoencoders``: JSON ``{"autoencoders": {"global": ...}}`` (see :mod:`model.eval.autoencoders`)."""
+    from model.eval import autoencoders as A
+
+    data = Path(args.data or data_dir("domes_val"))
+    model = resolve_model(args.weights, args.device)
+    base = args.baseline_domes
+    if base is None and data_dir("domes").is_dir() and any(data_dir("domes").glob("*.npz")):
+        base = data_dir("domes")
+    try:
+        res = A.evaluate_autoencoders(model, data, base, limit=args.limit,
+                                      baseline_limit=args.baseline_limit or 4000)
+    except FileNotFoundError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    pred, domes = res.pop("_pred"), res.pop("_domes")
+    res = {"format": EVAL_FORMAT, "format_version": EVAL_FORMAT_VERSION, "model": model.identity,
+           "autoencoders": res, "command": ["python", "-m", "model.eval", *(sys.argv[1:] if argv is None else argv)]}
+    if args.contact_sheet:
+        A.write_dome_sheet(args.contact_sheet, domes["dome"], pred, rows=args.sheet_rows)
+        res["contact_sheet"] = str(args.contact_sheet)
+    out = args.out or home() / "eval" / f"{model.identity['name']}_{data.name}_autoencoders.json"
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps(_jsonable(res), indent=2, allow_nan=False) + "\n")
+    print(A.format_autoencoders(res["autoencoders"]))
+    print(f"wrote {out}")
+    return 0
 
 
 HELDOUT_SEEDS = HELDOUT_SCENES
@@ -532,6 +567,8 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     if args.threads:
         torch.set_num_threads(args.threads)
+    if args.autoencoders:
+        return autoencoders_main(args, argv)
     data = Path(args.data or data_dir("heldout"))
     err, warn = heldout_check(data, args.limit)
     if err:

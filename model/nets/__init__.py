@@ -15,9 +15,10 @@ from torch import nn
 
 from model.config import Z_SKY, Z_SUN, UrbanLightConfig
 from model.nets.estimator_net import EstimatorNet, EstimatorOutput, gather_patches, pixel_cells
-from model.nets.global_ae import GlobalEncoder, SkyDecoder, SkyEncoder, SunDecoder, SunEncoder
+from model.nets.global_ae import GlobalEncoder, SkyDecoder, SkyEncoder, SunDecoder, SunEncoder, sky_decoder, sun_decoder
 from model.nets.hourglass import LocalFeatureExtractor
-from model.nets.local_ae import LocalEncoder, LocalRenderer, SilhouetteDecoder
+from model.nets.local_ae import (LocalEncoder, LocalRenderer, SilhouetteDecoder, appearance_renderer,
+                                 silhouette_decoder)
 
 __all__ = [
     "ESTIMATOR_PARTS",
@@ -61,7 +62,8 @@ def build_networks(
 ) -> dict[str, nn.Module]:
     """All networks of a model, by the names of :data:`NETWORK_NAMES`, freshly initialised.
 
-    Use ``device="meta"`` to count parameters without allocating. Seed with ``torch.manual_seed``
+    The decoders follow their group's ``decoder`` field ("paper" or "sphere"). Use ``device="meta"`` to count
+    parameters without allocating. Seed with ``torch.manual_seed``
     beforehand for reproducible weights.
     """
     if not isinstance(cfg, UrbanLightConfig):
@@ -72,10 +74,10 @@ def build_networks(
         "sky_encoder": SkyEncoder(g, **dd),
         "sun_encoder": SunEncoder(g, **dd),
         "local_encoder": LocalEncoder(loc, **dd),
-        "sky_decoder": SkyDecoder(g, **dd),
-        "sun_decoder": SunDecoder(g, **dd),
-        "silhouette_decoder": SilhouetteDecoder(loc, **dd),
-        "appearance_renderer": LocalRenderer(loc, **dd),
+        "sky_decoder": sky_decoder(g, **dd),
+        "sun_decoder": sun_decoder(g, **dd),
+        "silhouette_decoder": silhouette_decoder(loc, **dd),
+        "appearance_renderer": appearance_renderer(loc, **dd),
         "estimator": EstimatorNet(cfg.estimator, **dd),
     }
 

@@ -1,6 +1,8 @@
 """Building blocks shared by all networks (reference notes §1).
 
-Every convolution pads with zeros ("same" padding for odd kernels, 1 for the k=4/s=2 down-sampling).
+The paper's blocks pad with zeros ("same" padding for odd kernels, 1 for the k=4/s=2 down-sampling). The sphere
+blocks at the end (``SphereConv2d``, ``CondConvNormAct``, ``CondResBlock``, ``SphereUpConv``) pad as the sphere
+continues (:func:`sphere_pad`: columns wrap, rows by edge) and take a code through :class:`FiLM` after each norm.
 ``InstanceNorm2d`` is PyTorch's default (no affine, no running stats), so train and eval behave alike;
 ``GroupNorm`` uses ``gcd(32, C)`` groups so that every width builds (SPEC §6).
 """
@@ -14,16 +16,25 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 __all__ = [
+    "PADS",
+    "CondConvNormAct",
+    "CondResBlock",
+    "CondSequential",
     "ConvNormAct",
     "ConvTNormAct",
+    "FiLM",
+    "SphereConv2d",
+    "SphereUpConv",
     "HourglassResBlock",
     "ResBlock",
     "UpConv",
     "UpConvNormAct",
     "act_layer",
+    "cond_res_blocks",
     "kaiming_init_",
     "norm_layer",
     "res_blocks",
+    "sphere_pad",
     "tile_code",
     "upsample_bicubic2",
 ]
@@ -193,3 +204,159 @@ def kaiming_init_(module: nn.Module) -> nn.Module:
             if m.bias is not None:
                 nn.init.zeros_(m.bias)
     return module
+
+
+
+# --- sphere-aware, code-conditioned blocks (the "sphere" decoders of model.config) ----------------------------------
+
+PADS = ("pole", "replicate", "zero")
+"""Row padding at a panorama's top or bottom edge (:func:`sphere_pad`)."""
+
+
+def _edge_rows(x: Tensor, p: int, edge: str, top: bool) -> Tensor:
+    rows = x[..., :p, :] if top else x[..., -p:, :]
+    if edge == "pole":
+        if x.shape[-1] % 2:
+            raise ValueError(f"sphere_pad: pole padding needs an even width, got {x.shape[-1]}")
+        return rows.flip(-2).roll(x.shape[-1] // 2, dims=-1)
+    if edge == "replicate":
+        one = x[..., :1, :] if top else x[..., -1:, :]
+        return one.expand(*x.shape[:-2], p, x.shape[-1])
+    if edge == "zero":
+        return torch.zeros_like(rows)
+    raise ValueError(f"sphere_pad: edge padding must be one of {PADS}, got {edge!r}")
+
+
+def sphere_pad(x: Tensor, p: int, top: str = "pole", bottom: str = "replicate") -> Tensor:
+    """Pad an equirectangular map by ``p`` on every side as the sphere continues.
+
+    Columns wrap (azimuth is periodic). Rows, by edge: ``"pole"`` for an edge that is a pole of the sphere (the
+    rows beyond it are the edge rows mirrored and turned by half a revolution: the point one row past the zenith
+    at azimuth a is the first row at a + 180°; needs an even width); ``"replicate"`` for an edge that is not
+    (the dome's horizon: the map continues flat); ``"zero"`` zeros. Rows are padded first, so the corners wrap too.
+
+    Shape:
+        (B, C, H, W) -> (B, C, H + 2p, W + 2p)
+    """
+    if p == 0:
+        return x
+    if x.shape[-2] < p or x.shape[-1] < p:
+        raise ValueError(f"sphere_pad: a map of {tuple(x.shape[-2:])} cannot be padded by {p}")
+    x = torch.cat([_edge_rows(x, p, top, True), x, _edge_rows(x, p, bottom, False)], dim=-2)
+    return torch.cat([x[..., -p:], x, x[..., :p]], dim=-1)
+
+
+class SphereConv2d(nn.Module):
+    """Stride-1 Conv2d with odd ``kernel_size`` on :func:`sphere_pad`-ded input: the output keeps the map's size and
+    commutes with rolls in azimuth exactly. Shape: (B, in_ch, H, W) -> (B, out_ch, H, W)."""
+
+    def __init__(self, in_ch: int, out_ch: int, kernel_size: int = 3, top: str = "pole", bottom: str = "replicate",
+                 bias: bool = True, device=None, dtype=None) -> None:
+        super().__init__()
+        if kernel_size % 2 != 1:
+            raise ValueError(f"SphereConv2d: kernel_size must be odd, got {kernel_size}")
+        self.top, self.bottom, self.pad = top, bottom, kernel_size // 2
+        self.conv = nn.Conv2d(in_ch, out_ch, kernel_size, 1, 0, bias=bias, device=device, dtype=dtype)
+
+    def forward(self, x: Tensor) -> Tensor:
+        return self.conv(sphere_pad(x, self.pad, self.top, self.bottom))
+
+
+class FiLM(nn.Module):
+    """Code-predicted per-channel scale and bias: ``x * (1 + gamma(z)) + beta(z)``, one Linear(z_dim, 2C).
+
+    Applied after a normalisation it restores what the norm takes out (per-channel level and contrast) as a
+    function of the code, so the code cannot be erased. Initialised small (weights N(0, (0.2 / sqrt(z_dim))^2),
+    zero bias): near the identity, yet already code-dependent.
+
+    Shape: x (B, C, H, W), z (B, z_dim) -> (B, C, H, W)
+    """
+
+    def __init__(self, z_dim: int, channels: int, device=None, dtype=None) -> None:
+        super().__init__()
+        self.fc = nn.Linear(z_dim, 2 * channels, device=device, dtype=dtype)
+        with torch.no_grad():
+            if not self.fc.weight.is_meta:
+                nn.init.normal_(self.fc.weight, std=0.2 / math.sqrt(z_dim))
+                nn.init.zeros_(self.fc.bias)
+
+    def forward(self, x: Tensor, z: Tensor) -> Tensor:
+        gamma, beta = self.fc(z.to(x.dtype)).chunk(2, dim=1)
+        return x * (1 + gamma[:, :, None, None]) + beta[:, :, None, None]
+
+
+class CondConvNormAct(nn.Module):
+    """Sphere-padded conv, norm, FiLM from the code (only where there is a norm), activation.
+
+    Shape: x (B, in_ch, H, W), z (B, z_dim) -> (B, out_ch, H, W)
+    """
+
+    takes_code = True
+
+    def __init__(self, in_ch: int, out_ch: int, z_dim: int, kernel_size: int = 3, norm: str = "in",
+                 act: str = "relu", top: str = "pole", bottom: str = "replicate", device=None, dtype=None) -> None:
+        super().__init__()
+        dd = {"device": device, "dtype": dtype}
+        self.conv = SphereConv2d(in_ch, out_ch, kernel_size, top, bottom, **dd)
+        self.norm = norm_layer(norm, out_ch, **dd)
+        self.film = FiLM(z_dim, out_ch, **dd) if norm != "none" else None
+        self.act = act_layer(act)
+
+    def forward(self, x: Tensor, z: Tensor) -> Tensor:
+        x = self.norm(self.conv(x))
+        if self.film is not None:
+            x = self.film(x, z)
+        return self.act(x)
+
+
+class CondResBlock(nn.Module):
+    """Res. I of :class:`ResBlock` built from :class:`CondConvNormAct`: ``x + C(no act)(C(x, z), z)``."""
+
+    takes_code = True
+
+    def __init__(self, dim: int, z_dim: int, norm: str = "in", top: str = "pole", bottom: str = "replicate",
+                 device=None, dtype=None) -> None:
+        super().__init__()
+        kw = {"norm": norm, "top": top, "bottom": bottom, "device": device, "dtype": dtype}
+        self.conv1 = CondConvNormAct(dim, dim, z_dim, 3, act="relu", **kw)
+        self.conv2 = CondConvNormAct(dim, dim, z_dim, 3, act="none", **kw)
+
+    def forward(self, x: Tensor, z: Tensor) -> Tensor:
+        return x + self.conv2(self.conv1(x, z), z)
+
+
+def cond_res_blocks(n: int, dim: int, z_dim: int, norm: str = "in", top: str = "pole", bottom: str = "replicate",
+                    device=None, dtype=None) -> "CondSequential":
+    """``n`` :class:`CondResBlock` in sequence."""
+    return CondSequential(*(CondResBlock(dim, z_dim, norm, top, bottom, device=device, dtype=dtype) for _ in range(n)))
+
+
+class SphereUpConv(nn.Module):
+    """"Deconv k3 s1" on the sphere: bilinear ×2 (align_corners=False) of the :func:`sphere_pad`-ded map (so the
+    seam interpolates across the wrap), a sphere-padded 3×3 conv without bias, LeakyReLU(0.1).
+
+    Shape: (B, in_ch, H, W) -> (B, out_ch, 2H, 2W)
+    """
+
+    def __init__(self, in_ch: int, out_ch: int, top: str = "pole", bottom: str = "replicate",
+                 device=None, dtype=None) -> None:
+        super().__init__()
+        self.top, self.bottom = top, bottom
+        self.conv = SphereConv2d(in_ch, out_ch, 3, top, bottom, bias=False, device=device, dtype=dtype)
+        self.act = act_layer("lrelu")
+
+    def forward(self, x: Tensor) -> Tensor:
+        up = F.interpolate(sphere_pad(x, 1, self.top, self.bottom), scale_factor=2.0, mode="bilinear",
+                           align_corners=False)[..., 2:-2, 2:-2]
+        return self.act(self.conv(up))
+
+
+class CondSequential(nn.Sequential):
+    """``nn.Sequential`` whose forward(x, z) hands the code to the modules that take one (``takes_code``)."""
+
+    takes_code = True
+
+    def forward(self, x: Tensor, z: Tensor) -> Tensor:  # type: ignore[override]
+        for m in self:
+            x = m(x, z) if getattr(m, "takes_code", False) else m(x)
+        return x

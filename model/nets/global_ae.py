@@ -1,11 +1,14 @@
 """Group 1, the global lighting autoencoder on the 3×32×128 sky dome (reference notes §2.1, §2.3, §2.4).
 
 All inputs and outputs are in the log-compressed space ``T`` of SPEC §2.5. Channel counts are the
-paper's, scaled by ``cfg.width`` (SPEC §6); code sizes never scale.
+paper's, scaled by ``cfg.width`` (SPEC §6); code sizes never scale. ``cfg.decoder`` picks the paper's decoders
+(:class:`SkyDecoder`, :class:`SunDecoder`) or the sphere decoders (:class:`SphereSkyDecoder`,
+:class:`SphereSunDecoder`, ``model.config.SPHERE_DECODER_NOTES``).
 """
 
 from __future__ import annotations
 
+import math
 from collections import OrderedDict
 from collections.abc import Callable
 
@@ -14,9 +17,11 @@ from torch import Tensor, nn
 
 from model.config import DOME_H, DOME_W, Z_SKY, Z_SUN, GlobalAEConfig
 from model.errors import check_shape
-from model.nets.blocks import ConvNormAct, UpConv, kaiming_init_, res_blocks, tile_code
+from model.nets.blocks import (CondConvNormAct, CondSequential, ConvNormAct, SphereUpConv, UpConv, cond_res_blocks,
+                               kaiming_init_, res_blocks, tile_code)
 
-__all__ = ["CodeEncoder", "GlobalEncoder", "SkyDecoder", "SkyEncoder", "SunDecoder", "SunEncoder"]
+__all__ = ["CodeEncoder", "GlobalEncoder", "SkyDecoder", "SkyEncoder", "SphereSkyDecoder", "SphereSunDecoder",
+           "SunDecoder", "SunEncoder", "sky_decoder", "sun_decoder"]
 
 
 class CodeEncoder(nn.Module):
@@ -153,3 +158,112 @@ class SunDecoder(nn.Module):
         check_shape(M_sun, [z_sun.shape[0], 1, DOME_H, DOME_W], "M_sun")
         x = torch.cat([tile_code(z_sun, DOME_H, DOME_W), M_sun.to(z_sun.dtype)], dim=1)
         return self.layers(x)
+
+
+DOME_PAD = {"top": "pole", "bottom": "replicate"}
+"""Row padding of the dome's sphere decoders: row 0 borders the zenith (a pole), row 31 the horizon (not one)."""
+
+
+class _LevelHead(nn.Module):
+    """A code-predicted RGB level (B, 3, 1, 1), added to a decoder's output: the per-channel level that no
+    normalisation can touch. Starts at zero."""
+
+    def __init__(self, z_dim: int, device=None, dtype=None) -> None:
+        super().__init__()
+        self.fc = nn.Linear(z_dim, 3, device=device, dtype=dtype)
+        with torch.no_grad():
+            if not self.fc.weight.is_meta:
+                nn.init.normal_(self.fc.weight, std=0.2 / math.sqrt(z_dim))
+                nn.init.zeros_(self.fc.bias)
+
+    def forward(self, z: Tensor) -> Tensor:
+        return self.fc(z)[:, :, None, None]
+
+
+class SphereSkyDecoder(nn.Module):
+    """D_sky, sphere version: z_sky (B, 16) → sky dome (B, 3, 32, 128) in log space.
+
+    The paper's stages (FC to an 8×4×16 map, three [conv, R×2, up-conv] stages, conv, R×2 (no norm), conv (no
+    norm), output conv) with sphere padding (:data:`DOME_PAD`), seam-exact up-sampling, FiLM on z_sky after every
+    norm, and a code-predicted RGB level added to the output.
+    """
+
+    def __init__(self, cfg: GlobalAEConfig, device=None, dtype=None) -> None:
+        super().__init__()
+        dd = {"device": device, "dtype": dtype, **DOME_PAD}
+        ch = cfg.channels
+        c8, c16, c32, c64, c128 = ch(8), ch(16), ch(32), ch(64), ch(128)
+        z = Z_SKY
+        self.seed_shape = (c8, DOME_H // 8, DOME_W // 8)
+        self.fc = nn.Linear(Z_SKY, c8 * (DOME_H // 8) * (DOME_W // 8), device=device, dtype=dtype)
+        self.layers = CondSequential(OrderedDict([
+            ("conv1", CondConvNormAct(c8, c64, z, **dd)),
+            ("res1", cond_res_blocks(2, c64, z, **dd)),
+            ("up1", SphereUpConv(c64, c64, **dd)),
+            ("conv2", CondConvNormAct(c64, c128, z, **dd)),
+            ("res2", cond_res_blocks(2, c128, z, **dd)),
+            ("up2", SphereUpConv(c128, c128, **dd)),
+            ("conv3", CondConvNormAct(c128, c64, z, **dd)),
+            ("res3", cond_res_blocks(2, c64, z, **dd)),
+            ("up3", SphereUpConv(c64, c64, **dd)),
+            ("conv4", CondConvNormAct(c64, c32, z, **dd)),
+            ("res4", cond_res_blocks(2, c32, z, norm="none", **dd)),
+            ("out1", CondConvNormAct(c32, c16, z, norm="none", **dd)),
+            ("out2", CondConvNormAct(c16, 3, z, norm="none", act="none", **dd)),
+        ]))
+        self.level = _LevelHead(Z_SKY, device=device, dtype=dtype)
+        kaiming_init_(self)
+
+    def forward(self, z_sky: Tensor) -> Tensor:
+        check_shape(z_sky, ["B", Z_SKY], "z_sky")
+        return self.layers(self.fc(z_sky).view(-1, *self.seed_shape), z_sky) + self.level(z_sky)
+
+
+class SphereSunDecoder(nn.Module):
+    """D_sun, sphere version: (z_sun (B, 45), M_sun (B, 1, 32, 128)) → sun dome (B, 3, 32, 128) in log space.
+
+    Input [M_sun, sin(elevation) of each row]; the paper's stages at 32×128 with sphere padding
+    (:data:`DOME_PAD`), FiLM on z_sun after every norm and a code-predicted RGB level; the output is multiplied
+    by M_sun. Every layer commutes with azimuth rolls, so rolling M_sun by k columns rolls the output by k.
+    """
+
+    def __init__(self, cfg: GlobalAEConfig, device=None, dtype=None) -> None:
+        super().__init__()
+        dd = {"device": device, "dtype": dtype, **DOME_PAD}
+        ch = cfg.channels
+        c16, c32, c64, c128 = ch(16), ch(32), ch(64), ch(128)
+        z = Z_SUN
+        el = (90.0 - (torch.arange(DOME_H, dtype=torch.float64) + 0.5) * 180.0 / (2 * DOME_H)).deg2rad().sin()
+        self.register_buffer("sin_el", el.to(device=device, dtype=dtype or torch.float32).view(1, 1, DOME_H, 1)
+                             .expand(1, 1, DOME_H, DOME_W).clone(), persistent=False)
+        self.layers = CondSequential(OrderedDict([
+            ("conv1", CondConvNormAct(2, c64, z, **dd)),
+            ("res1", cond_res_blocks(1, c64, z, **dd)),
+            ("conv2", CondConvNormAct(c64, c128, z, **dd)),
+            ("res2", cond_res_blocks(1, c128, z, **dd)),
+            ("conv3", CondConvNormAct(c128, c64, z, **dd)),
+            ("res3", cond_res_blocks(1, c64, z, **dd)),
+            ("conv4", CondConvNormAct(c64, c32, z, **dd)),
+            ("res4", cond_res_blocks(2, c32, z, norm="none", **dd)),
+            ("out1", CondConvNormAct(c32, c16, z, norm="none", **dd)),
+            ("out2", CondConvNormAct(c16, 3, z, norm="none", act="none", **dd)),
+        ]))
+        self.level = _LevelHead(Z_SUN, device=device, dtype=dtype)
+        kaiming_init_(self)
+
+    def forward(self, z_sun: Tensor, M_sun: Tensor) -> Tensor:
+        check_shape(z_sun, ["B", Z_SUN], "z_sun")
+        check_shape(M_sun, [z_sun.shape[0], 1, DOME_H, DOME_W], "M_sun")
+        M = M_sun.to(z_sun.dtype)
+        x = torch.cat([M, self.sin_el.to(M.dtype).expand(M.shape[0], -1, -1, -1)], dim=1)
+        return (self.layers(x, z_sun) + self.level(z_sun)) * M
+
+
+def sky_decoder(cfg: GlobalAEConfig, device=None, dtype=None) -> nn.Module:
+    """D_sky of ``cfg.decoder``."""
+    return (SphereSkyDecoder if cfg.decoder == "sphere" else SkyDecoder)(cfg, device=device, dtype=dtype)
+
+
+def sun_decoder(cfg: GlobalAEConfig, device=None, dtype=None) -> nn.Module:
+    """D_sun of ``cfg.decoder``."""
+    return (SphereSunDecoder if cfg.decoder == "sphere" else SunDecoder)(cfg, device=device, dtype=dtype)

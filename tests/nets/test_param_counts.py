@@ -73,7 +73,8 @@ class TestParamCounts:
     @pytest.mark.parametrize("preset", list(PRESETS))
     def test_golden(self, preset, golden):
         counts = param_counts(preset)
-        assert list(counts) == list(PARAM_NAMES)
+        extra = ["sun_irradiance_head"] if get_config(preset).estimator.sun_irradiance_head else []
+        assert list(counts) == list(PARAM_NAMES) + extra
         assert {**counts, "total": sum(counts.values())} == golden["counts"][preset]
 
     def test_golden_covers_every_preset(self, golden):
@@ -81,6 +82,13 @@ class TestParamCounts:
 
     def test_intended_differences_are_noted(self, golden):
         assert {"sun_position_head", "local_feature"} <= set(golden["notes"])
+
+    def test_small_v2_differs_from_small_only_in_the_decoders(self):
+        v2, small = param_counts("small-v2"), param_counts("small")
+        decoders = {"sky_decoder", "sun_decoder", "silhouette_decoder", "appearance_renderer"}
+        estimator_changes = {"backbone", "sun_position_head"}  # effnet_lite0 trunk, compact sun head (the shipped file's)
+        assert {k for k in small if v2[k] != small[k]} == decoders | estimator_changes
+        assert all(v2[k] > small[k] for k in decoders)  # the FiLM layers
 
     def test_counts_shrink_with_width(self):
         totals = [sum(param_counts(p).values()) for p in ("tiny", "small", "base", "paper")]
@@ -131,7 +139,7 @@ class TestWidthRule:
 class TestConfig:
     def test_presets(self):
         assert {n: c.estimator.width for n, c in PRESETS.items()} == {
-            "paper": 1.0, "base": 0.5, "small": 0.25, "tiny": 0.125,
+            "paper": 1.0, "base": 0.5, "small": 0.25, "tiny": 0.125, "small-v2": 0.25,
         }
         for name, cfg in PRESETS.items():
             assert cfg.name == name

@@ -1,0 +1,271 @@
+"""``python -m model.eval --autoencoders``: what the stage-1 autoencoder draws when it encodes a true dome.
+
+Each dome ``H`` is encoded (``z_sky = E_sky(T(min(H, sky_clip)))``, ``z_sun = E_sun(T(H))``) and decoded at its true
+sun as stage 1 composes it: ``H_hat = P_sky (1 - M_sun) + P_sun``. Figures, per sky condition of the generator
+("clear", "partly", "overcast") and over all domes (``autoencoders.global``):
+
+- ``log_mae``: mean over domes of the dome's mean |T(H_hat) - T(H)| (SPEC §2.5's ``T``, both sides clamped).
+- ``colour_angle_deg``: median over domes of the per-dome median angle between the RGB vectors of H_hat and H.
+- ``sun_colour_deg`` (sunny domes): median angle between the RGB sun energies of H_hat and H, each measured as
+  :func:`model.eval.metrics.sun_energy` (the 9×9 window's excess over the ring outside it, times the solid angle).
+- ``sun_log_ratio``: median |ln(mean-RGB energy of H_hat / of H)|; ``sun_drawn``: share of sunny domes whose decoded
+  sun carries at least half the true sun's energy (drawn above the surrounding sky).
+- ``rainbow`` (sunny domes): mean share of the window's sun-lit pixels (mean-RGB excess >= :data:`SUNLIT_FRAC` of the
+  window's peak excess) whose excess RGB is more than 20° off the window's own colour (its summed excess);
+  ``rainbow_truth``: the same on the true domes.
+- ``fixed_pattern``: square root of the spatial covariance between the mean T-residual maps of two disjoint halves
+  (even and odd domes): a pattern common to every output survives the average, noise does not.
+- ``border_rows``: |mean (row0 - row1) of T(H_hat) - that of T(H)|, and the same at the horizon (rows 31, 30), the
+  larger; ``seam``: |mean |col0 - col127| of T(H_hat) - that of T(H)|.
+
+Beside the model, two baselines go through the same figures: ``mean_lighting`` (the per-pixel mean linear dome of
+a set of training domes, the same for every input) and ``pca61`` (the 61-component PCA of T-space training domes,
+16 + 45 numbers like the codes; each dome projected on it).
+
+``autoencoders.local`` (issue 29's figures) needs local panoramas and is not computed by this module yet.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from model.eval import metrics as M
+from model.lighting.sun import sun_mask, sun_radiance
+from model.lighting.tonemap import inverse_tonemap, tonemap
+
+__all__ = ["CONDITIONS", "SUNLIT_FRAC", "PCABaseline", "global_figures", "load_domes", "mean_dome", "reconstruct",
+           "evaluate_autoencoders", "write_dome_sheet"]
+
+CONDITIONS = ("clear", "partly", "overcast")
+"""The generator's sky conditions (``model.synth.sky.CONDITIONS``; the dome shards' ``condition`` indexes it)."""
+SUNLIT_FRAC = 0.05
+"""A window pixel is sun-lit when its mean-RGB excess over the ring is at least this share of the window's peak."""
+RAINBOW_DEG = 20.0
+PCA_COMPONENTS = 61
+
+
+# ------------------------------------------------------------------------------------------------ data
+def load_domes(path: Path, limit: int | None = None) -> dict[str, Tensor]:
+    """Domes of a shard directory (``python -m model.synth domes``: ``*.npz``) or of a sample dataset (SPEC §3:
+    ``*/sky.exr`` and ``meta.json``), the first ``limit`` in name order.
+
+    Returns ``dome`` (N, 3, 32, 128) float32 linear, ``sun_dir`` (N, 3), ``sunny`` (N,) bool, ``condition`` (N,)
+    int64 (index into :data:`CONDITIONS`, -1 unknown).
+
+    Raises:
+        FileNotFoundError: no domes there.
+    """
+    path = Path(path).expanduser()
+    shards = sorted(path.glob("*.npz")) if path.is_dir() else []
+    out: dict[str, list] = {"dome": [], "sun_dir": [], "sunny": [], "condition": []}
+    n = 0
+    if shards:
+        for f in shards:
+            if limit is not None and n >= limit:
+                break
+            z = np.load(f)
+            k = len(z["sunny"]) if limit is None else min(len(z["sunny"]), limit - n)
+            out["dome"].append(z["dome"][:k].astype(np.float32))
+            out["sun_dir"].append(z["sun_dir"][:k].astype(np.float32))
+            out["sunny"].append(z["sunny"][:k].astype(bool))
+            cond = z["condition"][:k].astype(np.int64) if "condition" in z.files else np.full(k, -1, np.int64)
+            out["condition"].append(cond)
+            n += k
+    else:
+        from model.exr import read_exr
+        from model.train.data import list_samples, read_meta, sun_dir_from_meta
+
+        for d in list_samples(path) if path.is_dir() else []:
+            if limit is not None and n >= limit:
+                break
+            meta = read_meta(d)
+            a = read_exr(d / "sky.exr")
+            out["dome"].append(np.ascontiguousarray(a.transpose(2, 0, 1))[None].astype(np.float32))
+            out["sun_dir"].append(sun_dir_from_meta(meta)[None].astype(np.float32))
+            out["sunny"].append(np.array([bool(meta["sunny"])]))
+            c = meta.get("condition")
+            out["condition"].append(np.array([CONDITIONS.index(c) if c in CONDITIONS else -1], np.int64))
+            n += 1
+    if not n:
+        raise FileNotFoundError(f"{path}: no dome shards (*.npz) and no samples with a sky.exr")
+    return {k: torch.from_numpy(np.concatenate(v)) for k, v in out.items()}
+
+
+# ------------------------------------------------------------------------------------------------ predictors
+@torch.no_grad()
+def reconstruct(m, H: Tensor, sun_dir: Tensor, sunny: Tensor, sky_clip: float = 50.0, batch: int = 64) -> Tensor:
+    """Encode → decode at the true sun, composed as stage 1 does: ``P_sky (1 - M_sun) + P_sun`` (linear, (N, 3, 32,
+    128)). ``m`` is a :class:`model.facade.LightingModel`."""
+    norm = m.cfg.global_ae.sun_solid_angle_norm
+    dev = next(m.sky_decoder.parameters()).device
+    nets = (m.sky_encoder, m.sun_encoder, m.sky_decoder, m.sun_decoder)
+    modes = [n.training for n in nets]
+    for n in nets:
+        n.eval()
+    out = []
+    try:
+        for i in range(0, len(H), batch):
+            h, d, s = H[i:i + batch].to(dev).float(), sun_dir[i:i + batch].to(dev), sunny[i:i + batch].to(dev)
+            Ms = sun_mask(d, present=s)
+            P_sky = inverse_tonemap(m.sky_decoder(m.sky_encoder(tonemap(h.clamp_max(sky_clip)))).float())
+            P_sun = sun_radiance(m.sun_decoder(m.sun_encoder(tonemap(h)), Ms), d, norm)
+            out.append((P_sky * (1 - Ms) + P_sun).cpu())
+    finally:
+        for n, t in zip(nets, modes):
+            n.train(t)
+    return torch.cat(out)
+
+
+def mean_dome(H: Tensor) -> Tensor:
+    """The mean-lighting baseline's dome: the per-pixel mean of linear domes (N, 3, 32, 128) -> (3, 32, 128)."""
+    return H.double().mean(0).float()
+
+
+class PCABaseline:
+    """The ``k``-component PCA of T-space domes: fit on training domes, each dome projected on it."""
+
+    def __init__(self, H_train: Tensor, k: int = PCA_COMPONENTS) -> None:
+        X = tonemap(H_train.float()).flatten(1).double()
+        if X.shape[0] <= k:
+            raise ValueError(f"PCA with {k} components needs more than {k} training domes, got {X.shape[0]}")
+        self.k = k
+        self.mean = X.mean(0)
+        _, _, Vh = torch.linalg.svd(X - self.mean, full_matrices=False)
+        self.basis = Vh[:k]  # (k, D)
+
+    def __call__(self, H: Tensor) -> Tensor:
+        X = tonemap(H.float()).flatten(1).double() - self.mean
+        T = (X @ self.basis.T @ self.basis + self.mean).float().view_as(H)
+        return inverse_tonemap(T)
+
+
+# ------------------------------------------------------------------------------------------------ figures
+def _angle_deg(a: Tensor, b: Tensor, dim: int) -> Tensor:
+    a, b = a.double(), b.double()
+    cos = (a * b).sum(dim) / (a.norm(dim=dim) * b.norm(dim=dim)).clamp_min(1e-12)
+    return torch.rad2deg(torch.arccos(cos.clamp(-1.0, 1.0))).float()
+
+
+def _rainbow(P: Tensor, sun_dir: Tensor) -> Tensor:
+    """Per dome, the share of sun-lit pixels of the 9×9 window more than 20° off the window's colour (B,)."""
+    B, _, Hh, W = P.shape
+    dr, dc = M._window_offsets(sun_dir, Hh)
+    cheb = torch.maximum(dr.abs().expand(B, Hh, W), dc.abs().expand(B, Hh, W))
+    r = M.ENERGY_RADIUS
+    win, ring = (cheb <= r)[:, None], (cheb == r + 1)[:, None]
+    Pd = P.double()
+    bg = torch.nan_to_num(torch.where(ring, Pd, torch.full_like(Pd, float("nan"))).flatten(2).nanmedian(2).values)
+    x = (Pd - bg[:, :, None, None]).clamp_min(0.0) * win  # (B, 3, H, W)
+    colour = x.sum((-2, -1))  # (B, 3)
+    lum = x.mean(1)  # (B, H, W)
+    peak = lum.flatten(1).amax(1)
+    lit = (lum >= SUNLIT_FRAC * peak[:, None, None]) & (lum > 0) & win[:, 0]
+    ang = _angle_deg(x, colour[:, :, None, None].expand_as(x), 1)  # (B, H, W)
+    off = (ang > RAINBOW_DEG) & lit
+    n = lit.flatten(1).sum(1)
+    return torch.where(n > 0, off.flatten(1).sum(1).double() / n.clamp_min(1), torch.ones_like(peak)).float()
+
+
+def _fixed_pattern(res: Tensor) -> float:
+    """sqrt(max(0, spatial covariance of the mean residual maps of the even and the odd items))."""
+    if len(res) < 4:
+        return float("nan")
+    a, b = res[0::2].double().mean(0), res[1::2].double().mean(0)
+    a = a - a.mean((-2, -1), keepdim=True)
+    b = b - b.mean((-2, -1), keepdim=True)
+    return math.sqrt(max(0.0, float((a * b).mean())))
+
+
+def global_figures(H_hat: Tensor, H: Tensor, sun_dir: Tensor, sunny: Tensor) -> dict:
+    """The figures of the module docstring for one set of domes (no split by condition)."""
+    T_hat, T = tonemap(H_hat.float()), tonemap(H.float())
+    res = T_hat - T
+    f: dict = {"n": int(len(H)), "n_sunny": int(sunny.sum())}
+    f["log_mae"] = float(res.abs().flatten(1).mean(1).mean())
+    ang = _angle_deg(H_hat.clamp_min(0) + 1e-9, H.clamp_min(0) + 1e-9, 1).flatten(1)
+    f["colour_angle_deg"] = float(ang.median(1).values.median())
+    s = sunny.bool()
+    if s.any():
+        E_hat = M.sun_energy(H_hat[s], sun_dir[s])
+        E = M.sun_energy(H[s], sun_dir[s])
+        f["sun_colour_deg"] = float(_angle_deg(E_hat + 1e-12, E + 1e-12, 1).median())
+        lr = M.sun_energy_log_ratio(E_hat, E)
+        f["sun_log_ratio"] = float(lr.abs().median())
+        f["sun_drawn"] = float((lr > math.log(0.5)).float().mean())
+        f["rainbow"] = float(_rainbow(H_hat[s], sun_dir[s]).mean())
+        f["rainbow_truth"] = float(_rainbow(H[s], sun_dir[s]).mean())
+    else:
+        f.update(sun_colour_deg=None, sun_log_ratio=None, sun_drawn=None, rainbow=None, rainbow_truth=None)
+    f["fixed_pattern"] = _fixed_pattern(res)
+    top = ((T_hat[..., 0, :] - T_hat[..., 1, :]).mean() - (T[..., 0, :] - T[..., 1, :]).mean()).abs()
+    bottom = ((T_hat[..., -1, :] - T_hat[..., -2, :]).mean() - (T[..., -1, :] - T[..., -2, :]).mean()).abs()
+    f["border_rows"] = float(torch.maximum(top, bottom))
+    f["seam"] = float(((T_hat[..., 0] - T_hat[..., -1]).abs().mean() - (T[..., 0] - T[..., -1]).abs().mean()).abs())
+    return f
+
+
+def by_condition(H_hat: Tensor, H: Tensor, sun_dir: Tensor, sunny: Tensor, condition: Tensor) -> dict:
+    """:func:`global_figures` over all domes ("all") and per condition present."""
+    out = {"all": global_figures(H_hat, H, sun_dir, sunny)}
+    for i, name in enumerate(CONDITIONS):
+        sel = condition == i
+        if sel.any():
+            out[name] = global_figures(H_hat[sel], H[sel], sun_dir[sel], sunny[sel])
+    return out
+
+
+def evaluate_autoencoders(model, data: Path, baseline_domes: Path | None = None, limit: int | None = None,
+                          baseline_limit: int = 4000, sky_clip: float | None = None) -> dict:
+    """``autoencoders.global`` for the domes of ``data`` (see :func:`load_domes`), beside the baselines fitted on
+    ``baseline_domes`` (None: fitted on the evaluated domes themselves, flagged in ``baselines_fit_on``)."""
+    d = load_domes(data, limit)
+    if sky_clip is None:
+        sky_clip = float(model.meta.get("stages", {}).get("stage1", {}).get("config", {}).get("sky_clip", 50.0))
+    H, sd, sunny, cond = d["dome"].clamp_min(0), d["sun_dir"], d["sunny"], d["condition"]
+    H_hat = reconstruct(model, H, sd, sunny, sky_clip)
+    res = {"model": by_condition(H_hat, H, sd, sunny, cond)}
+    fit_on = "the evaluated domes (no --baseline-domes)"
+    train = H
+    if baseline_domes is not None:
+        train = load_domes(baseline_domes, baseline_limit)["dome"].clamp_min(0)
+        fit_on = f"{baseline_domes} (first {len(train)} domes)"
+    res["mean_lighting"] = by_condition(mean_dome(train).expand_as(H), H, sd, sunny, cond)
+    if len(train) > PCA_COMPONENTS:
+        res["pca61"] = by_condition(PCABaseline(train)(H), H, sd, sunny, cond)
+    return {"global": res, "data": str(data), "n": int(len(H)), "sky_clip": sky_clip, "baselines_fit_on": fit_on,
+            "composition": "P_sky (1 - M_sun) + P_sun at the true sun (stage 1's)", "_pred": H_hat, "_domes": d}
+
+
+def write_dome_sheet(path: Path, H: Tensor, H_hat: Tensor, rows: int = 12) -> None:
+    """A PNG contact sheet: truth | reconstruction, one dome per row (display tone map of both)."""
+    from PIL import Image
+
+    from model.lighting.tonemap import display_tonemap
+
+    n = min(rows, len(H))
+    pairs = [torch.cat([display_tonemap(H[i]), torch.ones(3, 32, 4), display_tonemap(H_hat[i])], -1) for i in range(n)]
+    img = torch.cat([torch.cat([p, torch.ones(3, 4, p.shape[-1])], -2) for p in pairs], -2)
+    a = (img.clamp(0, 1) * 255).round().byte().permute(1, 2, 0).numpy()
+    Image.fromarray(a).resize((a.shape[1] * 2, a.shape[0] * 2), Image.NEAREST).save(path)
+
+
+def format_autoencoders(res: dict) -> str:
+    """A table of the main figures: one row per predictor and condition."""
+    keys = ("log_mae", "colour_angle_deg", "sun_colour_deg", "rainbow", "fixed_pattern", "border_rows", "seam")
+    lines = [f"{'predictor':14s} {'condition':9s} {'n':>5s} " + " ".join(f"{k[:12]:>12s}" for k in keys)]
+    for pred, by in res["global"].items():
+        for cond, f in by.items():
+            vals = " ".join(f"{f[k]:12.4f}" if isinstance(f.get(k), float) and math.isfinite(f[k]) else f"{'-':>12s}"
+                            for k in keys)
+            lines.append(f"{pred:14s} {cond:9s} {f['n']:5d} {vals}")
+    return "\n".join(lines)
+
+
+def dumps(res: dict) -> str:
+    return json.dumps({k: v for k, v in res.items() if not k.startswith("_")}, indent=2)

@@ -1,0 +1,296 @@
+"""Stage 1 on sky domes until it reconstructs: validation domes, a plateau schedule, a stop rule, a time cap.
+
+    python -m model.train.stage1_domes --run small-v2-s1 --preset small-v2 \\
+        --domes ~/.cache/urbanlight/data/domes --val ~/.cache/urbanlight/data/domes_val
+
+The same command resumes a run (from ``{run}/stage1p.state.pt``, written atomically every ``ckpt_minutes``); the
+run directory is ``$URBANLIGHT_HOME/runs/RUN`` (or a path). What it does:
+
+- the loss is stage 1's (:class:`model.train.stages.Stage1`, info encoders included), on batches of the training
+  shards rotated in azimuth by a random whole number of columns (the dome and its sun together) and through stage
+  1's radiometric distortion;
+- every ``eval_every`` steps the composed reconstruction (encode → decode at the true sun, P_sky (1 - M_sun) +
+  P_sun) of the first ``val_n`` validation domes is scored by :func:`model.eval.autoencoders.global_figures`; the
+  validation figure is its ``log_mae``; ``ReduceLROnPlateau`` (factor ``lr_factor``, patience ``lr_patience``
+  evaluations) follows it;
+- stop rule: the run stops when the best validation figure improved by less than ``stop_rel`` (1 %) over the last
+  ``stop_window`` (3) evaluations, or when the training time (summed over resumptions) reaches ``max_hours``;
+- the run's ``model.pt`` (a SPEC §6 checkpoint) holds the networks of the best validation evaluation, its
+  ``meta.stages.stage1`` the record (steps, wall time, s/step, the validation curve, the stop reason);
+- logs: ``{run}/stage1p.jsonl`` (training rows every ``log_every`` steps, evaluation rows with ``"val"``) and
+  ``{run}/stage1p_curve.png``; shards added to the training directory while the run goes are picked up at the
+  next evaluation.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import sys
+import time
+from dataclasses import dataclass, fields
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from model.eval.autoencoders import global_figures, load_domes, reconstruct
+from model.facade import LightingModel
+from model.lighting.panorama import PANO_W, roll_azimuth
+from model.nets import build_info_encoders
+from model.runtime import cpu_info
+from model.train import stages as S
+from model.train.augment import rotate_dir_z
+from model.train.config import Stage1Config, to_dict
+from model.train.data import DomeSource
+from model.train.paths import runs_dir
+
+__all__ = ["STAGE", "Stage1PlateauConfig", "main", "rotated_batch", "stop_rule", "train_stage1"]
+
+STAGE = "stage1p"
+"""File stem of the run's state, log and curve."""
+
+
+@dataclass(frozen=True)
+class Stage1PlateauConfig(Stage1Config):
+    """Stage 1 with validation: :class:`Stage1Config`'s loss weights, then the schedule and the stop rule."""
+
+    steps: int = 1_000_000
+    """Upper bound only: the stop rule or ``max_hours`` ends the run."""
+    batch: int = 16
+    lr: float = 5e-4
+    lr_factor: float = 0.5
+    """ReduceLROnPlateau: the learning rate is multiplied by this when the validation figure stalls."""
+    lr_patience: int = 1
+    """... for more than this many evaluations."""
+    lr_min: float = 1e-5
+    eval_every: int = 300
+    val_n: int = 256
+    stop_window: int = 3
+    stop_rel: float = 0.01
+    max_hours: float = 6.0
+    rotate_p: float = 1.0
+    """Share of batches rotated in azimuth by a random whole number of columns."""
+    ckpt_minutes: float = 5.0
+    log_every: int = 20
+
+
+def stop_rule(history: list[float], window: int = 3, rel: float = 0.01) -> bool:
+    """True when the best of ``history`` (lower is better) is less than ``rel`` better than the best before the
+    last ``window`` evaluations (needs more than ``window`` of them)."""
+    if len(history) <= window:
+        return False
+    before, now = min(history[:-window]), min(history)
+    return now > before * (1.0 - rel)
+
+
+def rotated_batch(domes: DomeSource, cfg: Stage1PlateauConfig, g: torch.Generator):
+    """``cfg.batch`` random domes, each rotated in azimuth (with probability ``rotate_p``) by a random whole number
+    of columns with its sun, then :func:`model.train.stages.stage1_batch` (distortion)."""
+    idx = torch.randint(len(domes), (cfg.batch,), generator=g).numpy()
+    b = domes.batch(idx)
+    if cfg.rotate_p > 0:
+        ks = torch.randint(PANO_W, (cfg.batch,), generator=g)
+        ks = torch.where(torch.rand(cfg.batch, generator=g) < cfg.rotate_p, ks, torch.zeros_like(ks))
+        b["dome"] = torch.stack([roll_azimuth(b["dome"][i], int(k)) for i, k in enumerate(ks)])
+        b["sun_dir"] = rotate_dir_z(b["sun_dir"], ks.to(b["sun_dir"].dtype) * (2 * math.pi / PANO_W))
+    return S.stage1_batch(b, cfg, g)
+
+
+def _save_atomic(obj, path: Path) -> None:
+    tmp = path.with_name(path.name + ".tmp")
+    torch.save(obj, tmp)
+    os.replace(tmp, path)
+
+
+def _plot(rows: list[dict], png: Path) -> None:
+    try:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+    except ImportError:
+        return
+    tr = [r for r in rows if "loss/total" in r]
+    va = [r for r in rows if "val" in r]
+    fig, ax = plt.subplots(figsize=(8, 4.5), dpi=100)
+    if tr:
+        ax.plot([r["step"] for r in tr], [r["loss/hdr"] / 10.0 for r in tr], lw=0.6, label="train hdr L1 (T) / w")
+    if va:
+        ax.plot([r["step"] for r in va], [r["val"] for r in va], "o-", lw=1.5, label="validation log MAE (T)")
+    ax.set_yscale("log")
+    ax.set_xlabel("step")
+    ax.set_title("stage 1 on domes")
+    ax.grid(alpha=0.3)
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(png)
+    plt.close(fig)
+
+
+def train_stage1(run: Path, preset: str | None, domes_dir: Path, val_dir: Path, cfg: Stage1PlateauConfig,
+                 seed: int = 0, progress: bool = True) -> dict:
+    """Train (or resume) stage 1 in ``run`` until the stop rule or the cap; returns the stage record."""
+    run = Path(run)
+    run.mkdir(parents=True, exist_ok=True)
+    state_path, log_path, model_path = run / f"{STAGE}.state.pt", run / f"{STAGE}.jsonl", run / "model.pt"
+    st = torch.load(state_path, map_location="cpu", weights_only=True) if state_path.exists() else None
+    if model_path.exists():
+        m = LightingModel.load(model_path)
+        if preset and m.preset != preset:
+            raise SystemExit(f"{model_path} holds preset {m.preset!r}, not {preset!r}; use another --run")
+    elif preset:
+        m = LightingModel.build(preset, seed=seed)
+        m.meta = {"name": f"urbanlight-{preset}", "preset": preset, "backbone": m.cfg.estimator.backbone, "stages": {}}
+    else:
+        raise SystemExit(f"{model_path} does not exist: start the run with --preset")
+    torch.manual_seed(seed)
+    mod = S.Stage1(m, build_info_encoders(m.cfg), cfg).train()
+    main_p = [p for n, p in mod.named_parameters() if not n.startswith(("sky_info", "sun_info"))]
+    info_p = [p for n, p in mod.named_parameters() if n.startswith(("sky_info", "sun_info"))]
+    for p in mod.parameters():
+        p.requires_grad_(True)
+    opt = torch.optim.Adam([{"params": main_p}, {"params": info_p, "lr": cfg.lr * cfg.info_lr_mult}], lr=cfg.lr)
+    sched = torch.optim.lr_scheduler.ReduceLROnPlateau(opt, mode="min", factor=cfg.lr_factor,
+                                                       patience=cfg.lr_patience, min_lr=cfg.lr_min)
+    g = torch.Generator().manual_seed(cfg.seed + seed)
+    step, elapsed, history, best = 0, 0.0, [], math.inf
+    if st is not None:
+        mod.load_state_dict(st["module"])
+        opt.load_state_dict(st["opt"])
+        sched.load_state_dict(st["sched"])
+        g.set_state(st["gen"])
+        step, elapsed = int(st["step"]), float(st["elapsed"])
+        history, best = list(st["history"]), float(st["best"])
+        if log_path.exists():  # drop rows logged after the checkpoint
+            keep = [r for r in log_path.read_text().splitlines() if r.strip() and json.loads(r)["step"] <= step]
+            log_path.write_text("".join(r + "\n" for r in keep))
+    domes = DomeSource(domes_dir)
+    n_shards = len(list(Path(domes_dir).glob("*.npz")))
+    val = load_domes(val_dir, cfg.val_n)
+    record_base = {"config": to_dict(cfg), "dome_dir": str(domes_dir), "val_dir": str(val_dir), "val_n": len(val["dome"]),
+                   "loss": "model.train.stages.Stage1", "command": "python -m model.train.stage1_domes"}
+    print(f"{STAGE}: {len(domes)} training domes ({n_shards} shards), {len(val['dome'])} validation domes; "
+          f"step {step}, {elapsed / 3600:.2f} h trained, best validation {best:.4f}", flush=True)
+
+    def log(row: dict) -> None:
+        with open(log_path, "a") as f:
+            f.write(json.dumps(row) + "\n")
+
+    def checkpoint() -> None:
+        _save_atomic({"step": step, "elapsed": elapsed, "module": mod.state_dict(), "opt": opt.state_dict(),
+                      "sched": sched.state_dict(), "gen": g.get_state(), "history": history, "best": best}, state_path)
+        rows = [json.loads(r) for r in log_path.read_text().splitlines() if r.strip()] if log_path.exists() else []
+        _plot(rows, run / f"{STAGE}_curve.png")
+
+    def save_model(extra: dict) -> None:
+        rec = {**record_base, "steps": step, "wall_s": round(elapsed, 1), "batch": cfg.batch,
+               "s_per_step": round(elapsed / max(step, 1), 3), "domes": len(domes), "val_history": history,
+               "best_val_log_mae": best, "machine": cpu_info()["model"], **extra}
+        m.meta.setdefault("stages", {})["stage1"] = rec
+        m.meta["random_weights"] = False
+        m.save(model_path)
+
+    def evaluate() -> dict:
+        was = mod.training
+        mod.eval()
+        H_hat = reconstruct(m, val["dome"], val["sun_dir"], val["sunny"], cfg.sky_clip)
+        mod.train(was)
+        return global_figures(H_hat, val["dome"], val["sun_dir"], val["sunny"])
+
+    reason = None
+    t_ckpt, t_last = time.time(), time.time()
+    while reason is None:
+        if step >= cfg.steps:
+            reason = f"steps {cfg.steps}"
+            break
+        if elapsed >= cfg.max_hours * 3600:
+            reason = f"time cap {cfg.max_hours} h"
+            break
+        t0 = time.time()
+        losses = mod(*rotated_batch(domes, cfg, g))
+        total = losses["total"]
+        if not torch.isfinite(total):
+            raise FloatingPointError(f"{STAGE}: non-finite loss at step {step}: { {k: float(v) for k, v in losses.items()} }")
+        opt.zero_grad(set_to_none=True)
+        total.backward()
+        torch.nn.utils.clip_grad_norm_(main_p + info_p, 10.0)
+        opt.step()
+        step += 1
+        elapsed += time.time() - t0
+        if step % cfg.log_every == 0:
+            log({"step": step, "time": round(time.time(), 1), "elapsed_s": round(elapsed, 1),
+                 "s_per_step": round((time.time() - t_last) / cfg.log_every, 3), "lr": opt.param_groups[0]["lr"],
+                 **{f"loss/{k}": round(float(v.detach()), 6) for k, v in losses.items()}})
+            if progress:
+                print(f"step {step} loss {float(total):.4f} {(time.time() - t_last) / cfg.log_every:.2f} s/step",
+                      flush=True)
+            t_last = time.time()
+        if step % cfg.eval_every == 0:
+            f = evaluate()
+            history.append(f["log_mae"])
+            sched.step(f["log_mae"])
+            log({"step": step, "time": round(time.time(), 1), "elapsed_s": round(elapsed, 1), "val": f["log_mae"],
+                 "val_figures": f, "lr": opt.param_groups[0]["lr"]})
+            print(f"eval step {step}: validation log MAE {f['log_mae']:.4f}, colour {f['colour_angle_deg']:.2f} deg, "
+                  f"sun colour {f.get('sun_colour_deg')}, lr {opt.param_groups[0]['lr']:.2e}", flush=True)
+            if f["log_mae"] < best:
+                best = f["log_mae"]
+                save_model({"best_step": step, "best_val_figures": f})
+            if stop_rule(history, cfg.stop_window, cfg.stop_rel):
+                reason = f"validation better by < {cfg.stop_rel:.0%} over {cfg.stop_window} evaluations"
+            new = len(list(Path(domes_dir).glob("*.npz")))
+            if new != n_shards:
+                domes, n_shards = DomeSource(domes_dir), new
+                print(f"{STAGE}: reloaded {len(domes)} training domes ({n_shards} shards)", flush=True)
+            checkpoint()
+            t_ckpt = time.time()
+        elif time.time() - t_ckpt > cfg.ckpt_minutes * 60:
+            checkpoint()
+            t_ckpt = time.time()
+    checkpoint()
+    if not model_path.exists():  # stopped before any evaluation: keep what there is
+        save_model({"best_step": None})
+    m2 = LightingModel.load(model_path)
+    rec = m2.meta["stages"]["stage1"]
+    rec.update(done=True, stop_reason=reason, steps_total=step, wall_s_total=round(elapsed, 1), val_history=history,
+               domes=len(domes))
+    m2.save(model_path)
+    print(f"{STAGE}: stopped at step {step} ({reason}); best validation log MAE {best:.4f} -> {model_path}", flush=True)
+    return rec
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m model.train.stage1_domes", description=__doc__,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--run", required=True, help="run name under $URBANLIGHT_HOME/runs, or a path")
+    ap.add_argument("--preset", help="model preset (needed when the run is new)")
+    ap.add_argument("--domes", required=True, type=Path, help="training dome shards (python -m model.synth domes)")
+    ap.add_argument("--val", required=True, type=Path, help="validation dome shards (other seeds)")
+    ap.add_argument("--threads", type=int, default=None, help="torch threads (default: all cores)")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--set", action="append", default=[], help="config KEY=JSON_VALUE, e.g. --set batch=32")
+    ap.add_argument("--no-progress", action="store_true")
+    a = ap.parse_args(argv)
+    if a.threads:
+        torch.set_num_threads(a.threads)
+    names = {f.name for f in fields(Stage1PlateauConfig)}
+    over = {}
+    for kv in a.set:
+        k, _, v = kv.partition("=")
+        if k not in names:
+            raise SystemExit(f"--set {k}: unknown setting; valid: {sorted(names)}")
+        over[k] = json.loads(v)
+    cfg = Stage1PlateauConfig(**over)
+    run = Path(a.run) if "/" in a.run else runs_dir(a.run)
+    for d in (a.domes, a.val):
+        if not Path(d).expanduser().is_dir():
+            raise SystemExit(f"{d}: no such directory of dome shards")
+    train_stage1(run, a.preset, a.domes.expanduser(), a.val.expanduser(), cfg, seed=a.seed, progress=not a.no_progress)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

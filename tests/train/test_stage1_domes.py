@@ -1,0 +1,77 @@
+"""Stage 1 on domes with validation (model.train.stage1_domes): stop rule, rotation, a resumable tiny run."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from model.facade import LightingModel
+from model.lighting.panorama import roll_azimuth
+from model.lighting.sun import sun_mask
+from model.train.data import DomeSource
+from model.train.stage1_domes import STAGE, Stage1PlateauConfig, main, rotated_batch, stop_rule
+
+
+def _shards(d, n, seed, per=8):
+    d.mkdir(parents=True, exist_ok=True)
+    rng = np.random.default_rng(seed)
+    for a in range(0, n, per):
+        k = min(per, n - a)
+        el, az = rng.uniform(0.1, 1.4, k), rng.uniform(-3.1, 3.1, k)
+        sd = np.stack([np.cos(el) * np.sin(az), np.cos(el) * np.cos(az), np.sin(el)], -1).astype(np.float32)
+        dome = rng.uniform(0.2, 2.0, (k, 3, 32, 128)).astype(np.float32)
+        m = sun_mask(torch.from_numpy(sd)).numpy()
+        dome = dome + 500.0 * m * (rng.random((k, 1, 1, 1)) < 0.7)
+        np.savez(d / f"domes_{a:07d}_{a + k:07d}.npz", dome=dome, sun_dir=sd, sunny=np.ones(k, bool),
+                 condition=rng.integers(0, 3, k).astype(np.int8))
+    return d
+
+
+@pytest.mark.parametrize(("hist", "stop"), [
+    ([1.0, 0.9, 0.8], False),  # too few evaluations
+    ([1.0, 0.9, 0.8, 0.7], False),
+    ([1.0, 0.9, 0.899, 0.898, 0.897], True),  # 0.3 % better over the last 3
+    ([1.0, 0.9, 0.95, 0.96, 0.97], True),  # worse
+    ([1.0, 0.9, 0.95, 0.96, 0.89], False),  # 1.1 % better
+])
+def test_stop_rule(hist, stop):
+    assert stop_rule(hist, 3, 0.01) is stop
+
+
+def test_rotated_batch_moves_the_sun_with_the_dome(tmp_path):
+    src = DomeSource(_shards(tmp_path / "d", 8, 0))
+    cfg = Stage1PlateauConfig(batch=8, distort_p=0.0, rotate_p=1.0)
+    H, sd, sunny = rotated_batch(src, cfg, torch.Generator().manual_seed(1))
+    g = torch.Generator().manual_seed(1)
+    idx = torch.randint(len(src), (8,), generator=g).numpy()
+    ks = torch.randint(128, (8,), generator=g)
+    orig = src.batch(idx)
+    assert (ks != 0).any()
+    for i, k in enumerate(ks.tolist()):
+        assert torch.equal(H[i], roll_azimuth(orig["dome"][i], k))
+    rolled = torch.stack([roll_azimuth(sun_mask(orig["sun_dir"][i:i + 1])[0], k) for i, k in enumerate(ks.tolist())])
+    assert torch.equal(sun_mask(sd), rolled)
+
+
+@pytest.mark.slow
+def test_tiny_run_resumes_and_keeps_the_best(tmp_path):
+    tr, va = _shards(tmp_path / "train", 16, 2), _shards(tmp_path / "val", 8, 3)
+    run = tmp_path / "run"
+    common = ["--run", str(run), "--domes", str(tr), "--val", str(va), "--no-progress", "--threads", "1",
+              "--set", "batch=2", "--set", "eval_every=2", "--set", "val_n=8", "--set", "log_every=1"]
+    assert main([*common, "--preset", "small-v2", "--set", "steps=4"]) == 0
+    m = LightingModel.load(run / "model.pt")
+    rec = m.meta["stages"]["stage1"]
+    assert m.preset == "small-v2" and rec["done"] and rec["steps_total"] == 4 and len(rec["val_history"]) == 2
+    assert rec["best_val_log_mae"] == min(rec["val_history"])
+    assert main([*common, "--set", "steps=6"]) == 0  # resumes at step 4
+    rows = [json.loads(r) for r in (run / f"{STAGE}.jsonl").read_text().splitlines()]
+    steps = [r["step"] for r in rows if "loss/total" in r]
+    assert steps == [1, 2, 3, 4, 5, 6]
+    rec = LightingModel.load(run / "model.pt").meta["stages"]["stage1"]
+    assert rec["steps_total"] == 6 and len(rec["val_history"]) == 3
+    with pytest.raises(SystemExit, match="unknown setting"):
+        main([*common, "--set", "stepz=1"])
