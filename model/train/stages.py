@@ -19,7 +19,7 @@ from model.lighting.panorama import PANO_W, roll_azimuth
 from model.lighting.sun import (N_CELLS, NO_SUN, cell_directions, cos_mask, mean_sun_direction, sun_class,
                                sun_mask, sun_patch_target, sun_radiance)
 from model.lighting.tonemap import inverse_tonemap, tonemap
-from model.train.augment import camera_shift, maybe_distort, rotate_dir_z
+from model.train.augment import TRAIN_JPEG_QUALITY, camera_shift, maybe_distort, rotate_dir_z
 from model.train.config import Stage1Config, Stage2Config, Stage3Config, Stage3GlobalConfig
 from model.train.data import PackedDataset
 from model.train.losses import code_l2, log_energy_loss, masked_l1, masked_l2, sun_energy, sun_position_ce
@@ -272,7 +272,7 @@ def stage3_batch(data: PackedDataset, codes: dict[str, Tensor], cfg: Stage3Confi
     if cfg.photo_aug_p > 0:
         flip = torch.rand(len(idx), generator=g) < cfg.photo_aug_p
         if flip.any():
-            b["image"][flip] = camera_shift(b["image"][flip], g)
+            b["image"][flip] = camera_shift(b["image"][flip], g, exposure=0.0, jpeg_quality=TRAIN_JPEG_QUALITY)
     ii = torch.from_numpy(idx)
     b["z_sky"], b["z_sun"], b["z_local"] = codes["z_sky"][ii], codes["z_sun"][ii], codes["z_local"][ii]
     if irradiance is not None:

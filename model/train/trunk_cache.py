@@ -32,7 +32,7 @@ from torch import Tensor
 from model.facade import LightingModel
 from model.lighting.tonemap import tonemap
 from model.nets.effnet import FEATURE_CHANNELS
-from model.train.augment import camera_shift
+from model.train.augment import TRAIN_JPEG_QUALITY, camera_shift
 from model.train.data import PackedDataset
 
 __all__ = ["Variant", "default_variants", "TrunkCache", "FusedCache", "build_trunk_cache", "build_fused_cache",
@@ -87,7 +87,7 @@ def _variant_images(image: Tensor, idx: np.ndarray, v: Variant) -> Tensor:
         rows = []
         for i, im in zip(idx.tolist(), image):
             g = torch.Generator().manual_seed(1_000_003 * int(i) + 7919 * (v.shift + 1))
-            rows.append(camera_shift(im[None], g)[0])
+            rows.append(camera_shift(im[None], g, exposure=0.0, jpeg_quality=TRAIN_JPEG_QUALITY)[0])
         out = torch.stack(rows)
     return torch.flip(out, dims=[-1]) if v.flip else out
 
