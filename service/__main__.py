@@ -6,9 +6,7 @@ import argparse
 import logging
 from pathlib import Path
 
-import uvicorn
-
-from service.main import create_app
+from service.server import serve
 from service.settings import Settings
 
 
@@ -32,7 +30,7 @@ def main(argv: list[str] | None = None) -> None:
     settings = Settings(**overrides)
     logging.basicConfig(level=a.log_level.upper(), format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     # One worker per process (one model copy); scale by replicas.
-    uvicorn.run(create_app(settings), host=a.host, port=a.port, log_level=a.log_level, workers=1)
+    serve(settings, host=a.host, port=a.port, log_level=a.log_level)
 
 
 if __name__ == "__main__":

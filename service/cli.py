@@ -570,9 +570,7 @@ def _detail(e: Exception) -> str:
 def cmd_serve(a: argparse.Namespace) -> int:
     import logging
 
-    import uvicorn
-
-    from service.main import create_app
+    from service.server import serve
     from service.settings import Settings
 
     over: dict[str, Any] = {}
@@ -593,7 +591,7 @@ def cmd_serve(a: argparse.Namespace) -> int:
     logging.basicConfig(level=a.log_level.upper(), format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     print(f"urbanlight: serving on http://{a.host}:{a.port}/ (demo page at /, API docs at /docs)", file=sys.stderr)
     # One worker: one model copy per process; scale by replicas.
-    uvicorn.run(create_app(settings), host=a.host, port=a.port, log_level=a.log_level, workers=1)
+    serve(settings, host=a.host, port=a.port, log_level=a.log_level)
     return EXIT_OK
 
 

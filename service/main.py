@@ -9,6 +9,7 @@ places busy -> 503 with ``Retry-After``. A 500 means a bug, never bad input.
 
 from __future__ import annotations
 
+import asyncio
 import json
 import logging
 import re
@@ -36,7 +37,7 @@ __all__ = ["create_app", "limits_text", "BodyLimitMiddleware"]
 log = logging.getLogger("urbanlight.service")
 
 _KINDS = {400: "bad_request", 404: "not_found", 405: "method_not_allowed", 406: "not_acceptable",
-          413: "body_too_large", 415: "unsupported_media_type", 422: "invalid_input", 503: "overloaded"}
+          408: "request_timeout", 413: "body_too_large", 431: "headers_too_large", 415: "unsupported_media_type", 422: "invalid_input", 503: "overloaded"}
 
 
 def _error(status: int, detail, kind: str | None = None, headers: dict | None = None, **extra) -> JSONResponse:
@@ -45,16 +46,30 @@ def _error(status: int, detail, kind: str | None = None, headers: dict | None = 
 
 
 class BodyLimitMiddleware:
-    """413 for request bodies over ``max_bytes``: by Content-Length up front, else while the body streams in."""
+    """431 for a request line plus headers over ``max_header_bytes``; 413 for request bodies over ``max_bytes`` (by
+    Content-Length up front, else while the body streams in); 408 for a body not received in full within
+    ``timeout_s`` of the headers. Each of these answers closes the connection.
+    """
 
-    def __init__(self, app: ASGIApp, max_bytes: int):
+    def __init__(self, app: ASGIApp, max_bytes: int, timeout_s: float | None = None,
+                 max_header_bytes: int | None = None):
         self.app = app
         self.max_bytes = max_bytes
+        self.timeout_s = timeout_s
+        self.max_header_bytes = max_header_bytes
 
     async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
         if scope["type"] != "http":
             await self.app(scope, receive, send)
             return
+        if self.max_header_bytes is not None:
+            head = len(scope.get("raw_path") or b"") + len(scope.get("query_string") or b"") + sum(
+                len(k) + len(v) + 4 for k, v in scope.get("headers", []))
+            if head > self.max_header_bytes:
+                await _error(431, f"request line and headers of about {head} bytes exceed the limit of "
+                                  f"{self.max_header_bytes} bytes", headers={"Connection": "close"})(
+                    scope, receive, send)
+                return
         limit = self.max_bytes
         for k, v in scope.get("headers", []):
             if k == b"content-length":
@@ -63,19 +78,32 @@ class BodyLimitMiddleware:
                 except ValueError:
                     n = -1
                 if n > limit:
-                    await _error(413, f"request body of {n} bytes exceeds the limit of {limit} bytes")(
-                        scope, receive, send)
+                    await _error(413, f"request body of {n} bytes exceeds the limit of {limit} bytes",
+                                 headers={"Connection": "close"})(scope, receive, send)
                     return
         seen = 0
+        done = False
+        loop = asyncio.get_running_loop()
+        deadline = None if self.timeout_s is None else loop.time() + self.timeout_s
 
         async def limited() -> Message:
-            nonlocal seen
-            msg = await receive()
+            nonlocal seen, done
+            if done or deadline is None:
+                msg = await receive()
+            else:
+                try:
+                    async with asyncio.timeout_at(deadline):
+                        msg = await receive()
+                except TimeoutError:
+                    # An HTTPException raised while FastAPI reads the body is passed on to the handlers.
+                    raise StarletteHTTPException(408, f"request body not received within {self.timeout_s:g} s",
+                                                 headers={"Connection": "close"}) from None
             if msg["type"] == "http.request":
                 seen += len(msg.get("body", b""))
                 if seen > limit:
-                    # An HTTPException raised while FastAPI reads the body is passed on to the handlers.
-                    raise StarletteHTTPException(413, f"request body exceeds the limit of {limit} bytes")
+                    raise StarletteHTTPException(413, f"request body exceeds the limit of {limit} bytes",
+                                                 headers={"Connection": "close"})
+                done = not msg.get("more_body", False)
             return msg
 
         await self.app(scope, limited, send)
@@ -153,7 +181,8 @@ def create_app(settings: Settings | None = None) -> FastAPI:
                    503: {"model": ErrorResponse, "description": "Inference queue full; retry after Retry-After s"}},
     )
     app.state.settings = settings
-    app.add_middleware(BodyLimitMiddleware, max_bytes=settings.max_body_bytes)
+    app.add_middleware(BodyLimitMiddleware, max_bytes=settings.max_body_bytes, timeout_s=settings.body_timeout_s,
+                       max_header_bytes=settings.max_header_bytes)
 
     @app.exception_handler(InputError)
     async def _input_error(request: Request, exc: InputError) -> JSONResponse:

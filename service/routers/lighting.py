@@ -151,7 +151,6 @@ def _ms(t0: float) -> float:
                         406: {"description": "image/x-exr asked for more than one panorama"}})
 def estimate(
     engine: EngineDep,
-    all_outputs: Annotated[list[str], Depends(form_outputs)],
     image: Annotated[UploadFile, File(description="JPEG, PNG or WebP (also GIF, BMP, TIFF), any aspect; at most "
                                                   "max_image_pixels pixels (else 422) in a body of at most "
                                                   "max_body_bytes (else 413): see the limits above and "
@@ -172,7 +171,10 @@ def estimate(
                                                "(centre 4:3 crop) or pad (grey letterbox).")] = "resize",
     top_k: Annotated[int | None, Form(ge=1, le=16, description="Sun candidates to list.")] = None,
     accept: Annotated[str | None, Header()] = None,
+    all_outputs: Annotated[list[str] | None, Depends(form_outputs)] = None,
 ):
+    """``all_outputs`` (every ``outputs`` value of a repeated field, from :func:`form_outputs`) wins over
+    ``outputs`` when given; in-process callers (the CLI) pass ``outputs`` only."""
     t_start = time.perf_counter()
     timing: dict[str, float] = {}
     settings = engine.settings
