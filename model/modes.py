@@ -14,12 +14,15 @@ field                 fast                               balanced (default)     
 input_size            160x120 for the backbone           320x240                 320x240
 visibility            windows, proxy IN statistics       windows, ~exact stats   full map (exact)
 local_decoder         SH head + D_sil (else renderer)    renderer                renderer
-precision             auto                               auto                    auto
+precision             auto (fp32 on every measured CPU)  auto (bf16 on AMX)      auto (bf16 on AMX)
 sun_mirror            no                                 no                      yes (2nd backbone pass)
 ====================  =================================  ======================  ===================
 
-``precision="auto"`` is bf16 autocast only where :func:`model.runtime.choose_precision` finds it fast (AMX-BF16
-CPUs, CUDA); elsewhere fp32. ``compile`` (off by default, ``URBANLIGHT_COMPILE=1`` in the service, ``--compile``
+``precision="auto"`` is model.runtime's policy (:func:`model.runtime.choose_precision` with the mode's name): bf16
+autocast only for a mode measured faster with bf16 on this CPU class and within the drift limit
+(:data:`model.runtime.MEASURED`), elsewhere fp32. Only the networks run under autocast: every tensor a runner
+returns is float32, and the SPEC-exact quantities (unit sun direction, probabilities, energies, clamps) are
+computed in float32 outside it. ``compile`` (off by default, ``URBANLIGHT_COMPILE=1`` in the service, ``--compile``
 in the bench) wraps the backbone, hourglass, renderer and silhouette decoder in ``torch.compile`` and falls back to
 eager, with the reason in :attr:`ModeRunner.identity`, if compiling fails. The modes share the model object: a
 service holding all three keeps one copy of the weights.
@@ -55,7 +58,7 @@ from model.lighting.tonemap import inverse_tonemap, tonemap
 from model.nets.estimator_net import gather_patches
 from model.nets.fast_vis import FastVisibility
 from model.nets.sh_head import SKY_CLIP, SHHead
-from model.runtime import autocast, choose_precision
+from model.runtime import autocast, base_mode, choose_precision
 
 __all__ = ["QualityMode", "MODES", "DEFAULT_MODE", "ModeRunner", "sh_panoramas", "fast_visibility",
            "WINDOW_MAX_PIXELS", "RENDER_BATCH", "render_batch_size"]
@@ -152,7 +155,7 @@ MODES: dict[str, QualityMode] = {
                     "(within 2e-3 of the full map). Nearly the accuracy of best at a lower cost.",
         visibility="pixels"),
     "best": QualityMode(
-        "best", "Full resolution, the full visibility map, the full renderer, fp32 (bf16 on AMX CPUs), and the sun "
+        "best", "Full resolution, the full visibility map, the full renderer, and the sun "
                 "distribution averaged with the mirrored photo's (a second backbone pass; about 1 degree less sun "
                 "error).",
         visibility="map", sun_mirror=True),
@@ -235,7 +238,7 @@ class ModeRunner:
                  sh_info: dict | None = None, sh_error: str | None = None):
         self.model = model
         self.mode = mode
-        self.precision = choose_precision(mode.precision, model.device)
+        self.precision = choose_precision(mode.precision, model.device, base_mode(mode.name))
         self.fast_vis = fast_visibility(model)
         self.sh_head = sh_head if mode.local_decoder == "sh" else None
         self.sh_info = sh_info
@@ -335,7 +338,7 @@ class ModeRunner:
         if tuple(self.mode.input_size) != (IMAGE_H, IMAGE_W):
             x = F.interpolate(x, size=self.mode.input_size, mode="bilinear", align_corners=False, antialias=True)
         with self._ctx():
-            F_global = self._backbone(self._cl(x))
+            F_global = self._backbone(self._cl(x)).float()  # cached and returned: float32 in every precision
         if tuple(F_global.shape[-2:]) != (F_GLOBAL_H, F_GLOBAL_W):
             F_global = F.interpolate(F_global, size=(F_GLOBAL_H, F_GLOBAL_W), mode="bilinear", align_corners=False)
         return F_global

@@ -210,7 +210,8 @@ class Qualities(Mapping):
         out = mode.to_dict()
         out.update(source="weights" if source == "default" else _public_source(source), loaded=r is not None,
                    default=name == self.settings.default_quality,
-                   precision=choose_precision(mode.precision, self.settings.device))
+                   precision=r.precision if r is not None else choose_precision(mode.precision, self.settings.device,
+                                                                                mode.name))
         if r is not None:
             out["local_decoder"] = r.local_decoder
             if r.note:

@@ -1,4 +1,11 @@
-"""Shared fixtures: a random `tiny` LightingModel and its saved checkpoint (session-scoped), hypothesis profile.
+"""Shared fixtures: a random `tiny` LightingModel and its saved checkpoint (session-scoped), hypothesis profile,
+and the tests' precision pin.
+
+Precision: every test runs with ``auto`` resolved to fp32 (``URBANLIGHT_PRECISION=fp32``, set before any fixture
+or subprocess is made), so numbers compare the same on every CPU class; a test of bf16 forces it
+(``precision="bf16"``), and a test of the policy itself is marked ``@pytest.mark.precision("auto")`` (the machine's
+own choice) or ``@pytest.mark.precision("bf16")`` (``auto`` = bf16, as on an AMX machine). ``URBANLIGHT_TEST_PRECISION
+=bf16`` pins the whole run to bf16 instead (to see which comparisons a bf16 machine would fail without the pin).
 
 The networks are imported inside the fixtures, so test modules that need no network (geometry, imaging, files)
 collect and run even while ``model.nets`` is incomplete.
@@ -17,6 +24,24 @@ settings.register_profile("urbanlight", deadline=None, max_examples=60,
                           suppress_health_check=[HealthCheck.too_slow])
 settings.register_profile("thorough", deadline=None, max_examples=1000)
 settings.load_profile(os.environ.get("HYPOTHESIS_PROFILE", "urbanlight"))
+
+PRECISION_ENV = "URBANLIGHT_PRECISION"  # model.runtime.PRECISION_ENV (not imported: no torch-heavy import here)
+PINNED_PRECISION = os.environ.get("URBANLIGHT_TEST_PRECISION", "fp32")
+os.environ[PRECISION_ENV] = PINNED_PRECISION  # before any session fixture builds a runner or a server
+
+
+@pytest.fixture(autouse=True)
+def _pinned_precision(request, monkeypatch):
+    """``auto`` = PINNED_PRECISION for the test; ``@pytest.mark.precision("auto" | "fp32" | "bf16")`` changes it
+    for one test ("auto": the machine's own policy)."""
+    m = request.node.get_closest_marker("precision")
+    want = m.args[0] if m else PINNED_PRECISION
+    if want == "auto":
+        monkeypatch.delenv(PRECISION_ENV, raising=False)
+    else:
+        monkeypatch.setenv(PRECISION_ENV, want)
+    yield
+
 
 TINY_SEED = 1234
 """Seed of the session's random `tiny` model."""

@@ -10,6 +10,7 @@ from torch import Tensor
 from model.lighting.frame import dir_to_elaz, elaz_to_dir
 from model.lighting.panorama import DOME_H, PANO_H, PANO_W, dir_to_pixel, pano_directions, solid_angle
 from model.lighting.tonemap import inverse_tonemap
+from model.runtime import exact
 
 __all__ = ["SUN_ROWS", "SUN_COLS", "N_CELLS", "NO_SUN", "N_CLASSES", "cell_to_elaz", "elaz_to_cell",
            "LOG_IRRADIANCE_RANGE", "patch_irradiance", "scale_sun_irradiance", "cell_directions", "sun_class", "sun_mask", "cos_mask", "refine_sun", "mean_sun_direction",
@@ -147,6 +148,7 @@ def refine_sun(probs: Tensor) -> tuple[Tensor, Tensor]:
     return d, k
 
 
+@exact  # SPEC §2.3: a unit vector, float32 outside autocast (a bf16 matmul is 1 +- 3e-3 off)
 def mean_sun_direction(probs: Tensor) -> Tensor:
     """The sun direction (B, 3) that the model reports: the probability-weighted mean of all 256 cell-centre
     directions, normalised (the no-sun class is ignored; the caller decides whether there is a sun).
