@@ -50,7 +50,9 @@ def test_the_page_calls_real_endpoints(http):
 
 
 @pytest.mark.parametrize("path", ["/static/nothing.js", "/static/%2e%2e/main.py", "/static/..%2fsettings.py",
-                                  "/static/", "/static/README-section.md/x"])
+                                  "/static/", "/static/README-section.md/x", "/static/" + "a" * 250 + ".js",
+                                  "/static/" + "a" * 255 + ".js", "/static/" + "b" * 4000, "/static/x%00.js"],
+                         ids=lambda p: p if len(p) < 40 else f"{p[:20]}...({len(p)} chars)")
 def test_nothing_else_is_served(http, path):
     r = http.get(path)
     assert r.status_code == 404 and r.json()["error"] == "not_found"
