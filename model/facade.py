@@ -19,11 +19,11 @@ from model import __version__
 from model.checkpoint import file_sha256, load_checkpoint, save_checkpoint
 from model.config import UrbanLightConfig, config_from_dict, config_to_dict, get_config
 from model.errors import CheckpointError, InputError, check_shape
-from model.lighting.compose import compose_local, pad_dome, weigh_sun
+from model.lighting.compose import compose_local_sun
 from model.lighting.frame import dir_to_elaz
 from model.lighting.panorama import DOME_H, solid_angle
-from model.lighting.sun import (LOG_IRRADIANCE_RANGE, NO_SUN, cos_mask, mean_sun_direction, scale_sun_irradiance,
-                                sun_mask, sun_radiance, top_k_cells)
+from model.lighting.sun import (LOG_IRRADIANCE_RANGE, NO_SUN, cos_mask, mean_sun_direction, sun_mask, sun_radiance,
+                                sun_rgb_irradiance, sun_splat, top_k_cells)
 from model.lighting.tonemap import inverse_tonemap
 from model.nets import OPTIONAL_ESTIMATOR_PARTS, build_networks
 from model.nets.fold import count_batchnorm, fold_batchnorm
@@ -105,15 +105,30 @@ class LocalLighting:
         """(B, N) bool: whether any direct sun stays in the pixel's panorama (not confidently shadowed)."""
         return torch.tensor([[c != "shadowed" for c in row] for row in self.visibility_class], dtype=torch.bool)
 
+    @property
+    def sun_weight(self) -> Tensor:
+        """(B, N) float: the fraction ``w`` of the sun's irradiance that the pixel's panorama carries (SPEC §2.3):
+        1 for "lit", 0 for "shadowed", and for "uncertain" the probability that the point is lit,
+        ``sun_visibility`` (the expected sun; no validation split chose another rule)."""
+        vis = self.sun_visibility.detach().float().cpu().clamp(0.0, 1.0)
+        rows = [[1.0 if c == "lit" else 0.0 if c == "shadowed" else float(vis[b, n]) for n, c in enumerate(row)]
+                for b, row in enumerate(self.visibility_class)]
+        return torch.tensor(rows, dtype=torch.float32).reshape(vis.shape)
+
 
 @dataclass
 class DomeParts:
-    """A decoded sky dome and its parts (linear HDR)."""
+    """A decoded sky dome and its parts (linear HDR): ``P_global = P_sky + P_sun``."""
 
-    P_sky: Tensor  # (B, 3, 32, 128)
-    P_sun: Tensor  # (B, 3, 32, 128), zeros without sun
-    M_sun: Tensor  # (B, 1, 32, 128)
-    P_global: Tensor  # (B, 3, 32, 128)
+    P_sky: Tensor
+    """(B, 3, 32, 128) the sky decoder's dome: the dome without the sun (P0 of SPEC §2.3)."""
+    P_sun: Tensor
+    """(B, 3, 32, 128) the sun alone, the sub-pixel splat of :func:`model.lighting.sun.sun_splat`; zeros without
+    sun."""
+    M_sun: Tensor
+    """(B, 1, 32, 128) the 8x8 patch D_sun decoded (SPEC §2.3), zeros without sun."""
+    P_global: Tensor
+    """(B, 3, 32, 128) the dome: P_sky + P_sun."""
 
 
 def _finite(x: Tensor, name: str) -> Tensor:
@@ -299,14 +314,19 @@ class LightingModel(nn.Module):
     @torch.no_grad()
     def decode_dome(self, z_sky: Tensor, z_sun: Tensor, sun_dir: Tensor | None, has_sun: Tensor | None = None,
                     sun_irradiance: Tensor | None = None) -> DomeParts:
-        """Sky dome from codes and a sun position: P_global = P_sky (1 - M_sun) + P_sun (SPEC §1).
+        """Sky dome from codes and a sun position: ``P_global = P_sky + P_sun`` (SPEC §2.3, "The sun in a panorama").
+
+        ``P_sky`` is the sky decoder's dome. The sun ``P_sun`` is one sub-pixel splat (:func:`model.lighting.sun.
+        sun_splat`) at ``sun_dir`` carrying the sun's RGB irradiance: its colour is that of D_sun's decoded patch
+        (the patch's excess over ``P_sky``, :func:`model.lighting.sun.sun_rgb_irradiance`), its mean over RGB is
+        ``sun_irradiance`` where given, else the decoded patch's excess. D_sun's decoded patch itself (its glow) is
+        not drawn: its energy is the splat's.
 
         Args:
             z_sky: (B, 16).  z_sun: (B, 45).  sun_dir: (B, 3) toward the sun, or None for no sun.
             has_sun: (B,) bool; None = every image with a given sun_dir has one. The sun decoder runs only for those.
-            sun_irradiance: (B,) finite, >= 0, or None. Given, the decoded sun patch is scaled to this irradiance
-                (mean RGB, SPEC §2.5 units x sr; :func:`model.lighting.sun.scale_sun_irradiance`), so it carries the
-                same energy wherever it is placed (``GlobalLighting.sun_irradiance``, or a user's own value);
+            sun_irradiance: (B,) finite, >= 0, or None. Given, the sun carries this irradiance (mean RGB, SPEC §2.5
+                units x sr) wherever it is placed (``GlobalLighting.sun_irradiance``, or a user's own value);
                 None leaves the energy to z_sun and the position, as D_sun decodes it.
         """
         z_sky, z_sun = self._check_codes(z_sky, z_sun)
@@ -328,23 +348,27 @@ class LightingModel(nn.Module):
             if idx.numel():
                 M = sun_mask(sun_dir[idx])
                 M_sun[idx] = M
-                P_sun[idx] = sun_radiance(self.sun_decoder(z_sun[idx], M), sun_dir[idx],
-                                          self.cfg.global_ae.sun_solid_angle_norm)
-                if sun_irradiance is not None:
-                    P_sun[idx] = scale_sun_irradiance(P_sun[idx], M, sun_irradiance[idx])
-        return DomeParts(P_sky=P_sky, P_sun=P_sun, M_sun=M_sun, P_global=P_sky * (1.0 - M_sun) + P_sun)
+                decoded = sun_radiance(self.sun_decoder(z_sun[idx], M), sun_dir[idx],
+                                       self.cfg.global_ae.sun_solid_angle_norm)
+                E = sun_rgb_irradiance(decoded, P_sky[idx], M, None if sun_irradiance is None else sun_irradiance[idx])
+                P_sun[idx] = sun_splat(sun_dir[idx], E, DOME_H, P_sky.dtype)
+        return DomeParts(P_sky=P_sky, P_sun=P_sun, M_sun=M_sun, P_global=P_sky + P_sun)
 
     @torch.no_grad()
     def render_local(self, z_local: Tensor, z_sky: Tensor, z_sun: Tensor, sun_dir: Tensor | None,
                      has_sun: Tensor | None = None, sun_on: Tensor | None = None,
                      dome: DomeParts | None = None) -> tuple[Tensor, Tensor]:
-        """Local panoramas from codes: pad(P_global)(1 - M_sil) + P_app M_sil (SPEC §1).
+        """Local panoramas from codes: ``pad(P_sky)(1 - M_sil) + P_app M_sil + w pad(P_sun)`` (SPEC §1, §2.3).
+
+        The direct sun follows the point's verdict, not the silhouette: the panorama carries ``w`` times the dome's
+        sun splat at the sun's direction whatever ``M_sil`` is there
+        (:func:`model.lighting.compose.compose_local_sun`).
 
         Args:
             z_local: (N, 64).  z_sky: (N, 16).  z_sun: (N, 45).  sun_dir: (N, 3) or None.
             has_sun: (N,) bool, whether the scene has a sun (M_cos and the decoded sun).
-            sun_on: (N,) bool, False drops the direct sun from that pixel's panorama (confidently shadowed); or
-                float in [0, 1], the fraction of the sun kept (``/v1/render``'s ``sun_weight``).
+            sun_on: (N,) the sun's weight ``w``: bool (True = 1, the whole sun; False = 0, none) or float in [0, 1]
+                (``LocalLighting.sun_weight``, ``/v1/render``'s ``sun_weight``); None = 1.
             dome: the decoded dome per pixel if already computed.
 
         Returns:
@@ -363,18 +387,18 @@ class LightingModel(nn.Module):
         M_cos = cos_mask(sun_dir.to(self.device, torch.float32), present=has)
         P_app = inverse_tonemap(self.appearance_renderer(z_local, z_sky, z_sun, M_cos).float())
         M_sil = self.silhouette_decoder(z_local).float()
-        # a shadowed point sees the sky without the sun: the sky decoder's dome, with no sun patch cut out
-        upper = weigh_sun(dome.P_global, dome.P_sky, None if sun_on is None else _finite(sun_on.float(), "sun_on"))
-        return compose_local(pad_dome(upper), P_app, M_sil), M_sil
+        w = None if sun_on is None else _finite(sun_on.float(), "sun_on")
+        return compose_local_sun(dome.P_sky, dome.P_sun, P_app, M_sil, w), M_sil
 
     @torch.no_grad()
     def sun_light(self, z_sun: Tensor, sun_dir: Tensor, has_sun: Tensor | None = None,
                   dome: DomeParts | None = None) -> Tensor:
-        """Irradiance (B, 3) of the decoded sun: sum over M_sun of max(P_sun - P_sky, 0) * Omega."""
+        """RGB irradiance (B, 3) of the dome's sun: ``sum max(P_global - P_sky, 0) * Omega`` over the dome, the sun's
+        energy of SPEC §2.3 (the splat's irradiance; its mean over RGB is the decoded ``sun_irradiance``)."""
         if dome is None:
             raise InputError("sun_light needs the decoded dome (call decode_dome first)")
-        om = solid_angle(DOME_H, device=self.device)
-        E = ((dome.P_sun - dome.P_sky).clamp_min(0.0) * dome.M_sun * om).sum(dim=(-2, -1))
+        om = solid_angle(DOME_H, device=dome.P_global.device, dtype=torch.float64)
+        E = ((dome.P_global.double() - dome.P_sky.double()).clamp_min(0.0) * om).sum(dim=(-2, -1)).float()
         if has_sun is not None:
             E = E * has_sun.to(E.dtype)[:, None].to(E.device)
         return E
@@ -393,7 +417,7 @@ class LightingModel(nn.Module):
             rep = lambda t: t.repeat_interleave(N, dim=0)  # noqa: E731
             dome_px = DomeParts(*(rep(t) for t in (dome.P_sky, dome.P_sun, dome.M_sun, dome.P_global)))
             P, M_sil = self.render_local(loc.z_local.reshape(B * N, 64), rep(g.z_sky), rep(g.z_sun), rep(g.sun_dir),
-                                         rep(g.has_sun), loc.sun_on.reshape(B * N).to(self.device), dome=dome_px)
+                                         rep(g.has_sun), loc.sun_weight.reshape(B * N).to(self.device), dome=dome_px)
             out.update(local=loc, P_local=P.reshape(B, N, 3, 64, 128), M_sil=M_sil.reshape(B, N, 1, 64, 128))
         return out
 

@@ -51,7 +51,7 @@ from model.config import F_GLOBAL_H, F_GLOBAL_W, IMAGE_H, IMAGE_W, PANO_H, PANO_
 from model.errors import CheckpointError, InputError, check_shape
 from model.facade import (DomeParts, GlobalLighting, ImageFeatures, LightingModel, LocalLighting, classify_patches,
                           empty_local, map_patches, prepare_pixels, sun_fields)
-from model.lighting.compose import compose_local, pad_dome, weigh_sun
+from model.lighting.compose import compose_local_sun
 from model.lighting.sh_order import eval_sh_grid
 from model.lighting.sun import cos_mask, mirror_sun_probs
 from model.lighting.tonemap import inverse_tonemap, tonemap
@@ -176,11 +176,12 @@ def fast_visibility(m: LightingModel) -> FastVisibility:
 
 
 def sh_panoramas(sh_log: Tensor, dome: DomeParts, sun_on: Tensor, M_sil: Tensor) -> Tensor:
-    """Local panoramas with the SH head in R_app's place: ``pad(P_global) (1 - M_sil) + P_SH M_sil``.
+    """Local panoramas with the SH head in R_app's place: ``pad(P_sky) (1 - M_sil) + P_SH M_sil + w pad(P_sun)``.
 
     ``P_SH = inverse_tonemap(clamp(Σ c_k Y_k, 0, tonemap(SKY_CLIP)))`` is the head's band-limited log-space panorama
     (model.nets.sh_head); the visible sky and the sun come from the decoded dome as in the renderer's composition
-    (SPEC §1), the sun weighted by ``sun_on`` (bool, or the fraction of the sun kept). Measured
+    (SPEC §1, §2.3: the sun splat times the point's weight, whatever M_sil says), the sun weighted by ``sun_on``
+    (bool, or the fraction ``w`` of the sun kept). Measured
     on 40 held-out samples with a head trained on 400 samples: better local log MAE and diffuse relighting than the
     renderer, whereas the SH alone plus the sun (no silhouette) had twice the renderer's linear RMSE.
 
@@ -195,8 +196,8 @@ def sh_panoramas(sh_log: Tensor, dome: DomeParts, sun_on: Tensor, M_sil: Tensor)
     N = sh_log.shape[0]
     P = inverse_tonemap(eval_sh_grid(sh_log.float()).clamp(0.0, _T_SKY_CLIP))
     one = (lambda t: t[:1].expand(N, *t.shape[1:])) if dome.P_global.shape[0] != N else (lambda t: t)  # noqa: E731
-    upper = weigh_sun(one(dome.P_global).float(), one(dome.P_sky).float(), sun_on)
-    return compose_local(pad_dome(upper), P, M_sil.float())
+    return compose_local_sun(one(dome.P_sky).float(), one(dome.P_sun).float(), P, M_sil.float(),
+                             None if sun_on is None else sun_on.float())
 
 
 class _MaybeCompiled:
@@ -445,8 +446,9 @@ class ModeRunner:
         with self._ctx():
             P_app = inverse_tonemap(self._renderer(pad(z_local), pad(z_sky), pad(z_sun), pad(M_cos))[:N].float())
             M_sil = self._silhouette(pad(z_local))[:N].float()
-        upper = weigh_sun(dome.P_global, dome.P_sky, sun_on)
-        return compose_local(pad_dome(upper), P_app, M_sil), M_sil
+        if sun_on is not None and not torch.isfinite(sun_on.float()).all():
+            raise InputError("sun_on: contains NaN or infinite values")
+        return compose_local_sun(dome.P_sky, dome.P_sun, P_app, M_sil, None if sun_on is None else sun_on.float()), M_sil
 
     def local_panoramas(self, loc: LocalLighting, g: GlobalLighting, dome: DomeParts, b: int = 0) -> Tensor:
         """Image ``b``'s local panoramas (N, 3, 64, 128): from the SH head when this mode has it, else rendered.
@@ -454,7 +456,7 @@ class ModeRunner:
         ``dome`` is the image's decoded dome (batch 1 or the image batch).
         """
         N = loc.z_local.shape[1]
-        on = loc.sun_on[b]
+        on = loc.sun_weight[b]
         one = DomeParts(*(t[b:b + 1] if t.shape[0] > 1 else t for t in (dome.P_sky, dome.P_sun, dome.M_sun,
                                                                          dome.P_global)))
         if loc.sh_log is not None:

@@ -17,6 +17,7 @@ from model.errors import CheckpointError, InputError, ShapeError
 from model.lighting.frame import dir_to_elaz, elaz_to_dir
 from model.lighting.panorama import solid_angle
 from model.lighting.sun import NO_SUN, sun_mask
+from model.lighting.tonemap import inverse_tonemap
 
 CORNERS = torch.tensor([[-0.5, -0.5], [319.5, -0.5], [-0.5, 239.5], [319.5, 239.5]])
 """The four corners of the 320x240 net grid (SPEC §2.4: valid range -0.5 .. W - 0.5)."""
@@ -401,19 +402,19 @@ class TestDecodeDome:
         torch.testing.assert_close(e.P_sky, d.P_sky)
 
     def test_convention_sun_patch(self, tiny_model):
-        """M_sun is the 8x8 patch of SPEC §2.3 (wrapping at the seam); P_global = P_sky (1 - M_sun) + P_sun.
-
-        As in the original code, P_sun is added over the whole dome (reference notes §5), not only inside M_sun.
-        """
+        """M_sun is the 8x8 patch of SPEC §2.3 (wrapping at the seam) that D_sun decodes; P_global = P_sky + P_sun,
+        P_sun the sun alone: a sub-pixel splat of at most 4 pixels inside the patch (SPEC §2.3, "The sun in a
+        panorama"), carrying the decoded patch's excess over the sky."""
         z_sky, z_sun = _codes(2)
         s = torch.stack([_sun(40.0, 10.0), _sun(20.0, 179.5)])
         d = tiny_model.decode_dome(z_sky, z_sun, s)
         assert torch.equal(d.M_sun, sun_mask(s))
         assert d.M_sun[0].sum() == 64 and d.M_sun[1].sum() == 64
         assert d.M_sun[1, 0, :, 0].sum() > 0 and d.M_sun[1, 0, :, 127].sum() > 0  # wraps at +-180 deg
-        torch.testing.assert_close(d.P_global, d.P_sky * (1 - d.M_sun) + d.P_sun)
-        inside = d.M_sun.bool().expand_as(d.P_global)
-        torch.testing.assert_close(d.P_global[inside], d.P_sun[inside])
+        torch.testing.assert_close(d.P_global, d.P_sky + d.P_sun)
+        lit = d.P_sun.amax(1, keepdim=True) > 0
+        assert (lit.flatten(1).sum(1) <= 4).all() and (lit.flatten(1).sum(1) >= 1).all()
+        assert not (lit & ~d.M_sun.bool()).any()
 
     def test_mixed_batch(self, tiny_model):
         """has_sun per image: the sunny image is decoded as if alone, the other gets no sun."""
@@ -472,12 +473,12 @@ class TestRenderLocal:
         assert torch.equal(c["M_sil_off"], M_sil)  # the silhouette does not depend on the sun
 
     def test_convention_sun_off_removes_sun(self, render_case):
-        """sun_on=False (confidently shadowed): the upper half shows P_sky instead of P_global, nothing else changes."""
+        """sun_on=False (confidently shadowed) removes exactly the dome's sun, P_sun, whatever M_sil is there (SPEC §2.3:
+        the verdict decides); nothing else changes."""
         c = render_case
         N, on, off, M_sil, dome = c["N"], c["on"], c["off"], c["M_sil"], c["dome"]
         diff = on - off
-        expected = (dome.P_global - dome.P_sky) * (1 - M_sil[:, :, :32])
-        torch.testing.assert_close(diff[:, :, :32], expected, rtol=1e-3, atol=2e-3)
+        torch.testing.assert_close(diff[:, :, :32], dome.P_sun, rtol=1e-3, atol=2e-3)
         assert float(diff[:, :, 32:].abs().max()) == 0  # nothing changes below the horizon
         assert float(diff.abs().max()) > 0
         torch.testing.assert_close(c["mixed"][[0, 2]], on[[0, 2]])
@@ -541,8 +542,9 @@ class TestSunLight:
         z_sky, z_sun = _codes(1)
         s = _sun(40.0, 10.0)[None]
         dome = tiny_model.decode_dome(z_sky, z_sun, s)
-        want = ((dome.P_sun - dome.P_sky).clamp_min(0) * dome.M_sun * solid_angle(32)).sum(dim=(-2, -1))
+        want = ((dome.P_global - dome.P_sky).clamp_min(0) * solid_angle(32)).sum(dim=(-2, -1))
         torch.testing.assert_close(tiny_model.sun_light(z_sun, s, dome=dome), want)
+        torch.testing.assert_close(want, (dome.P_sun * solid_angle(32)).sum(dim=(-2, -1)), rtol=1e-4, atol=1e-6)
 
     def test_zero_without_sun(self, tiny_model):
         z_sky, z_sun = _codes(2)
@@ -587,7 +589,7 @@ class TestEstimate:
         torch.testing.assert_close(loc.z_local, est2["local"].z_local)
         b, n = 1, 4
         P, M = tiny_model.render_local(loc.z_local[b, n:n + 1], g.z_sky[b:b + 1], g.z_sun[b:b + 1],
-                                       g.sun_dir[b:b + 1], g.has_sun[b:b + 1], loc.sun_on[b, n:n + 1])
+                                       g.sun_dir[b:b + 1], g.has_sun[b:b + 1], loc.sun_weight[b, n:n + 1])
         torch.testing.assert_close(est2["P_local"][b, n], P[0], atol=1e-3, rtol=1e-3)  # batch-size conv noise
         torch.testing.assert_close(est2["M_sil"][b, n], M[0], atol=1e-5, rtol=1e-4)
 
@@ -647,9 +649,10 @@ class TestSunVerdict:
 
 
 def test_solid_angle_normalised_sun_decoding_and_checkpoint(tmp_path):
-    """With GlobalAEConfig.sun_solid_angle_norm the decoded sun patch is scaled by sun_patch_scale (same weights), the
-    sky is unchanged, and the setting survives a save/load."""
-    from model.lighting.sun import sun_patch_scale
+    """With GlobalAEConfig.sun_solid_angle_norm the decoded sun patch is scaled by sun_patch_scale (same weights), so
+    the sun's irradiance is that patch's excess over the sky; the sky is unchanged, and the setting survives a
+    save/load."""
+    from model.lighting.sun import sun_energy_of, sun_patch_scale, sun_rgb_irradiance
 
     m = LightingModel.build("tiny", seed=0)
     d = elaz_to_dir(torch.tensor([0.2, 1.3]), torch.tensor([0.5, -2.0])).float()
@@ -657,7 +660,10 @@ def test_solid_angle_normalised_sun_decoding_and_checkpoint(tmp_path):
     raw = m.decode_dome(z_sky, z_sun, d)
     m.cfg = dataclasses.replace(m.cfg, global_ae=dataclasses.replace(m.cfg.global_ae, sun_solid_angle_norm=True))
     norm = m.decode_dome(z_sky, z_sun, d)
-    assert torch.allclose(norm.P_sun, raw.P_sun * sun_patch_scale(d).view(2, 1, 1, 1), rtol=1e-5)
+    with torch.no_grad():
+        patch = inverse_tonemap(m.sun_decoder(z_sun, norm.M_sun).float()) * sun_patch_scale(d).view(2, 1, 1, 1)
+    want = sun_rgb_irradiance(patch, norm.P_sky, norm.M_sun)
+    torch.testing.assert_close(sun_energy_of(norm.P_sun), want, rtol=1e-4, atol=1e-6)
     assert torch.equal(norm.P_sky, raw.P_sky) and not torch.allclose(norm.P_sun, raw.P_sun)
     m.save(tmp_path / "n.pt")
     m2 = LightingModel.load(tmp_path / "n.pt")

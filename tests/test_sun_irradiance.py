@@ -1,7 +1,8 @@
 """The explicit sun irradiance: the optional head, the decoded sun scaled to it, and its files.
 
-``EstimatorNetConfig.sun_irradiance_head`` adds a head that regresses ln E of the sun; ``decode_dome`` then scales
-the decoded sun patch to E wherever the sun is placed (:func:`model.lighting.sun.scale_sun_irradiance`).
+``EstimatorNetConfig.sun_irradiance_head`` adds a head that regresses ln E of the sun; ``decode_dome`` then draws the
+sun as a sub-pixel splat of irradiance E wherever the sun is placed (SPEC §2.3, :func:`model.lighting.sun.sun_splat`);
+:func:`model.lighting.sun.scale_sun_irradiance` scales a decoded patch to a given irradiance.
 """
 
 from __future__ import annotations
@@ -15,7 +16,7 @@ from model import LightingModel
 from model.errors import CheckpointError, InputError
 from model.facade import SUN_IRRADIANCE_MAX
 from model.lighting.frame import elaz_to_dir
-from model.lighting.sun import LOG_IRRADIANCE_RANGE, patch_irradiance, scale_sun_irradiance, sun_mask
+from model.lighting.sun import LOG_IRRADIANCE_RANGE, patch_irradiance, scale_sun_irradiance, sun_energy_of, sun_mask
 
 
 def _sun(el_deg: float, az_deg: float) -> torch.Tensor:
@@ -86,24 +87,28 @@ class TestHead:
         for el, az in ((5.0, -60.0), (35.0, 10.0), (85.0, 170.0)):
             s = _sun(el, az)[None]
             d = irr_model.decode_dome(z_sky, z_sun, s, None, E)
-            got.append(float(patch_irradiance(d.P_sun, d.M_sun).mean()))
+            got.append(float(sun_energy_of(d.P_sun).mean()))
             p = irr_model.decode_dome(z_sky, z_sun, s)
-            plain.append(float(patch_irradiance(p.P_sun, p.M_sun).mean()))
-            torch.testing.assert_close(d.P_global, d.P_sky * (1 - d.M_sun) + d.P_sun)
+            plain.append(float(sun_energy_of(p.P_sun).mean()))
+            torch.testing.assert_close(d.P_global, d.P_sky + d.P_sun)  # the sky decoder's dome plus the sun alone
         assert got == pytest.approx([3.0] * 3, rel=1e-4)
         assert max(plain) / min(plain) > 1.01  # without it, the energy moves with the position
         if bool(g.has_sun[0]):
-            E_est = float(patch_irradiance(dome.P_sun, dome.M_sun).mean())
+            E_est = float(sun_energy_of(dome.P_sun).mean())
             assert E_est == pytest.approx(float(g.sun_irradiance[0]), rel=1e-4)
 
     def test_sun_light_reports_the_irradiance(self, irr_model):
-        """sun_light (the engine light) integrates P_sun - P_sky: with a bright sun it is the irradiance asked for."""
+        """sun_light (the engine light) integrates P_global - P_sky: the irradiance asked for, bright or dim (its mean
+        over RGB within 1 %, SPEC §2.3), with the decoded sun's colour."""
         z_sky, z_sun = _codes(1)
         s = _sun(40.0, 30.0)[None]
-        dome = irr_model.decode_dome(z_sky, z_sun, s, None, torch.tensor([500.0]))
-        E = irr_model.sun_light(z_sun, s, dome=dome).mean()
-        sky = float(patch_irradiance(dome.P_sky, dome.M_sun).mean())
-        assert 500.0 - sky - 1e-3 <= float(E) <= 500.0 + 1e-3
+        for target in (500.0, 2.0, 0.05):
+            dome = irr_model.decode_dome(z_sky, z_sun, s, None, torch.tensor([target]))
+            E = irr_model.sun_light(z_sun, s, dome=dome)
+            assert float(E.mean()) == pytest.approx(target, rel=1e-2)
+            plain = irr_model.decode_dome(z_sky, z_sun, s)  # the colour is the decoded sun's
+            C = irr_model.sun_light(z_sun, s, dome=plain)
+            torch.testing.assert_close(E / E.mean(), C / C.mean(), rtol=1e-4, atol=1e-6)
 
     @pytest.mark.parametrize("bad", [[-1.0], [float("nan")], [float("inf")], [SUN_IRRADIANCE_MAX * 2]])
     def test_exception_bad_value(self, irr_model, bad):

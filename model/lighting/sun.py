@@ -15,7 +15,8 @@ from model.runtime import exact
 __all__ = ["SUN_ROWS", "SUN_COLS", "N_CELLS", "NO_SUN", "N_CLASSES", "cell_to_elaz", "elaz_to_cell",
            "LOG_IRRADIANCE_RANGE", "patch_irradiance", "scale_sun_irradiance", "cell_directions", "sun_class", "sun_mask", "cos_mask", "refine_sun", "mean_sun_direction",
            "mirror_sun_probs", "top_k_cells", "splat_sun", "SUN_REF_ROW", "sun_patch_scale", "sun_radiance",
-           "sun_patch_target"]
+           "sun_patch_target", "SPLAT_ROWS", "sun_splat_weights", "sun_splat", "splat_sun_subpixel", "sun_centroid",
+           "sun_energy_of", "sun_rgb_irradiance"]
 
 SUN_ROWS = 8
 """Elevation bands of the coarse grid (band 0 at the zenith), 11.25 degrees each."""
@@ -262,3 +263,136 @@ def splat_sun(pano: Tensor, sun_dir: Tensor, irradiance: Tensor) -> Tensor:
     b = torch.arange(pano.shape[0], device=pano.device)
     out[b, :, row, col] += add
     return out
+
+
+SPLAT_ROWS = DOME_H
+"""The sub-pixel sun splat lives in the dome's rows 0..31 in every panorama (dome and local), so that a local
+panorama's sun is the dome's sun pixel for pixel."""
+
+
+def sun_splat_weights(sun_dir: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    """Pixels and energy fractions of the sub-pixel sun splat (SPEC §2.3, "The sun in a panorama").
+
+    Rule:
+        The sun's energy goes to the 2x2 pixel centres around its direction (two dome rows r0, r0 + 1, two
+        columns c0, c0 + 1 wrapping in azimuth), with separable weights ``(1 - a, a)`` over the rows and
+        ``(1 - b, b)`` over the columns solved (not interpolated) so that the energy-weighted mean of the pixel-centre
+        directions points exactly at the sun: ``b = sin t0 / (sin t0 + sin t1)`` with ``t0, t1`` the azimuth
+        distances to the two column centres, then ``a`` from the elevation. Above the top row's centres (within
+        1.4 degrees of the zenith) a uniform ring over all 128 pixels of row 0 takes the fraction that lifts the
+        centroid to the sun (all of it at the zenith). Below the bottom dome row's centres (elevation < 1.41
+        degrees) all of it stays in row 31 (the centroid then sits up to 1.41 degrees above the sun). Directions
+        below the horizon (z < -1e-6) get no weight. The fractions sum to 1 (0 below the horizon).
+
+    Args:
+        sun_dir: (B, 3) directions toward the sun (any length > 0).
+
+    Returns:
+        (rows (B, 4) int64, cols (B, 4) int64, fractions (B, 4) float64, ring (B,) float64): the four pixels with
+        their energy fractions, and the fraction spread evenly over row 0's 128 pixels.
+    """
+    d = sun_dir.to(torch.float64)
+    el, az = dir_to_elaz(d)
+    up = d[..., 2] / torch.linalg.vector_norm(d, dim=-1).clamp_min(1e-300) > -1e-6
+    el = el.clamp(0.0, math.pi / 2)
+    step = 2 * math.pi / PANO_W
+    u = (az + math.pi) / step - 0.5
+    j = torch.floor(u)
+    t0 = ((u - j) * step).clamp(0.0, step)  # azimuth past column centre j, in [0, step)
+    t1 = step - t0
+    b = torch.sin(t0) / (torch.sin(t0) + torch.sin(t1))
+    c0 = j.long().remainder(PANO_W)
+    c1 = (c0 + 1).remainder(PANO_W)
+    m = torch.sqrt(((1 - b) ** 2 + b ** 2 + 2 * b * (1 - b) * math.cos(step)).clamp_min(0.0))  # |mean horizontal|
+    r = torch.arange(SPLAT_ROWS, dtype=torch.float64, device=d.device)
+    el_r = math.pi / 2 - (r + 0.5) / PANO_H * math.pi  # (32,) row centres
+    # elevation of the energy centroid of a column pair in each row: atan(tan el_r / m), decreasing with r
+    e_r = torch.atan2(torch.sin(el_r)[None], m[:, None] * torch.cos(el_r)[None])  # (B, 32)
+    n_above = (e_r > el[:, None]).sum(1)  # rows whose pair centroid lies above the sun
+    B = d.shape[0]
+    ring = torch.zeros(B, dtype=torch.float64, device=d.device)
+    a = torch.zeros(B, dtype=torch.float64, device=d.device)
+    r0 = (n_above - 1).clamp(0, SPLAT_ROWS - 2)
+    el0, el1 = el_r[r0], el_r[r0 + 1]
+    tan_el = torch.tan(el.clamp_max(math.pi / 2 - 1e-12))
+    f0 = torch.sin(el0) - tan_el * m * torch.cos(el0)
+    f1 = torch.sin(el1) - tan_el * m * torch.cos(el1)
+    mid = (n_above > 0) & (n_above < SPLAT_ROWS)
+    a = torch.where(mid, f0 / torch.where(mid, f0 - f1, torch.ones_like(f0)), a).clamp(0.0, 1.0)
+    top = n_above == 0  # above row 0's pair centroid: ring + pair in row 0
+    low = n_above >= SPLAT_ROWS  # below row 31's pair centroid: the pair in row 31
+    ring = torch.where(top, 1.0 - torch.tan(e_r[:, 0]) / torch.tan(el).clamp_min(1e-300), ring).clamp(0.0, 1.0)
+    ring = torch.where(el >= math.pi / 2 - 1e-12, torch.ones_like(ring), ring) * top
+    r0 = torch.where(top, torch.zeros_like(r0), torch.where(low, torch.full_like(r0, SPLAT_ROWS - 2), r0))
+    a = torch.where(top, torch.zeros_like(a), torch.where(low, torch.ones_like(a), a))
+    pair = 1.0 - ring
+    rows = torch.stack([r0, r0, r0 + 1, r0 + 1], 1)
+    cols = torch.stack([c0, c1, c0, c1], 1)
+    frac = torch.stack([(1 - a) * (1 - b), (1 - a) * b, a * (1 - b), a * b], 1) * pair[:, None]
+    keep = up.to(torch.float64)
+    return rows, cols, frac * keep[:, None], ring * keep
+
+
+def sun_splat(sun_dir: Tensor, irradiance: Tensor, height: int = DOME_H, dtype=torch.float32) -> Tensor:
+    """The sun alone as a sub-pixel splat (:func:`sun_splat_weights`): radiance (B, 3, height, 128), zero
+    elsewhere, with ``sum(splat * Omega) = irradiance`` per channel and its energy-weighted centroid on ``sun_dir``
+    (within 1 degree for elevations >= 1.5 degrees and at the zenith; exactly, up to rounding, above 1.41 degrees).
+
+    Args:
+        sun_dir: (B, 3) toward the sun.  irradiance: (B, 3) (or (B,), grey) sun irradiance at normal incidence,
+            finite and >= 0.  height: 32 (dome) or 64 (local panorama; the splat stays in rows 0..31).
+    """
+    if height not in (DOME_H, PANO_H):
+        raise ValueError(f"panorama height must be {PANO_H} (local) or {DOME_H} (dome), got {height}")
+    B = sun_dir.shape[0]
+    E = irradiance.to(sun_dir.device, torch.float64)
+    if E.dim() == 1:
+        E = E[:, None].expand(B, 3)
+    rows, cols, frac, ring = sun_splat_weights(sun_dir)
+    om = solid_angle(height, device=sun_dir.device, dtype=torch.float64)[:, 0]  # (height,)
+    out = torch.zeros(B, 3, height, PANO_W, dtype=torch.float64, device=sun_dir.device)
+    bi = torch.arange(B, device=sun_dir.device)[:, None].expand(B, 4)
+    val = frac[..., None] * E[:, None, :] / om[rows][..., None]  # (B, 4, 3) radiance
+    out = out.permute(0, 2, 3, 1).index_put((bi, rows, cols), val, accumulate=True).permute(0, 3, 1, 2)
+    out[:, :, 0, :] += (ring[:, None] * E / (PANO_W * om[0]))[..., None]
+    return out.to(dtype)
+
+
+def splat_sun_subpixel(pano: Tensor, sun_dir: Tensor, irradiance: Tensor) -> Tensor:
+    """``pano`` (B, 3, H, 128) plus the sub-pixel sun splat (:func:`sun_splat`) of ``irradiance`` (B, 3) at
+    ``sun_dir`` (not in place); the same contract as :func:`splat_sun` except where the energy lands."""
+    return pano + sun_splat(sun_dir, irradiance, pano.shape[-2], pano.dtype)
+
+
+def sun_centroid(P_sun: Tensor) -> Tensor:
+    """Unit energy-weighted mean direction (B, 3) of a sun layer ``P_sun`` (B, 3, H, 128) (e.g. P - P0): the
+    normalised sum of the pixel-centre directions times mean-RGB radiance times solid angle."""
+    H = P_sun.shape[-2]
+    w = P_sun.double().mean(1) * solid_angle(H, device=P_sun.device, dtype=torch.float64)
+    v = (w[..., None] * pano_directions(H, device=P_sun.device, dtype=torch.float64)).sum(dim=(1, 2))
+    return (v / torch.linalg.vector_norm(v, dim=-1, keepdim=True).clamp_min(1e-300)).to(P_sun.dtype)
+
+
+def sun_energy_of(P_sun: Tensor) -> Tensor:
+    """Irradiance (B, 3) of a sun layer (B, 3, H, 128): ``sum(P_sun * Omega)`` (SPEC §2.2's solid angle)."""
+    om = solid_angle(P_sun.shape[-2], device=P_sun.device, dtype=torch.float64)
+    return (P_sun.double() * om).sum(dim=(-2, -1)).to(P_sun.dtype)
+
+
+def sun_rgb_irradiance(P_sun: Tensor, P_sky: Tensor, M_sun: Tensor, irradiance: Tensor | None = None) -> Tensor:
+    """The sun's RGB irradiance (B, 3) from a decoded sun patch: its excess over the sky decoder's dome,
+    ``sum over M_sun of max(P_sun - P_sky, 0) * Omega`` (the decoded colour), rescaled so that its mean over RGB is
+    ``irradiance`` (B,) where that is given (a patch with no excess then gives a grey sun of that irradiance).
+
+    Args:
+        P_sun, P_sky: (B, 3, H, 128) linear.  M_sun: (B, 1, H, 128).  irradiance: (B,) finite >= 0, or None.
+    """
+    om = solid_angle(P_sun.shape[-2], device=P_sun.device, dtype=torch.float64)
+    E = ((P_sun.double() - P_sky.double()).clamp_min(0.0) * M_sun.double() * om).sum(dim=(-2, -1))  # (B, 3)
+    if irradiance is None:
+        return E.float()
+    target = irradiance.to(P_sun.device, torch.float64)
+    mean = E.mean(-1)
+    ok = mean > 1e-12
+    scaled = E * (target / mean.clamp_min(1e-12))[:, None]
+    return torch.where(ok[:, None], scaled, target[:, None].expand_as(E)).float()

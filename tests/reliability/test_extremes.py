@@ -24,7 +24,7 @@ from model.facade import CODE_LIMIT, SUN_IRRADIANCE_MAX, DomeParts, LightingMode
 from model.lighting.frame import elaz_to_dir
 from model.lighting.panorama import DOME_H, PANO_H, PANO_W
 from model.lighting.sh import project_sh, sh_irradiance, sh_to_threejs
-from model.lighting.sun import patch_irradiance, splat_sun, sun_mask, sun_patch_scale
+from model.lighting.sun import splat_sun, sun_energy_of, sun_mask, sun_patch_scale
 from model.lighting.tonemap import H_MAX, T_MAX, display_tonemap, inverse_tonemap, tonemap
 from model.runtime import autocast
 from service.encoding import exr_of
@@ -171,13 +171,20 @@ def decode_all(m: LightingModel, z_sky, z_sun, z_local, d) -> tuple[DomeParts, t
 
 def assert_sensible(dome: DomeParts, P: torch.Tensor, M_sil: torch.Tensor, E: torch.Tensor | None = None,
                     bound: float = P_BOUND) -> None:
-    """Finite, non-negative, radiance below ``bound`` (2 H_max; see p_bound), silhouettes in [0, 1], masks of zeros
-    and ones, E >= 0. The sky alone stays below 2 H_max in any case."""
+    """Finite, non-negative, radiance below ``bound`` (2 H_max; see p_bound) apart from the sun splat, silhouettes in
+    [0, 1], masks of zeros and ones, E >= 0. The sky alone stays below 2 H_max in any case. The sun (SPEC §2.3) is a
+    splat of the sun's irradiance over at most a few pixels, so its radiance is bounded by its energy, not by H_max:
+    given E (from sun_light), the splat's energy is E."""
+    E_given = E is not None
     E = torch.zeros(1, 3) if E is None else E
     assert finite(dome.P_sky, dome.P_sun, dome.P_global, P, M_sil, E)
     assert dome.P_sky.min().item() >= 0.0 and dome.P_sky.max().item() <= P_BOUND * (1 + 1e-6)
-    for t in (dome.P_sun, dome.P_global, P):
-        assert t.min().item() >= 0.0 and t.max().item() <= bound * (1 + 1e-6)
+    assert dome.P_sun.min().item() >= 0.0
+    if E_given:
+        torch.testing.assert_close(sun_energy_of(dome.P_sun), E, rtol=1e-3, atol=1e-6)
+    sun_max = dome.P_sun.max().item() if dome.P_sun.numel() else 0.0
+    for t in (dome.P_global, P):
+        assert t.min().item() >= 0.0 and t.max().item() <= (bound + sun_max) * (1 + 1e-6)
     assert 0.0 <= M_sil.min().item() and M_sil.max().item() <= 1.0
     assert set(dome.M_sun.unique().tolist()) <= {0.0, 1.0}
     assert (E >= 0).all()
@@ -234,8 +241,8 @@ def test_no_sun_and_set_sun(model):
 @pytest.mark.parametrize("E", [0.0, 1e-6, 1.0, 1e3, SUN_IRRADIANCE_MAX])
 @pytest.mark.parametrize("el, az", [(0.2, 0.0), (45.0, 180.0), (89.9, -30.0)])
 def test_sun_irradiance_of_any_allowed_size(model, E, el, az):
-    """A given sun irradiance, from none to the largest accepted, at the horizon, the seam and the zenith: the patch
-    carries it, and the dome, the local panoramas, the engine light, SH and previews stay finite."""
+    """A given sun irradiance, from none to the largest accepted, at the horizon, the seam and the zenith: the sun
+    splat carries it (so does the engine light), and the dome, the local panoramas, SH and previews stay finite."""
     g = torch.Generator().manual_seed(4)
     z_sky, z_sun, z_local = (torch.randn(1, n, generator=g) for n in (16, 45, 64))
     d = dir_of(el, az)
@@ -243,7 +250,8 @@ def test_sun_irradiance_of_any_allowed_size(model, E, el, az):
     P, M_sil = model.render_local(z_local, z_sky, z_sun, d, dome=dome)
     light = model.sun_light(z_sun, d, dome=dome)
     assert finite(dome.P_global, P, M_sil, light) and dome.P_global.min() >= 0 and P.min() >= 0 and (light >= 0).all()
-    assert float(patch_irradiance(dome.P_sun, dome.M_sun).mean()) == pytest.approx(E, rel=1e-4, abs=1e-9)
+    assert float(sun_energy_of(dome.P_sun).mean()) == pytest.approx(E, rel=1e-4, abs=1e-9)
+    assert float(light.mean()) == pytest.approx(E, rel=1e-2, abs=1e-9)
     assert finite(project_sh(P[0]), tonemap(dome.P_global))
     Image.open(io.BytesIO(panorama_png(dome.P_global[0]))).load()
 
