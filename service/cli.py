@@ -191,7 +191,10 @@ def build_parser() -> argparse.ArgumentParser:
 
     i = sub.add_parser("info", parents=[model, remote], help="the model card (identity, modes, metrics) as JSON",
                        description="Print the model card as JSON: identity, quality modes, parameter count, "
-                       "checkpoint meta and config, and the service limits.", epilog=_EXIT_HELP)
+                       "checkpoint meta and config, and the limits of the service it describes: with --url that "
+                       "service's, else those `urbanlight serve` would enforce with the same settings "
+                       "(URBANLIGHT_* variables; estimate and render in-process take any number of points).",
+                       epilog=_EXIT_HELP)
     del i
     return p
 
@@ -257,6 +260,11 @@ def local_names(pixels: list | None, n: int) -> list[str]:
 
 
 # ---------------------------------------------------------------------------------------------------- backends
+IN_PROCESS: dict[str, Any] = {"cache_size": 0, "max_pixels_per_request": 1_000_000, "queue_timeout_s": 3600.0}
+"""Settings of the in-process model that differ from a service's: no feature cache, any number of points, no
+queue deadline (one photo at a time, in this process)."""
+
+
 class Local:
     """The model in this process: the service's own route functions over an Engine (no HTTP)."""
 
@@ -267,7 +275,7 @@ class Local:
         from service.inference import Engine, load_models
         from service.settings import Settings
 
-        over: dict[str, Any] = {"cache_size": 0, "max_pixels_per_request": 1_000_000, "queue_timeout_s": 3600.0}
+        over: dict[str, Any] = dict(IN_PROCESS)
         for k in ("weights", "preset", "seed", "device"):
             if getattr(a, k, None) is not None:
                 over[k] = getattr(a, k)
@@ -277,6 +285,8 @@ class Local:
             torch.set_num_threads(a.threads)
         try:
             settings = Settings(**over)
+            # what `urbanlight serve` with the same settings would enforce: the limits `info` reports
+            self.service_settings = Settings(**{k: v for k, v in over.items() if k not in IN_PROCESS})
             self.engine = Engine(settings, load_models(settings))
         except CheckpointError as e:
             raise Unavailable(f"{e}\nhint: pass --weights FILE (or set URBANLIGHT_WEIGHTS), use --url to use a "
@@ -285,10 +295,13 @@ class Local:
             raise UsageError(str(e)) from None
 
     def card(self):
-        from service.routers.health import model_card
+        """The service's model card, with the limits of a service started with these settings (in-process
+        commands themselves lift the per-request limits of :data:`IN_PROCESS`)."""
+        from service.routers.health import limits_of, model_card
 
         e = self.engine
-        return model_card(e, e.models[e.default_quality])
+        card = model_card(e, e.models[e.default_quality])
+        return card.model_copy(update={"limits": limits_of(self.service_settings)})
 
     def estimate(self, name: str, data: bytes, pixels, quality, fit, top_k):
         from starlette.datastructures import UploadFile

@@ -193,6 +193,20 @@ class TestInfo:
         remote = json.loads(capsys.readouterr().out)
         assert remote["parameters"] == local["parameters"] and remote["card"]["config"] == local["card"]["config"]
 
+    def test_info_reports_the_service_limits(self, monkeypatch, capsys):
+        """In-process, info reports the limits `urbanlight serve` would enforce, not the in-process ones."""
+        from service.settings import Settings
+
+        monkeypatch.setenv("URBANLIGHT_MAX_PIXELS_PER_REQUEST", "77")
+        assert main(["info", *RW]) == 0
+        limits = json.loads(capsys.readouterr().out)["limits"]
+        assert limits["max_pixels_per_request"] == 77
+        monkeypatch.delenv("URBANLIGHT_MAX_PIXELS_PER_REQUEST")
+        assert main(["info", *RW]) == 0
+        limits = json.loads(capsys.readouterr().out)["limits"]
+        assert limits["max_pixels_per_request"] == Settings().max_pixels_per_request
+        assert limits["queue_size"] == Settings().queue_size
+
 
 class TestErrors:
     def test_bad_arguments_exit_2(self, photos, tmp_path, capsys):
