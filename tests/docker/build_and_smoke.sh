@@ -3,11 +3,13 @@
 #
 #   bash tests/docker/build_and_smoke.sh          (as root: installs docker.io + debootstrap if missing)
 #
-# Steps (see /work/shared/reference/tooling-notes.md): Debian's dockerd started by hand (stopped at the end by its
-# pid, if this script started it); a base image from `debootstrap --variant=minbase` + `docker import` (no registry
-# here); a wheelhouse in .whl/ downloaded on the host (pip inside a build cannot verify TLS here); then
-# `DOCKER_BUILDKIT=1 /usr/bin/docker build` (Debian's 20.10 CLI has BuildKit; the one on PATH may not), `docker run
-# -p 127.0.0.1:PORT:8000`, /healthz, one /v1/estimate and one /v1/render. Exit status 0 = every check passed.
+# For machines without an image registry. Steps: Debian's dockerd started by hand (nothing starts it; stopped at the
+# end by its pid, if this script started it); a base image from `debootstrap --variant=minbase` + `docker import`
+# (no `FROM python:3.11-slim` without a registry); a wheelhouse in .whl/ downloaded on the host (where pip inside a
+# build cannot verify TLS, and no host CA is baked into the image); then `DOCKER_BUILDKIT=1 /usr/bin/docker build`
+# (Debian's 20.10 CLI has BuildKit built in; a CLI without buildx falls back to the legacy builder), `docker run
+# -p 127.0.0.1:PORT:8000`, /healthz, one /v1/estimate, one /v1/render, a refused upload, the container's uid and
+# its HEALTHCHECK. Exit status 0 = every check passed.
 # Env: WORK (scratch dir, default /tmp/urbanlight-docker), PORT (default 18000), MIRROR (Debian mirror for
 # debootstrap, default: the host's apt mirror), TAG (default urbanlight:smoke), KEEP=1 keeps the container.
 set -euo pipefail
