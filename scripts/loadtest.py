@@ -4,6 +4,7 @@
     python scripts/loadtest.py                                  # start a server on the shipped weights, 50 x 60 s
     python scripts/loadtest.py --clients 10 --duration 15 --random-weights --preset tiny
     python scripts/loadtest.py --url http://127.0.0.1:8000 --pid 1234 --out report.json   # a running server
+    python scripts/loadtest.py --hostile 3          # plus 3 clients sending hostile uploads (issue 27)
 
 ``--clients`` closed-loop clients run for ``--duration`` seconds. Each repeatedly sends one request of the mix:
 ``/v1/estimate`` (one of a few small photos, so the feature cache hits, and now and then a fresh one, so the cache
@@ -19,6 +20,11 @@ arenas settle in the first half (``growth`` from the end of the warm-up is repor
 separate process polls ``/healthz`` every ``--healthz-every`` seconds (``healthz_probe`` in the report, what a load
 balancer sees; its p99 is the target): the mix's own ``/healthz`` latencies also count the load generator's
 event-loop delays behind its 50 other clients.
+
+With ``--hostile N``, N more clients send hostile uploads in turn for the whole run: a 40,000,000x1 and a
+10,000,000x4 PNG (the server must refuse them from the header, 422) and a 32,000x1,000 one (32 MP at the 32:1
+limit: it must be answered, 200, decoded reduced); their latencies are reported under ``hostile`` and any other
+answer counts as an error. ``healthz_probe`` then shows whether /healthz stays on time with them in flight.
 
 The report (stdout, and ``--out`` as JSON) gives per endpoint the count, throughput, p50/p99/max latency; the
 errors by kind; the server's RSS after the warm-up and at the end (and the peak, sampled every 0.5 s) when its
@@ -61,6 +67,12 @@ PROBE = "healthz_probe"
 """/healthz as polled by a separate process at a fixed rate (what a load balancer sees); the mix's own /healthz
 latencies also hold the load generator's event-loop delays behind its other clients' work."""
 ERROR_KINDS = ("5xx", "503", "4xx", "timeout", "dropped", "other")
+HOSTILE = "hostile"
+"""Uploads of ``--hostile`` clients (issue 27): extreme aspect ratios the server must refuse from the header (422)
+and a large image within the limits it must decode reduced (200); any other answer counts as an error."""
+HOSTILE_UPLOADS = {"40000000x1": ((40_000_000, 1), 422), "10000000x4": ((10_000_000, 4), 422),
+                   "32000x1000": ((32_000, 1_000), 200)}
+"""Hostile kinds: (PNG size, the status the server must answer)."""
 
 
 @dataclass
@@ -80,6 +92,8 @@ class LoadConfig:
     seed: int = 0
     pid: int | None = None
     healthz_p99_ms: float = 100.0
+    hostile: int = 0
+    hostile_kinds: tuple[str, ...] = ("40000000x1", "10000000x4", "32000x1000")
     max_rss_growth_mb: float = 50.0
 
 
@@ -159,6 +173,8 @@ class Workload:
         self._fresh = 0
         names, weights = zip(*[(k, v) for k, v in cfg.mix.items() if v > 0])
         self.names, self.weights = list(names), list(weights)
+        self.hostile = ([(k, hostile_png(*HOSTILE_UPLOADS[k][0]), HOSTILE_UPLOADS[k][1]) for k in cfg.hostile_kinds]
+                        if cfg.hostile else [])
 
     def endpoint(self) -> str:
         return self.rng.choices(self.names, self.weights)[0]
@@ -184,6 +200,13 @@ class Workload:
         return {"sky_code": self.codes["sky_code"], "sun_code": self.codes["sun_code"],
                 "sun": {"azimuth_deg": self.rng.uniform(-180, 180), "elevation_deg": self.rng.uniform(-5, 90)},
                 "local_codes": [self.codes["local_code"]] * n}
+
+
+def hostile_png(w: int, h: int) -> bytes:
+    """A w x h PNG of one colour: a 40,000,000x1 one is 116 KB on the wire and 120 MB decoded."""
+    buf = io.BytesIO()
+    Image.new("RGB", (w, h), (90, 140, 200)).save(buf, format="PNG")
+    return buf.getvalue()
 
 
 def failure_kind(exc: Exception) -> str:
@@ -228,6 +251,28 @@ async def client_loop(http: httpx.AsyncClient, work: Workload, tally: Tally, dea
         await one_request(http, work, tally)
 
 
+async def hostile_loop(http: httpx.AsyncClient, uploads: list[tuple[str, bytes, int]], tally: Tally,
+                       deadline: float, start: int) -> None:
+    """One hostile client: the uploads in turn (fit cycling resize, pad, crop), each answer checked against the
+    status the server must give it."""
+    fits = ("resize", "pad", "crop")
+    i = start
+    while time.perf_counter() < deadline:
+        kind, data, expect = uploads[i % len(uploads)]
+        t0 = time.perf_counter()
+        try:
+            r = await http.post("/v1/estimate", files={"image": (f"{kind}.png", data, "image/png")},
+                                data={"fit": fits[i % 3], "pixels": "[[0, 0]]"})
+        except Exception as e:  # noqa: BLE001 - counted, whatever it is
+            tally.error(HOSTILE, failure_kind(e), f"{kind}: {e!r}")
+        else:
+            if r.status_code == expect:
+                tally.latencies_ms[HOSTILE].append((time.perf_counter() - t0) * 1e3)
+            else:
+                tally.error(HOSTILE, error_kind(r.status_code) or "other", f"{kind}: {r.status_code} {r.text}")
+        i += 1
+
+
 def probe(url: str, seconds: float, every_s: float) -> dict:
     """Poll /healthz every ``every_s`` for ``seconds`` with a blocking client: {"latencies_ms", "errors"}."""
     lat: list[float] = []
@@ -268,7 +313,8 @@ async def phase(http: httpx.AsyncClient, work: Workload, tally: Tally, cfg: Load
     t0 = time.perf_counter()
     deadline = t0 + seconds
     await asyncio.gather(probe_process(cfg.url, seconds, cfg.healthz_every_s, tally),
-                         *(client_loop(http, work, tally, deadline) for _ in range(cfg.clients)))
+                         *(client_loop(http, work, tally, deadline) for _ in range(cfg.clients)),
+                         *(hostile_loop(http, work.hostile, tally, deadline, i) for i in range(cfg.hostile)))
     return time.perf_counter() - t0
 
 
@@ -337,7 +383,8 @@ def listening_pid(port: int) -> int | None:
 # ------------------------------------------------------------------------------------------------ the run
 async def run(cfg: LoadConfig) -> dict:
     """Run the load and return the report (see the module docstring)."""
-    limits = httpx.Limits(max_connections=cfg.clients + 4, max_keepalive_connections=cfg.clients + 4)
+    n = cfg.clients + cfg.hostile + 4
+    limits = httpx.Limits(max_connections=n, max_keepalive_connections=n)
     async with httpx.AsyncClient(base_url=cfg.url, timeout=cfg.timeout_s, limits=limits) as http:
         codes = await warm_up(http, cfg)
         work = Workload(cfg, codes)
@@ -363,7 +410,8 @@ def report(cfg: LoadConfig, tally: Tally, warm: Tally, elapsed: float, rss: dict
            rss_samples: list[float], health: dict) -> dict:
     """The JSON report, with the verdict on the targets (errors of the warm-up phase count against them too)."""
     per = {ep: {**summarize(tally.latencies_ms.get(ep, []), elapsed),
-                "errors": {k: v for k, v in tally.errors.get(ep, {}).items()}} for ep in (*ENDPOINTS, PROBE)}
+                "errors": {k: v for k, v in tally.errors.get(ep, {}).items()}}
+           for ep in (*ENDPOINTS, PROBE, *((HOSTILE,) if cfg.hostile else ()))}
     measured, warm_errors = tally.total_errors(), warm.total_errors()
     errors = {k: measured[k] + warm_errors[k] for k in ERROR_KINDS}
     answered = sum(p["count"] for p in per.values())
@@ -488,6 +536,10 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     p.add_argument("--healthz-p99-ms", type=float, default=100.0, help="target of /healthz p99 (default 100)")
     p.add_argument("--max-rss-growth-mb", type=float, default=50.0,
                    help="most RSS growth over the second half of the run for flat memory (default 50)")
+    p.add_argument("--hostile", type=int, default=0,
+                   help="more clients sending hostile uploads in turn (issue 27): " + ", ".join(HOSTILE_UPLOADS)
+                        + " PNGs; the extreme aspect ratios must be refused (422), the large one answered (200)")
+    p.add_argument("--hostile-kinds", default=",".join(HOSTILE_UPLOADS), help="which hostile uploads, in turn")
     p.add_argument("--out", type=Path, help="write the JSON report here")
     p.add_argument("--probe", metavar="URL", help=argparse.SUPPRESS)  # internal: the /healthz probe process
     a = p.parse_args(argv)
@@ -495,6 +547,11 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
         p.error(f"--clients must be in 1..{MAX_CLIENTS}")
     if not 0 < a.duration <= MAX_DURATION_S or not 0 <= a.warmup <= MAX_DURATION_S:
         p.error(f"--duration must be in (0, {MAX_DURATION_S:g}] and --warmup in [0, {MAX_DURATION_S:g}]")
+    if not 0 <= a.hostile <= 16:
+        p.error("--hostile must be in 0..16")
+    a.hostile_kinds = tuple(k.strip() for k in a.hostile_kinds.split(",") if k.strip())
+    if not a.hostile_kinds or any(k not in HOSTILE_UPLOADS for k in a.hostile_kinds):
+        p.error(f"--hostile-kinds: choose from {list(HOSTILE_UPLOADS)}")
     if a.url and (a.weights or a.random_weights):
         p.error("--weights/--random-weights start a server: not with --url")
     try:
@@ -521,7 +578,7 @@ def config_from(a: argparse.Namespace, url: str, pid: int | None) -> LoadConfig:
     return LoadConfig(url=url, clients=a.clients, duration_s=a.duration, timeout_s=a.timeout, mix=a.mix,
                       warmup_s=a.warmup, prime=a.prime, photos=a.photos, fresh_photo_rate=a.fresh_photo_rate,
                       healthz_every_s=a.healthz_every, seed=a.seed, pid=pid, healthz_p99_ms=a.healthz_p99_ms,
-                      max_rss_growth_mb=a.max_rss_growth_mb)
+                      max_rss_growth_mb=a.max_rss_growth_mb, hostile=a.hostile, hostile_kinds=a.hostile_kinds)
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -1,8 +1,10 @@
 """The FastAPI app: ``create_app(settings)``, the lifespan that loads the models once, and the error mapping.
 
 Errors are JSON ``{"error": kind, "detail": message}`` (schemas.ErrorResponse):
-bad input (undecodable image, pixel out of range, codes of the wrong length, ...) -> 422; body larger than
-``max_body_bytes`` -> 413; a body that cannot be parsed at all (broken multipart, non-UTF-8 JSON) -> 400;
+bad input (undecodable image, pixel out of range, codes of the wrong length, a field given twice, an answer over
+``max_response_bytes``, ...) -> 422; body larger than ``max_body_bytes`` -> 413; headers or body not received in
+time -> 408 and headers over ``max_header_bytes`` -> 431 (both close the connection); a body that cannot be parsed
+at all (broken multipart, non-UTF-8 JSON) -> 400;
 unknown route -> 404; an Accept that cannot be met -> 406; all inference slots and queue
 places busy -> 503 with ``Retry-After``. A 500 means a bug, never bad input.
 """
@@ -144,11 +146,17 @@ def limits_text(s: Settings) -> str:
     """The limits of this server as Markdown for the OpenAPI description (also in ``GET /v1/model``)."""
     return (f"**Limits of this server** (settings `URBANLIGHT_*`, also in `GET /v1/model`): request body at most "
             f"{s.max_body_bytes} bytes (else 413 `body_too_large`); decoded image at most {s.max_image_pixels} "
-            f"pixels, width x height (else 422: decompression-bomb guard); at most {s.max_pixels_per_request} pixel "
-            f"positions per `/v1/estimate` and local codes per `/v1/render` (else 422); {s.max_concurrency} "
-            f"inference(s) at once with {s.queue_size} more waiting at most {s.queue_timeout_s:g} s (else 503 "
-            f"`overloaded` with `Retry-After`). No field names a file: uploads are bytes, `quality` is one of the "
-            "modes of `GET /v1/model`, and JSON bodies refuse unknown fields. An empty form field counts as absent.")
+            f"pixels, width x height, and an aspect ratio of at most {s.max_aspect_ratio:g}:1 (else 422, decided on "
+            f"the header before decoding); at most {s.max_pixels_per_request} pixel positions per `/v1/estimate` "
+            f"and local codes per `/v1/render` (else 422); answers of at most {s.max_response_bytes} bytes, "
+            f"estimated from the pixels and outputs before any work (else 422 naming `max_response_bytes`); "
+            f"{s.max_concurrency} inference(s) at once with {s.queue_size} more waiting at most "
+            f"{s.queue_timeout_s:g} s (else 503 `overloaded` with `Retry-After`). Connections: request line and "
+            f"headers within {s.header_timeout_s:g} s and {s.max_header_bytes} bytes (else 408 / 431, closed), the "
+            f"body within {s.body_timeout_s:g} s of them (else 408, closed), idle keep-alive closed after "
+            f"{s.keep_alive_timeout_s:g} s, a client that reads nothing of its answer for {s.send_timeout_s:g} s "
+            "is disconnected. No field names a file: uploads are bytes, `quality` is one of the modes of "
+            "`GET /v1/model`, and JSON bodies refuse unknown fields. An empty form field counts as absent.")
 
 
 def create_app(settings: Settings | None = None) -> FastAPI:
@@ -176,6 +184,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
                     "Frame, units and pixel conventions: see the schemas and SPEC §2.\n\n" + limits_text(settings),
         lifespan=lifespan,
         responses={400: {"model": ErrorResponse, "description": "Malformed body (not parseable as JSON or multipart)"},
+                   408: {"model": ErrorResponse, "description": "Body not received within body_timeout_s"},
                    413: {"model": ErrorResponse, "description": f"Body over {settings.max_body_bytes} bytes"},
                    422: {"model": ErrorResponse, "description": "Invalid input, named in `detail`"},
                    503: {"model": ErrorResponse, "description": "Inference queue full; retry after Retry-After s"}},

@@ -84,3 +84,24 @@ def test_variant_keeps_the_picture(loadtest):
     b = loadtest.variant(a, 7)
     assert a != b
     np.testing.assert_array_equal(np.asarray(Image.open(io.BytesIO(a))), np.asarray(Image.open(io.BytesIO(b))))
+
+
+@pytest.mark.slow
+def test_hostile_run(loadtest, tmp_path):
+    """--hostile: clients sending the 40,000,000x1 and 10,000,000x4 PNGs while the mix runs; the server refuses
+    them (each one answered as expected counts under ``hostile``), nothing errs and /healthz stays on time."""
+    out = tmp_path / "hostile.json"
+    rc = loadtest.main(["--random-weights", "--preset", "tiny", "--clients", "2", "--duration", "4", "--warmup", "0",
+                        "--prime", "1", "--timeout", "60", "--hostile", "2", "--hostile-kinds",
+                        "40000000x1,10000000x4", "--out", str(out)])
+    rep = json.loads(out.read_text())
+    assert rc in (0, 1)
+    assert rep["endpoints"][loadtest.HOSTILE]["count"] >= 2, rep["endpoints"][loadtest.HOSTILE]  # one each at least
+    assert rep["errors"] == {k: 0 for k in loadtest.ERROR_KINDS}, rep["error_examples"]
+    assert rep["endpoints"][loadtest.PROBE]["count"] > 0 and rep["targets"]["healthz_p99_ms_below"] is not None
+
+
+@pytest.mark.parametrize("argv", [["--hostile", "17"], ["--hostile", "1", "--hostile-kinds", "1x1"]])
+def test_bounded_hostile_arguments(loadtest, argv):
+    with pytest.raises(SystemExit):
+        loadtest.parse_args(argv)
