@@ -119,8 +119,11 @@ def test_limits_in_openapi(client, settings):
     spec = client.get("/openapi.json").json()
     text = spec["info"]["description"]
     for n in (settings.max_body_bytes, settings.max_image_pixels, settings.max_pixels_per_request,
-              settings.queue_size):
+              settings.queue_size, settings.max_response_bytes, settings.max_header_bytes):
         assert str(n) in text
+    for v in (settings.max_aspect_ratio, settings.header_timeout_s, settings.body_timeout_s,
+              settings.keep_alive_timeout_s, settings.send_timeout_s):
+        assert f"{v:g}" in text
     props = spec["components"]["schemas"]["Body_estimate_v1_estimate_post"]["properties"]
     assert "max_image_pixels" in props["image"]["description"]
     assert "max_pixels_per_request" in props["pixels"]["description"]
@@ -129,8 +132,9 @@ def test_limits_in_openapi(client, settings):
 
 def test_limits_in_model_card(client, settings):
     lim = assert_clean_200(client.get("/v1/model"))["limits"]
-    assert (lim["max_body_bytes"], lim["max_image_pixels"], lim["max_pixels_per_request"]) == \
-        (settings.max_body_bytes, settings.max_image_pixels, settings.max_pixels_per_request)
+    assert lim == {k: getattr(settings, k) for k in lim}
+    assert {"max_body_bytes", "max_image_pixels", "max_pixels_per_request", "max_aspect_ratio", "max_response_bytes",
+            "header_timeout_s", "body_timeout_s", "keep_alive_timeout_s", "max_header_bytes"} <= set(lim)
 
 
 def test_limits_in_readme():
@@ -139,7 +143,8 @@ def test_limits_in_readme():
     text = (ROOT / "service" / "README.md").read_text()
     defaults = Settings()
     for name in ("max_body_bytes", "max_image_pixels", "max_pixels_per_request", "queue_size", "queue_timeout_s",
-                 "cache_size"):
+                 "cache_size", "max_aspect_ratio", "max_response_bytes", "header_timeout_s", "max_header_bytes",
+                 "body_timeout_s", "keep_alive_timeout_s", "send_timeout_s"):
         assert f"`{name}`" in text, name
     assert f"| {defaults.max_pixels_per_request} |" in text
     assert f"| {defaults.max_concurrency} / {defaults.queue_size} / {defaults.queue_timeout_s:g} s |" in text
