@@ -23,7 +23,8 @@ class _Common:
     log_every: int = 10
     seed: int = 0
     precision: str = "auto"
-    """"fp32", "bf16" (autocast) or "auto" (bf16 only where the CPU has AMX or on CUDA; see model.runtime)."""
+    """"fp32", "bf16" (autocast) or "auto": an interleaved probe at the start of a run picks bf16 only where it is
+    >= 1.2x faster (model.train.loop.decide_precision, model.runtime.probe_training)."""
 
 
 @dataclass(frozen=True)

@@ -4,10 +4,18 @@ Resumable from ``{run}/{stage}.state.pt`` (written atomically every ``ckpt_minut
 steps to ``{run}/{stage}.jsonl`` and draws ``{run}/{stage}_loss.png``; multi-process with ``torchrun``
 (DistributedDataParallel over gloo on CPU, NCCL on CUDA): each process draws its own batches, gradients are
 averaged, rank 0 writes the files.
+
+Precision (model.runtime's policy): ``cfg.precision`` "fp32" / "bf16" as given; "auto" (unless
+``URBANLIGHT_PRECISION`` fixes it) is decided by an interleaved probe at the start of a run
+(:func:`model.runtime.probe_training`: warm-up, then at least 3 pairs of full steps without the optimizer update, on
+a batch of its own, the module's state restored afterwards): bf16 only where it is at least 1.2x faster. Both
+timings are logged, written to ``{run}/{stage}.precision.json``, returned in the summary and kept in the resumable
+state, so a resumed run keeps its precision.
 """
 
 from __future__ import annotations
 
+import copy
 import json
 import math
 import os
@@ -19,7 +27,7 @@ import torch
 import torch.distributed as dist
 from torch import nn
 
-from model.runtime import autocast, choose_precision
+from model.runtime import PRECISION_ENV, autocast, choose_precision, probe_training
 
 __all__ = ["dist_setup", "is_main", "train_loop", "plot_losses"]
 
@@ -72,6 +80,53 @@ def plot_losses(jsonl: Path, png: Path) -> None:
     plt.close(fig)
 
 
+def _to_device(batch: tuple, device) -> tuple:
+    return tuple(x.to(device) if torch.is_tensor(x) else
+                 ({k: (v.to(device) if torch.is_tensor(v) else v) for k, v in x.items()} if isinstance(x, dict) else x)
+                 for x in batch)
+
+
+PROBE_PAIRS = 3
+"""Timed pairs of steps (fp32, bf16) of the training ``auto`` precision probe."""
+
+
+def decide_precision(requested: str, module: nn.Module, batch_fn: Callable[[torch.Generator], tuple], seed: int,
+                     device: str = "cpu", pairs: int = PROBE_PAIRS) -> tuple[str, dict]:
+    """The precision a run trains in and how it was decided: an explicit request (or ``URBANLIGHT_PRECISION``) as
+    given; "auto" by :func:`model.runtime.probe_training` on one batch drawn with a generator of its own (the run's
+    batches are unchanged); the module's parameters and buffers (BatchNorm statistics) are restored afterwards and
+    its gradients cleared, the global random state kept. With several processes rank 0's decision is broadcast."""
+    p = choose_precision(requested, device)
+    if requested != "auto" or os.environ.get(PRECISION_ENV, "auto").strip().lower() not in ("", "auto"):
+        return p, {"precision": p, "reason": f"precision={requested!r}" + (
+            f" ({PRECISION_ENV}={os.environ.get(PRECISION_ENV)})" if requested == "auto" else ""), "probed": False}
+    batch = _to_device(batch_fn(torch.Generator().manual_seed(seed + 7919)), device)
+    saved, rng = copy.deepcopy(module.state_dict()), torch.random.get_rng_state()
+    was_training = module.training
+    module.train()
+
+    def step(prec: str) -> None:
+        with autocast(prec, device):
+            total = module(*batch)["total"]
+        module.zero_grad(set_to_none=True)
+        total.backward()
+        if torch.device(device).type == "cuda":
+            torch.cuda.synchronize()
+
+    try:
+        info = {**probe_training(step, pairs=pairs, device=device), "probed": True}
+    finally:
+        module.zero_grad(set_to_none=True)
+        module.load_state_dict(saved)
+        module.train(was_training)
+        torch.random.set_rng_state(rng)
+    if dist.is_initialized():
+        flag = torch.tensor([1.0 if info["precision"] == "bf16" else 0.0])
+        dist.broadcast(flag, 0)
+        info["precision"] = "bf16" if flag.item() > 0 else "fp32"
+    return info["precision"], info
+
+
 def train_loop(stage: str, module: nn.Module, param_groups: list[dict], batch_fn: Callable[[torch.Generator], tuple],
                cfg, run_dir: Path, device: str = "cpu", on_checkpoint: Callable[[int, dict], None] | None = None,
                progress: bool = True, max_minutes: float | None = None) -> dict:
@@ -85,7 +140,6 @@ def train_loop(stage: str, module: nn.Module, param_groups: list[dict], batch_fn
     rank, world = dist_setup(device)
     run_dir = Path(run_dir)
     run_dir.mkdir(parents=True, exist_ok=True)
-    precision = choose_precision(cfg.precision, device)
     module.to(device).train()
     frozen = getattr(module, "_frozen", ())  # a stage's frozen networks, kept out of its parameters: same device
     for net in (frozen.values() if isinstance(frozen, dict) else frozen):
@@ -98,8 +152,18 @@ def train_loop(stage: str, module: nn.Module, param_groups: list[dict], batch_fn
     state_path = run_dir / f"{stage}.state.pt"
     log_path = run_dir / f"{stage}.jsonl"
     step, elapsed = 0, 0.0
-    if state_path.exists():
-        st = torch.load(state_path, map_location="cpu", weights_only=True)
+    st = torch.load(state_path, map_location="cpu", weights_only=True) if state_path.exists() else None
+    if st is not None and st.get("precision") in ("fp32", "bf16"):  # a resumed run keeps its precision
+        precision = st["precision"]
+        probe = {**json.loads(st.get("precision_probe") or "{}"), "resumed": True}
+    else:
+        precision, probe = decide_precision(cfg.precision, module, batch_fn, cfg.seed + 1000 * rank, device)
+    if is_main():
+        (run_dir / f"{stage}.precision.json").write_text(json.dumps(probe, indent=1) + "\n")
+        if probe.get("probed"):
+            print(f"{stage}: precision {precision}: fp32 steps {[round(t, 3) for t in probe['fp32_s']]} s, bf16 steps "
+                  f"{[round(t, 3) for t in probe['bf16_s']]} s; {probe['reason']}", flush=True)
+    if st is not None:
         module.load_state_dict(st["module"])
         opt.load_state_dict(st["opt"])
         sched.load_state_dict(st["sched"])
@@ -120,7 +184,8 @@ def train_loop(stage: str, module: nn.Module, param_groups: list[dict], batch_fn
             dist.all_gather(gens, g.get_state())
         if is_main():
             _save_atomic({"step": step, "elapsed": elapsed, "module": module.state_dict(), "opt": opt.state_dict(),
-                          "sched": sched.state_dict(), "gen": gens}, state_path)
+                          "sched": sched.state_dict(), "gen": gens,
+                          "precision": precision, "precision_probe": json.dumps(probe)}, state_path)
             if log_path.exists():
                 plot_losses(log_path, run_dir / f"{stage}_loss.png")
             if on_checkpoint is not None:
@@ -129,7 +194,7 @@ def train_loop(stage: str, module: nn.Module, param_groups: list[dict], batch_fn
     def summary() -> dict:
         return {"steps": step, "wall_s": round(elapsed, 1), "batch": cfg.batch, "world_size": world,
                 "samples_per_s": round(step * cfg.batch * world / max(elapsed, 1e-9), 3), "precision": precision,
-                "device": str(device), "last": last}
+                "precision_probe": probe, "device": str(device), "last": last}
 
     bar = None
     if progress and is_main():
@@ -141,10 +206,7 @@ def train_loop(stage: str, module: nn.Module, param_groups: list[dict], batch_fn
     start_step = step
     while step < planned[0]:
         t0 = time.time()
-        batch = batch_fn(g)
-        batch = tuple(x.to(device) if torch.is_tensor(x) else
-                      ({k: (v.to(device) if torch.is_tensor(v) else v) for k, v in x.items()} if isinstance(x, dict) else x)
-                      for x in batch)
+        batch = _to_device(batch_fn(g), device)
         with autocast(precision, device):
             losses = ddp(*batch)
         total = losses["total"]
