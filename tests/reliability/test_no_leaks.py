@@ -175,3 +175,30 @@ def _png() -> bytes:
     buf = io.BytesIO()
     Image.new("RGB", (40, 30), (100, 120, 140)).save(buf, "PNG")
     return buf.getvalue()
+
+
+def test_export_writes_redacted_card_and_meta(tmp_path):
+    """``python -m model.train export``: the card and the exported file's meta hold relative names only and no
+    machine key; the run's own model.pt is left as it was (its records stay usable on the machine)."""
+    import torch
+
+    from model.train.cli import main as train_main
+
+    run = tmp_path / "runs" / "r"
+    run.mkdir(parents=True)
+    home = Path.home()
+    meta = {"name": "urbanlight-tiny", "preset": "tiny", "machine": "Some CPU 9000",
+            "stages": {"stage2": {"steps": 2, "data": {"dir": str(home / ".cache" / "urbanlight" / "data" / "t")},
+                                  "trunk_cache": f"{tmp_path}/cache/trunk_1/fused.npy"}}}
+    LightingModel.build("tiny", seed=0).save(run / "model.pt", meta)
+    out = tmp_path / "w" / "urbanlight-x.pt"
+    out.parent.mkdir()
+    assert train_main(["export", "--run", str(run), "--out", str(out)]) == 0
+    card = json.loads(out.with_suffix(".json").read_text())
+    exported = torch.load(out, weights_only=True)["meta"]
+    for obj in (card, exported):
+        assert "machine" not in obj and leaks(obj, this_machine=False) == [], leaks(obj, this_machine=False)
+        assert obj["stages"]["stage2"]["data"]["dir"] == "data/t"
+        assert obj["stages"]["stage2"]["trunk_cache"] == "fused.npy"
+    assert card["data_seeds"]["stage2"]["dir"] == "data/t" and card["stages"]["stage2"]["steps"] == 2
+    assert LightingModel.load(run / "model.pt").meta["machine"] == "Some CPU 9000"
