@@ -7,6 +7,10 @@ cut by M_sil, every point not confidently shadowed given the whole sun), on the 
 Prints and writes the evaluation protocol's figures (model.eval.run.Scorer: relighting, dome and local panorama
 errors, sun energy) for both compositions, and per verdict the sun energy that the points' panoramas carry over the
 reported ``sun_irradiance``.
+
+With ``--uncertain-rules`` it instead compares, at the points whose verdict is "uncertain", candidate sun weights
+``w`` (P(lit) = sun_visibility, 1, 0, 0.5, 1[P(lit) >= 0.5]) by their diffuse and glossy relighting RMSE against
+the true panoramas (run it on a validation split).
 """
 
 from __future__ import annotations
@@ -66,6 +70,39 @@ def predict_both(m, image, xy_net):
     return new, old, extra
 
 
+UNCERTAIN_RULES = {"p_lit": lambda p: p, "one": lambda p: torch.ones_like(p), "zero": lambda p: torch.zeros_like(p),
+                   "half": lambda p: torch.full_like(p, 0.5), "threshold_0.5": lambda p: (p >= 0.5).to(p.dtype)}
+
+
+@torch.no_grad()
+def uncertain_rules(m, dirs, batch: int) -> dict:
+    """Relighting RMSE at the uncertain points (of sunny images) per candidate rule for their sun weight."""
+    errs: dict[str, dict[str, list]] = {k: {"diffuse": [], "glossy": []} for k in UNCERTAIN_RULES}
+    for s in range(0, len(dirs), batch):
+        b = collate([load_sample(d) for d in dirs[s:s + batch]])
+        out = m.estimate(b["image"], b["xy_net"])
+        g, dome, loc = out["global"], out["dome"], out["local"]
+        B, N = b["xy_net"].shape[:2]
+        rep = lambda t: t.repeat_interleave(N, 0)  # noqa: E731
+        unc = torch.tensor([c == "uncertain" for row in loc.visibility_class for c in row])
+        keep = unc & b["valid"].reshape(-1) & rep(g.has_sun)
+        if not keep.any():
+            continue
+        P = out["P_local"].reshape(B * N, 3, 64, 128)[keep]
+        S = pad_dome(rep(dome.P_sun))[keep]
+        w0 = loc.sun_weight.reshape(-1)[keep]
+        P0 = P - w0.view(-1, 1, 1, 1) * S
+        R_gt = M.render_spheres(b["local"].reshape(B * N, 3, 64, 128)[keep])
+        p = loc.sun_visibility.reshape(-1)[keep].float()
+        for name, rule in UNCERTAIN_RULES.items():
+            e = M.relight_errors(P0 + rule(p).view(-1, 1, 1, 1) * S, R_gt=R_gt)
+            for kind in ("diffuse", "glossy"):
+                errs[name][kind] += e[kind][1].tolist()
+        print(f"{min(s + batch, len(dirs))}/{len(dirs)}", file=sys.stderr)
+    return {k: {kind: {"rmse_mean": sum(v) / max(len(v), 1), "n": len(v)} for kind, v in d.items()}
+            for k, d in errs.items()}
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--data", required=True)
@@ -73,10 +110,17 @@ def main(argv=None) -> int:
     ap.add_argument("--batch", type=int, default=4)
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--out", default=None)
+    ap.add_argument("--uncertain-rules", action="store_true", help="compare sun weights at uncertain points")
     a = ap.parse_args(argv)
     torch.set_num_threads(a.threads)
     m = resolve_model(a.weights)
     dirs = list_samples(Path(a.data))
+    if a.uncertain_rules:
+        res = uncertain_rules(m, dirs, a.batch)
+        print(json.dumps(res, indent=1))
+        if a.out:
+            Path(a.out).write_text(json.dumps({"data": str(a.data), "samples": len(dirs), "rules": res}, indent=1) + "\n")
+        return 0
     scorers = {"new": Scorer(), "old": Scorer()}
     per = {"new": {}, "old": {}}
     for s in range(0, len(dirs), a.batch):
