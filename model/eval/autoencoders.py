@@ -22,7 +22,13 @@ Beside the model, two baselines go through the same figures: ``mean_lighting`` (
 a set of training domes, the same for every input) and ``pca61`` (the 61-component PCA of T-space training domes,
 16 + 45 numbers like the codes; each dome projected on it).
 
-``autoencoders.local`` (issue 29's figures) needs local panoramas and is not computed by this module yet.
+``autoencoders.local`` (:func:`evaluate_local`, a sample dataset with local panoramas): each probe's panorama is
+encoded (``E_local`` on ``T`` of the panorama with its local content clipped to ``local_clip``, stage 2's input) and
+decoded with the true global codes and sun: ``M_sil = D_sil(z_local)``, ``P_app = R_app(z_local, z_sky, z_sun,
+M_cos)``, composed with the decoded dome, its sun weighted by the probe's sun visibility
+(:func:`model.lighting.compose.compose_local_sun`). Figures: ``log_mae`` (outside the 3×3 sun window, as the main
+evaluation), ``silhouette_iou`` (``M_sil > 0.5`` against ``local_{i}_mask.png``), ``fixed_pattern`` (as above), each
+beside ``mean_panorama``, the mean linear panorama of the evaluated probes.
 """
 
 from __future__ import annotations
@@ -39,7 +45,7 @@ from model.eval import metrics as M
 from model.lighting.sun import sun_mask, sun_radiance
 from model.lighting.tonemap import inverse_tonemap, tonemap
 
-__all__ = ["CONDITIONS", "SUNLIT_FRAC", "PCABaseline", "global_figures", "load_domes", "mean_dome", "reconstruct",
+__all__ = ["evaluate_local", "CONDITIONS", "SUNLIT_FRAC", "PCABaseline", "global_figures", "load_domes", "mean_dome", "reconstruct",
            "evaluate_autoencoders", "write_dome_sheet"]
 
 CONDITIONS = ("clear", "partly", "overcast")
@@ -136,8 +142,11 @@ class PCABaseline:
             raise ValueError(f"PCA with {k} components needs more than {k} training domes, got {X.shape[0]}")
         self.k = k
         self.mean = X.mean(0)
-        _, _, Vh = torch.linalg.svd(X - self.mean, full_matrices=False)
-        self.basis = Vh[:k]  # (k, D)
+        X = X - self.mean
+        evals, U = torch.linalg.eigh(X @ X.T)  # the N x N Gram matrix: N domes << 12,288 values per dome
+        top = evals.argsort(descending=True)[:k]
+        V = U[:, top].T @ X  # (k, D), rows along the principal directions
+        self.basis = V / V.norm(dim=1, keepdim=True).clamp_min(1e-12)
 
     def __call__(self, H: Tensor) -> Tensor:
         X = tonemap(H.float()).flatten(1).double() - self.mean
@@ -269,3 +278,70 @@ def format_autoencoders(res: dict) -> str:
 
 def dumps(res: dict) -> str:
     return json.dumps({k: v for k, v in res.items() if not k.startswith("_")}, indent=2)
+
+
+@torch.no_grad()
+def evaluate_local(model, data: Path, limit: int | None = None, sky_clip: float | None = None,
+                   local_clip: float | None = None) -> dict:
+    """``autoencoders.local`` for the probes of a sample dataset (SPEC §3), see the module docstring."""
+    from model.eval.run import load_sample
+    from model.lighting.compose import compose_local_sun
+    from model.lighting.sun import cos_mask
+    from model.train.data import list_samples
+    from model.train.stages import clip_local
+
+    st = model.meta.get("stages", {})
+    sky_clip = sky_clip or float(st.get("stage1", {}).get("config", {}).get("sky_clip", 50.0))
+    local_clip = local_clip or float(st.get("stage2", {}).get("config", {}).get("local_clip", 4.0))
+    dirs = list_samples(Path(data).expanduser())[:limit]
+    if not dirs:
+        raise FileNotFoundError(f"{data}: no samples (directories with a meta.json)")
+    norm = model.cfg.global_ae.sun_solid_angle_norm
+    nets = [model.sky_encoder, model.sun_encoder, model.local_encoder, model.sky_decoder, model.sun_decoder,
+            model.silhouette_decoder, model.appearance_renderer]
+    modes = [n.training for n in nets]
+    for n in nets:
+        n.eval()
+    preds, truths, ious, excl = [], [], [], []
+    try:
+        for d in dirs:
+            s = load_sample(d)
+            n = s["local"].shape[0]
+            if n == 0 or s["masks"] is None:
+                continue
+            G, sd, sunny = s["sky"][None].clamp_min(0), s["sun_dir"][None].float(), torch.tensor([s["sunny"]])
+            Ms = sun_mask(sd, present=sunny)
+            z_sky = model.sky_encoder(tonemap(G.clamp_max(sky_clip)))
+            z_sun = model.sun_encoder(tonemap(G))
+            P_sky = inverse_tonemap(model.sky_decoder(z_sky).float())
+            P_sun = sun_radiance(model.sun_decoder(z_sun, Ms), sd, norm)
+            L, S = s["local"].clamp_min(0), s["masks"][:, None].float()
+            z_l = model.local_encoder(tonemap(clip_local(L, S, local_clip)))
+            M_sil = model.silhouette_decoder(z_l)
+            rep = lambda t: t.expand(n, *t.shape[1:])  # noqa: E731
+            P_app = inverse_tonemap(model.appearance_renderer(z_l, rep(z_sky), rep(z_sun),
+                                                              cos_mask(rep(sd), present=rep(sunny))).float())
+            P_sky_only = P_sky * (1 - Ms)
+            w = s["pixel_vis"].float() * float(s["sunny"])
+            preds.append(compose_local_sun(rep(P_sky_only), rep(P_sun), P_app, M_sil, w))
+            truths.append(L)
+            ious.append(M.mask_iou(M_sil[:, 0], S[:, 0]))
+            excl.append(M.sun_window_mask(rep(sd), rep(sunny), 64))
+    finally:
+        for net, t in zip(nets, modes):
+            net.train(t)
+    if not preds:
+        raise FileNotFoundError(f"{data}: no sample with local panoramas and their local_{{i}}_mask.png")
+    P, L, ex = torch.cat(preds), torch.cat(truths), torch.cat(excl)
+
+    def figures(P_hat: Tensor) -> dict:
+        mae, _ = M.log_pano_errors(P_hat, L, ex)
+        return {"log_mae": float(mae.mean()), "fixed_pattern": _fixed_pattern(tonemap(P_hat) - tonemap(L)),
+                "n": int(len(L))}
+
+    model_f = {**figures(P), "silhouette_iou": float(torch.cat(ious).mean())}
+    base = figures(L.double().mean(0, keepdim=True).float().expand_as(L))
+    model_f["log_mae_ratio_to_mean_panorama"] = model_f["log_mae"] / max(base["log_mae"], 1e-12)
+    return {"model": model_f, "mean_panorama": base, "data": str(data), "n_samples": len(dirs),
+            "local_clip": local_clip, "composition": "compose_local_sun with the decoded dome at the true sun, "
+            "the sun weighted by pixel_sun_visible"}

@@ -501,6 +501,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--autoencoders", action="store_true",
                    help="score the stage-1 autoencoder instead (model.eval.autoencoders): --data is a directory of "
                         "dome shards or of samples (default $URBANLIGHT_HOME/data/domes_val)")
+    p.add_argument("--local-data", type=Path, default=None,
+                   help="with --autoencoders: a sample dataset (SPEC §3) whose probes score the local autoencoder "
+                        "(autoencoders.local)")
     p.add_argument("--baseline-domes", type=Path, default=None,
                    help="with --autoencoders: training domes for the mean-lighting and PCA baselines "
                         "(default $URBANLIGHT_HOME/data/domes if it exists, else the evaluated domes)")
@@ -523,6 +526,12 @@ def autoencoders_main(args, argv) -> int:
         print(f"error: {e}", file=sys.stderr)
         return 2
     pred, domes = res.pop("_pred"), res.pop("_domes")
+    if args.local_data is not None:
+        try:
+            res["local"] = A.evaluate_local(model, args.local_data, limit=args.limit)
+        except FileNotFoundError as e:
+            print(f"error: {e}", file=sys.stderr)
+            return 2
     res = {"format": EVAL_FORMAT, "format_version": EVAL_FORMAT_VERSION, "model": model.identity,
            "autoencoders": res, "command": ["python", "-m", "model.eval", *(sys.argv[1:] if argv is None else argv)]}
     if args.contact_sheet:
@@ -532,6 +541,10 @@ def autoencoders_main(args, argv) -> int:
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(_jsonable(res), indent=2, allow_nan=False) + "\n")
     print(A.format_autoencoders(res["autoencoders"]))
+    if "local" in res["autoencoders"]:
+        loc = res["autoencoders"]["local"]
+        print(f"local: log MAE {loc['model']['log_mae']:.4f} (mean panorama {loc['mean_panorama']['log_mae']:.4f}), "
+              f"silhouette IoU {loc['model']['silhouette_iou']:.3f}, fixed pattern {loc['model']['fixed_pattern']:.4f}")
     print(f"wrote {out}")
     return 0
 

@@ -124,7 +124,8 @@ def _plot(rows: list[dict], png: Path) -> None:
     ax.set_xlabel("step")
     ax.set_title("stage 1 on domes")
     ax.grid(alpha=0.3)
-    ax.legend()
+    if tr or va:
+        ax.legend()
     fig.tight_layout()
     fig.savefig(png)
     plt.close(fig)

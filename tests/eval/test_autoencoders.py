@@ -110,3 +110,19 @@ def test_cli_writes_per_condition_figures(tmp_path, weights, capsys):
 def test_cli_missing_data_is_a_clear_error(tmp_path, capsys):
     assert main(["--autoencoders", "--data", str(tmp_path / "none"), "--weights", "random:tiny"]) == 2
     assert "no dome shards" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("weights", ["random:small-v2", "random:tiny"])
+def test_cli_local_figures(tmp_path, weights):
+    from tests.train.fake_data import make_fake_dataset
+
+    data, samples = _write(tmp_path / "val", 10, 0), make_fake_dataset(tmp_path / "samples", scenes=2, lightings=1)
+    out = tmp_path / "ae.json"
+    rc = main(["--autoencoders", "--data", str(data), "--local-data", str(samples), "--weights", weights,
+               "--out", str(out), "--no-progress"])
+    assert rc == 0
+    loc = json.loads(out.read_text())["autoencoders"]["local"]
+    assert loc["model"]["n"] == 8 and 0 <= loc["model"]["silhouette_iou"] <= 1
+    for key in ("log_mae", "fixed_pattern"):
+        assert math.isfinite(loc["model"][key]) and math.isfinite(loc["mean_panorama"][key])
+    assert loc["model"]["log_mae"] != loc["mean_panorama"]["log_mae"]
