@@ -5,7 +5,7 @@
 
 For each examples/NAME.png with an output folder OUT/NAME/, prints the true sun and the estimated one (azimuth,
 elevation, the angle between their directions, the irradiance), the no-sun probability, and per estimated point
-its true sun visibility (from NAME_visibility.png) beside the model's verdict. ``--sheet`` also writes a contact
+its true sun visibility (from visibility/NAME.png) beside the model's verdict. ``--sheet`` also writes a contact
 sheet: the photo with the points (green = truly lit, red = truly shadowed, white = no sun; the label is the verdict) and the
 estimate's preview, captioned with both suns.
 """
@@ -31,7 +31,7 @@ def compare(name: str, out: Path) -> dict:
 
     truth = json.loads((HERE / f"{name}.json").read_text())
     est = json.loads((out / name / "sun.json").read_text())
-    vis = Image.open(HERE / f"{name}_visibility.png").convert("L")
+    vis = Image.open(HERE / "visibility" / f"{name}.png").convert("L")
     g = est["global"]
     t_sun, e_sun = truth["sun"], g["sun"]
     row = {"name": name, "true_sun": t_sun, "estimated_sun": e_sun, "no_sun_probability": g["no_sun_probability"],

@@ -64,10 +64,10 @@ def commands(block: str) -> list[str]:
 RULES: list[tuple[re.Pattern, str, str | None]] = [
     (re.compile(r"^bash scripts/setup\.sh && \.venv/bin/urbanlight serve$"), "check",
      "bash -n scripts/setup.sh && .venv/bin/urbanlight serve --help >/dev/null"),
-    (re.compile(r"^sudo bash \.ci/run$"), "check", "bash -n .ci/run"),
+    (re.compile(r"^bash \.ci/run$"), "check", "bash -n .ci/run"),
     (re.compile(r"^docker build -t urbanlight \. && docker run "), "check",
      "test -f Dockerfile && grep -q '^HEALTHCHECK' Dockerfile"),
-    (re.compile(r"^sudo bash tests/docker/build_and_smoke\.sh$"), "check", "bash -n tests/docker/build_and_smoke.sh"),
+    (re.compile(r"^bash tests/docker/build_and_smoke\.sh$"), "check", "bash -n tests/docker/build_and_smoke.sh"),
     (re.compile(r"^urbanlight serve( &)?$"), "skip-server", None),
     (re.compile(r"^urbanlight serve --port 8000$"), "skip-server", None),
     (re.compile(r"^\. \.venv/bin/activate$"), "run", None),
@@ -145,7 +145,7 @@ def _documented_invocations() -> list[tuple[str, str | None, list[str], str]]:
     cmds = readme_commands() + [c for b in blocks(ROOT / "docs/training.md", "bash") for c in commands(b)]
     found = []
     for cmd in cmds:
-        for part in re.split(r"\s*(?:&&|\|)\s*", cmd):
+        for part in re.split(r"\s*(?:&&|\|)\s*", cmd.replace("\\\n", " ")):
             toks = shlex.split(part, comments=True)
             if toks[:1] in (["python"], [".venv/bin/python"]) and toks[1:2] == ["-m"] and \
                     toks[2].split(".")[0] in ("model", "service"):
@@ -182,7 +182,7 @@ def test_examples_match_the_readme():
     for n in names:
         img = Image.open(ROOT / "examples" / f"{n}.png")
         truth = json.loads((ROOT / "examples" / f"{n}.json").read_text())
-        vis = Image.open(ROOT / "examples" / f"{n}_visibility.png")
+        vis = Image.open(ROOT / "examples" / "visibility" / f"{n}.png")
         assert img.size == vis.size == (320, 240) == tuple(truth["image_size"])
         assert truth["generator_version"] == "0.4.0" and truth["denoised"] is True
         assert (truth["sun"] is None) == (not truth["sunny"])
@@ -274,7 +274,8 @@ def test_readme_runs_as_written(tmp_path):
                 assert "'azimuth_deg'" in out and "'top_k'" in out and re.search(r"\['(lit|shadowed|uncertain)', '", out), out
             if "compare.py" in block:
                 assert "sunny_street" in out and "angle" in out and "verdict" in out
-        # the CLI's files
+        # the CLI's files: one folder per example photo (the truth files beside them are no photos)
+        assert sorted(p.name for p in (work / "out").iterdir()) == ["low_sun_square", "overcast_square", "sunny_street"]
         d = work / "out" / "sunny_street"
         for f in ("sky_dome.exr", "local_170_143.exr", "local_272_89.exr", "sh.json", "sun.json", "manifest.json"):
             assert (d / f).is_file(), f
