@@ -13,7 +13,8 @@ Rules (inference, training, the bench and the service all resolve precision here
   at least 3 pairs of steps) finds bf16 at least :data:`TRAIN_BF16_MIN_SPEEDUP` times faster; both timings are
   logged and kept in the run.
 - ``URBANLIGHT_PRECISION`` (``fp32`` / ``bf16``) replaces every ``auto`` (not an explicit choice): tests pin
-  fp32 with it, and ``URBANLIGHT_PRECISION=bf16`` reproduces a bf16 machine's code paths on any CPU.
+  fp32 with it, and ``URBANLIGHT_PRECISION=bf16`` reproduces a bf16 machine's code paths on any CPU;
+  ``URBANLIGHT_CPU_CLASS`` (e.g. ``amx``) makes ``auto`` resolve as on that CPU class.
 """
 
 from __future__ import annotations
@@ -21,16 +22,20 @@ from __future__ import annotations
 import functools
 import os
 import platform
+import statistics
 import time
 from typing import Callable
 
 import torch
 
 __all__ = ["cpu_info", "has_amx", "cpu_class", "choose_precision", "autocast", "exact", "MEASURED", "DRIFT_LIMIT",
-           "TRAIN_BF16_MIN_SPEEDUP", "PRECISION_ENV", "PRECISIONS", "policy", "probe_training", "base_mode"]
+           "TRAIN_BF16_MIN_SPEEDUP", "PRECISION_ENV", "PRECISIONS", "policy", "probe_training", "base_mode",
+           "CPU_CLASS_ENV", "CPU_CLASSES"]
 
 PRECISIONS = ("auto", "fp32", "bf16")
 PRECISION_ENV = "URBANLIGHT_PRECISION"
+CPU_CLASS_ENV = "URBANLIGHT_CPU_CLASS"
+CPU_CLASSES = ("amx", "amd_avx512_bf16", "intel_avx512_bf16", "avx512", "avx2", "other")
 DRIFT_LIMIT = 0.02
 """Largest relative change of the held-out sun E_ang mean and of the local RMSE (fp32 -> bf16) a bf16 mode may have."""
 TRAIN_BF16_MIN_SPEEDUP = 1.2
@@ -41,7 +46,7 @@ TRAIN_BF16_MIN_SPEEDUP = 1.2
 def cpu_info() -> dict:
     """Model name and the flags that matter for precision choice (from /proc/cpuinfo on Linux)."""
     name, flags = platform.processor() or "unknown", set()
-    family = model = None
+    family = model = vendor = None
     try:
         with open("/proc/cpuinfo") as f:
             for line in f:
@@ -51,12 +56,14 @@ def cpu_info() -> dict:
                     family = int(line.split(":", 1)[1])
                 elif line.startswith("model") and not line.startswith("model name") and model is None:
                     model = int(line.split(":", 1)[1])
+                elif line.startswith("vendor_id") and vendor is None:
+                    vendor = line.split(":", 1)[1].strip()
                 elif line.startswith("flags"):
                     flags = set(line.split(":", 1)[1].split())
                     break
     except (OSError, ValueError):
         pass
-    return {"model": name, "cores": os.cpu_count(), "family": family, "model_number": model,
+    return {"model": name, "cores": os.cpu_count(), "vendor": vendor, "family": family, "model_number": model,
             "amx_bf16": "amx_bf16" in flags, "avx512_bf16": "avx512_bf16" in flags, "avx512f": "avx512f" in flags,
             "avx2": "avx2" in flags}
 
@@ -66,13 +73,22 @@ def has_amx() -> bool:
 
 
 def cpu_class() -> str:
-    """The CPU's precision class: "amx" (AMX-BF16), "avx512_bf16" (AVX-512 with native bf16 dot products, no AMX),
-    "avx512", "avx2" or "other". Decided by :func:`has_amx` first (patch it to simulate an AMX machine)."""
+    """The CPU's precision class: "amx" (AMX-BF16); "amd_avx512_bf16" / "intel_avx512_bf16" (AVX-512 with the
+    avx512_bf16 dot products, no AMX: apart, as bf16 measured faster than fp32 on an AMD Zen 4 and slower on an
+    Intel Xeon); "avx512"; "avx2" or "other". ``URBANLIGHT_CPU_CLASS`` replaces it (to reproduce another class's
+    choices on any CPU, e.g. ``amx``); else :func:`has_amx` decides first (patching it simulates an AMX machine)."""
+    forced = os.environ.get(CPU_CLASS_ENV, "").strip()
+    if forced:
+        if forced not in CPU_CLASSES:
+            raise ValueError(f"{CPU_CLASS_ENV} must be one of {', '.join(CPU_CLASSES)}, got {forced!r}")
+        return forced
     if has_amx():
         return "amx"
     ci = cpu_info()
     if ci["avx512f"]:
-        return "avx512_bf16" if ci["avx512_bf16"] else "avx512"
+        if ci["avx512_bf16"]:
+            return "amd_avx512_bf16" if ci.get("vendor") == "AuthenticAMD" else "intel_avx512_bf16"
+        return "avx512"
     return "avx2" if ci["avx2"] else "other"
 
 
@@ -82,28 +98,34 @@ MEASURED: dict[str, dict] = {
         "speed": "python -m model.bench --no-accuracy, other processes 1.8 % of the CPU: bf16 autocast runs the "
                  "renderer 2.0x (shipped) / 2.7x (paper width) and the visibility map 1.6-1.8x faster than fp32; "
                  "best/paper 1 image + 4 px 679 ms vs the fp32 reference's 1,712 ms; fast's global estimate 34 ms",
-        "drift": "not measured on AMX; bf16 kernels of the Intel Xeon model 207 (AVX-512-BF16, no AMX), v4 weights, "
-                 "40 held-out photos (README): sun E_ang / local RMSE fast 1.29 % / 2.89 %, balanced 0.46 % / "
-                 "0.35 %, best 1.76 % / 0.12 % (fast on an AVX2 EPYC: 1.47 % / 0.31 %)",
+        "drift": "not measured on AMX; bf16 kernels of the AMD EPYC Zen 4 (avx512_bf16, below: fast 1.09 % / 2.54 %, "
+                 "balanced 0.33 % / 1.36 %, best 0.23 % / 0.14 % on sun E_ang / local RMSE, 40 held-out photos) and "
+                 "of the Intel Xeon model 207 (AVX-512-BF16, v4 weights, README: fast 1.29 % / 2.89 %, balanced "
+                 "0.46 % / 0.35 %, best 1.76 % / 0.12 %); the larger of the two per mode is kept",
         "bf16_speedup": {"fast": None, "balanced": 2.0, "best": 2.0},
-        "drift_max": {"fast": 0.0289, "balanced": 0.0046, "best": 0.0176},
+        "drift_max": {"fast": 0.0289, "balanced": 0.0136, "best": 0.0176},
         "modes": {"fast": "fp32", "balanced": "bf16", "best": "bf16"},
-        "why": "balanced and best: faster (the renderer, ~90 % of their cost, 2.0x) and drift <= 2 %; fast: its "
-               "local-RMSE drift 2.89 % is over the limit (and its SH path's speed-up was not measured)",
+        "why": "balanced and best: faster (bf16_speedup is the renderer's, ~90 % of their cost) and drift <= 2 %; "
+               "fast: local-RMSE drift 2.5-2.9 % over the limit (its SH path's speed-up was not measured there)",
     },
-    "avx512_bf16": {
+    "amd_avx512_bf16": {
         "machine": "AMD EPYC (Zen 4, family 25 model 17, AVX-512 + avx512_bf16, no AMX), 2 cores",
-        "speed": "filled from docs/benchmarks.md",
-        "drift": "bf16 is slower here, so drift does not decide",
-        "bf16_speedup": {"fast": None, "balanced": None, "best": None},
-        "drift_max": {"fast": None, "balanced": None, "best": None},
-        "modes": {"fast": "fp32", "balanced": "fp32", "best": "fp32"},
-        "why": "bf16 measured slower than fp32 for every mode",
+        "speed": "python -m model.bench --no-paper --both-precisions --threads 1 --repeats 7 --cases global,px4, "
+                 "shipped weights, twice on a shared machine (other processes 89 % / 83 % of the CPU; interleaved): "
+                 "bf16 / fp32 speed-up global 1.11x / 1.33x (fast), 1.11x / 1.36x (balanced), 1.07x / 1.84x (best); "
+                 "1 image + 4 px 1.18x / 1.47x, 1.60x / 1.41x, 1.28x / 1.35x (docs/benchmarks.md)",
+        "drift": "second run with --data (40 held-out photos, seeds 1000000-1000019 x 2 lightings): sun E_ang / local "
+                 "RMSE fast 1.09 % / 2.54 %, balanced 0.33 % / 1.36 %, best 0.23 % / 0.14 %",
+        "bf16_speedup": {"fast": 1.11, "balanced": 1.11, "best": 1.07},
+        "drift_max": {"fast": 0.0254, "balanced": 0.0136, "best": 0.0023},
+        "modes": {"fast": "fp32", "balanced": "bf16", "best": "bf16"},
+        "why": "balanced and best: bf16 faster in every timed case of both runs and drift <= 2 %; fast: faster too, "
+               "but its local-RMSE drift 2.54 % is over the limit",
     },
-    "avx512": {
+    "intel_avx512_bf16": {
         "machine": "Intel Xeon (model 207), 2 cores, AVX-512 + AVX512-BF16, no AMX (README, v4 weights)",
         "speed": "python -m model.bench --threads 1: bf16 autocast 0.61-0.74x the speed of fp32",
-        "drift": "see amx",
+        "drift": "see amx (bf16 is slower here, so drift does not decide)",
         "bf16_speedup": {"fast": 0.7, "balanced": 0.7, "best": 0.7},
         "drift_max": {"fast": 0.0289, "balanced": 0.0046, "best": 0.0176},
         "modes": {"fast": "fp32", "balanced": "fp32", "best": "fp32"},
@@ -121,8 +143,7 @@ MEASURED: dict[str, dict] = {
     },
 }
 """Per device class: the measured figures and, per mode, the precision ``auto`` resolves to. A class (or a mode)
-not listed, CUDA included (never measured), runs fp32. The "avx512" entry was measured on an Intel Xeon whose
-flags include avx512_bf16: it is the reference for AVX-512 machines without native bf16 as well."""
+not listed (AVX-512 without avx512_bf16, CUDA: never measured) runs fp32."""
 
 
 def _env_override() -> str | None:
@@ -223,8 +244,7 @@ def probe_training(step: Callable[[str], None], pairs: int = 3, device: str | to
             t0 = clock()
             step(p)
             out[f"{p}_s"].append(clock() - t0)
-    med = lambda v: sorted(v)[len(v) // 2] if len(v) % 2 else 0.5 * sum(sorted(v)[len(v) // 2 - 1:len(v) // 2 + 1])  # noqa: E731
-    speedup = med(out["fp32_s"]) / max(med(out["bf16_s"]), 1e-12)
+    speedup = statistics.median(out["fp32_s"]) / max(statistics.median(out["bf16_s"]), 1e-12)
     prec = "bf16" if speedup >= TRAIN_BF16_MIN_SPEEDUP else "fp32"
     return {**out, "speedup": speedup, "precision": prec,
             "reason": f"median fp32 step / median bf16 step = {speedup:.2f} "

@@ -208,6 +208,35 @@ def test_balanced_close_to_best_in_bf16(tiny_model, tiny_image):
     torch.testing.assert_close(lb.z_local, lm.z_local)  # same hourglass, same precision: the same codes
 
 
+def test_render_of_an_estimate_reproduces_its_panoramas_in_bf16(tiny_model, tiny_image):
+    """issue 23's AMX failure in the client: the panoramas rendered again from an estimate's codes and sun (what
+    /v1/render does) match the estimate's, both bf16, within the bf16 tolerance (random decoders: a sun pixel of
+    T ~ 3.4 moves 4.5 % per bf16 step, so linear rtol 1e-3 holds only in fp32, where the client test pins it)."""
+    from model.lighting.tonemap import tonemap
+
+    r = bf16_runner(tiny_model, "balanced")
+    out = r.estimate(tiny_image, XY)
+    g, loc = out["global"], out["local"]
+    for b in range(tiny_image.shape[0]):
+        n = XY.shape[0]
+        rep = lambda t: t[b:b + 1].expand(n, *t.shape[1:])  # noqa: E731
+        P, _ = r.render_local(loc.z_local[b], rep(g.z_sky), rep(g.z_sun), rep(g.sun_dir), rep(g.has_sun),
+                              loc.sun_weight[b])
+        assert P.dtype == torch.float32
+        dT = (tonemap(P) - tonemap(out["P_local"][b])).abs().flatten()
+        assert dT.mean().item() <= BF16_TOL["T_mean"] and torch.quantile(dT, 0.99).item() <= BF16_TOL["T_p99"]
+
+
+@pytest.mark.precision("auto")
+def test_cpu_class_env_reproduces_another_class(monkeypatch, tiny_model):
+    monkeypatch.setenv(runtime.CPU_CLASS_ENV, "amx")
+    assert runtime.cpu_class() == "amx"
+    assert ModeRunner.create(tiny_model, "balanced").precision == MEASURED["amx"]["modes"]["balanced"]
+    monkeypatch.setenv(runtime.CPU_CLASS_ENV, "z80")
+    with pytest.raises(ValueError, match="URBANLIGHT_CPU_CLASS"):
+        runtime.cpu_class()
+
+
 def test_encode_features_float32_in_bf16(tiny_model, tiny_image):
     """issue 23's AMX failure `BFloat16 did not match Float`: the cached F_global is float32 in every precision."""
     r = bf16_runner(tiny_model, "balanced")
@@ -241,7 +270,7 @@ def test_marker_forces_bf16(tiny_model):
 
 
 @pytest.mark.precision("auto")
-@pytest.mark.parametrize("cls", ["amx", "avx512_bf16", "avx512", "avx2", "other"])
+@pytest.mark.parametrize("cls", ["amx", "amd_avx512_bf16", "intel_avx512_bf16", "avx512", "avx2", "other"])
 def test_auto_follows_the_measured_table(monkeypatch, tiny_model, cls):
     monkeypatch.setattr(runtime, "cpu_class", lambda: cls)
     for mode in MODES:

@@ -72,6 +72,35 @@ def format_table(res: dict) -> str:
         for s in items:
             lines.append(f"| {s['saving']} | {s['without']} | {s['with']} | {_f(s['without_ms'])} | "
                          f"{_f(s['with_ms'])} | {_f(s['speedup'], 2, 'x')} | {s.get('note', '')} |")
+    pt = res.get("precision_table") or []
+    if pt:
+        lines += ["", "bf16 autocast against fp32, per mode (p50 ms, interleaved in the same run; speed-up = fp32 / "
+                  "bf16):", "", "| mode | model | case | fp32 ms | bf16 ms | bf16 speed-up |",
+                  "|---|---|---|---|---|---|"]
+        for r in pt:
+            lines.append(f"| {r['mode']} | {r['model']} | {r['case']} | {_f(r['fp32_p50_ms'], 0)} | "
+                         f"{_f(r['bf16_p50_ms'], 0)} | {_f(r['bf16_speedup'], 2, 'x')} |")
+    od = res.get("output_drift") or {}
+    if od:
+        lines += ["", "Output change bf16 vs fp32 on the same photos (shipped model, no labels: bounds the held-out "
+                  "drift of sun E_ang by the angle and of the local RMSE by the panoramas' RMS difference):", "",
+                  "| mode | photos x pixels | sunny | sun angle mean / max ° | local RMS diff (abs) "
+                  "| local RMS diff / RMS | dome RMS diff / RMS |", "|---|---|---|---|---|---|---|"]
+        for mode, d in od.items():
+            lines.append(f"| {mode} | {d['images']} x {d['pixels']} | {d['sunny']} | "
+                         f"{_f(d.get('sun_angle_mean_deg'), 3)} / {_f(d.get('sun_angle_max_deg'), 3)} | "
+                         f"{_f(d.get('local_abs_rms'), 4)} | {_f(d.get('local_rel_rms'), 5)} | "
+                         f"{_f(d.get('dome_rel_rms'), 5)} |")
+    pc = res.get("policy_check") or {}
+    if pc.get("modes"):
+        lines += ["", f"Precision policy check (model.runtime.MEASURED, class {pc['precision_class']}: bf16 only where "
+                  f"faster in every timed case and drift <= {100 * pc['drift_limit']:.0f} %):", "",
+                  "| mode | bf16 speed-up min / max | drift | drift from | this run implies | policy | agrees |",
+                  "|---|---|---|---|---|---|---|"]
+        for mode, r in pc["modes"].items():
+            dr = "–" if r["drift"] is None else f"{100 * r['drift']:.2f} %"
+            lines.append(f"| {mode} | {_f(r['bf16_speedup_min'], 2, 'x')} / {_f(r['bf16_speedup_max'], 2, 'x')} | "
+                         f"{dr} | {r['drift_from']} | {r['implied']} | {r['policy']} | {_f(r['agrees'])} |")
     t = res.get("targets") or {}
     if t:
         lines += ["", f"Targets of issue 6 (machine class {t.get('machine_class')}; {t.get('note')}):", ""]

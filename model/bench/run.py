@@ -41,7 +41,7 @@ from model.bench.accuracy import HEADLINE, drift
 from model.bench.report import write_markdown, write_plot
 from model.eval.run import _jsonable
 from model.modes import MODES
-from model.runtime import cpu_info
+from model.runtime import DRIFT_LIMIT, MEASURED, base_mode, choose_precision, cpu_class, cpu_info
 
 __all__ = ["main", "run_bench", "machine_info", "BENCH_FORMAT"]
 
@@ -56,12 +56,14 @@ def machine_info(threads: int) -> dict:
     """Where the bench ran: CPU model, cores, the ISA flags that decide precision, torch, threads, load."""
     ci = cpu_info()
     cls = "amx" if ci["amx_bf16"] else ("avx512" if ci["avx512f"] else ("avx2" if ci["avx2"] else "other"))
+    # isa_class keeps issue 6's three target classes; precision_class is model.runtime's (avx512_bf16 apart)
     try:
         load = list(os.getloadavg())
     except OSError:
         load = None
     return {"cpu": ci["model"], "cores": ci["cores"], "amx_bf16": ci["amx_bf16"], "avx512f": ci["avx512f"],
             "avx512_bf16": ci["avx512_bf16"], "avx2": ci["avx2"], "isa_class": cls,
+            "precision_class": cpu_class(), "family": ci.get("family"), "model_number": ci.get("model_number"),
             "mkldnn_bf16": bool(torch.ops.mkldnn._is_mkldnn_bf16_supported()), "torch": torch.__version__,
             "threads": threads, "python": sys.version.split()[0], "loadavg_start": load}  # 1, 5, 15 min
 
@@ -107,12 +109,75 @@ class Worker:
             self.p.wait(timeout=10)
 
 
-def _mode_spec(name: str, compile_: bool = False) -> dict:
+def _mode_spec(name: str, compile_: bool = False, precision: str | None = None) -> dict:
     d = MODES[name].to_dict()
     if compile_:
         d["compile"] = True
         d["name"] = f"{name}+compile"
+    if precision is not None:
+        d["precision"] = precision
+        d["name"] = f"{name}@{precision}"
     return d
+
+
+def _other_precision(mode: str) -> str:
+    """The precision ``auto`` does not pick for a mode on this machine (its --both-precisions variant)."""
+    return "bf16" if choose_precision("auto", "cpu", mode) == "fp32" else "fp32"
+
+
+def precision_table(res: dict) -> list[dict]:
+    """Per mode, model and case: p50 in fp32 and in bf16 (the auto variant and its @other twin) and fp32 / bf16."""
+    lat, rows = res["latency"], []
+    for n in lat:
+        base, _, model = n.partition("/")
+        if "@" not in base:
+            continue
+        mode, other = base.split("@")
+        auto = res["variants"].get(f"{mode}/{model}", {}).get("identity", {}).get("precision")
+        twin = lat.get(f"{mode}/{model}")
+        if twin is None or auto == other:
+            continue
+        by = {other: lat[n], auto: twin}
+        for c in by["fp32"]:
+            a, b = (by["fp32"].get(c) or {}).get("p50_ms"), (by["bf16"].get(c) or {}).get("p50_ms")
+            rows.append({"mode": mode, "model": model, "case": c, "fp32_p50_ms": a, "bf16_p50_ms": b,
+                         "bf16_speedup": a / b if a and b else None})
+    return rows
+
+
+CARD_ERRORS = {"sun_E_ang_mean_deg": 30.05, "local_rmse_linear": 35.33}
+"""Held-out errors of the shipped weights (card: heldout_metrics_v10, 367 / 500 photos), the denominators of the
+label-free drift bounds when the bench has no held-out data."""
+
+
+def policy_check(res: dict) -> dict:
+    """What this run's figures imply for model.runtime's policy on this machine's class: per mode, bf16 only where
+    it was faster in every timed case of the shipped model and its drift <= DRIFT_LIMIT (the held-out drift where
+    measured, else the label-free bound from the output drift); and whether MEASURED's choice agrees."""
+    cls = res["machine"].get("precision_class") or cpu_class()
+    entry = MEASURED.get(cls, {})
+    rows = {}
+    table = [r for r in res.get("precision_table", []) if r["model"] == "shipped"]
+    for mode in res.get("modes", {}):
+        sp = [r["bf16_speedup"] for r in table if r["mode"] == mode and r["bf16_speedup"]]
+        d = res.get("drift", {}).get(mode)
+        od = res.get("output_drift", {}).get(mode)
+        if d:
+            drift = max(abs(d.get("sun_E_ang_mean_deg") or 0.0), abs(d.get("local_rmse_linear") or 0.0))
+            how = "held-out drift"
+        elif od:
+            drift = max((od.get("sun_angle_mean_deg") or 0.0) / CARD_ERRORS["sun_E_ang_mean_deg"],
+                        (od.get("local_abs_rms") or 0.0) / CARD_ERRORS["local_rmse_linear"])
+            how = "bound from the output drift"
+        else:
+            drift, how = None, "not measured"
+        faster = bool(sp) and min(sp) > 1.0
+        implied = "bf16" if faster and drift is not None and drift <= DRIFT_LIMIT else "fp32"
+        chosen = entry.get("modes", {}).get(base_mode(mode), "fp32")
+        rows[mode] = {"bf16_speedup_min": min(sp) if sp else None, "bf16_speedup_max": max(sp) if sp else None,
+                      "drift": drift, "drift_from": how, "implied": implied, "policy": chosen,
+                      "agrees": implied == chosen}
+    return {"precision_class": cls, "drift_limit": DRIFT_LIMIT, "modes": rows}
 
 
 def _pct(v: list[float], q: float) -> float | None:
@@ -206,10 +271,20 @@ def run_bench(a: argparse.Namespace) -> dict:
             specs[f"{m}/paper"] = {**common, "kind": "mode", "model": paper, "mode": _mode_spec(m), "sh": "random"}
         if a.compile:
             specs["best+compile/paper"] = {**common, "kind": "mode", "model": paper, "mode": _mode_spec("best", True)}
+        if a.both_precisions:
+            for m in modes:
+                o = _other_precision(m)
+                specs[f"{m}@{o}/paper"] = {**common, "kind": "mode", "model": paper,
+                                           "mode": _mode_spec(m, precision=o), "sh": "random"}
     specs["reference/shipped"] = {**common, "kind": "reference", "model": weights}
     for m in modes:
         specs[f"{m}/shipped"] = {**common, "kind": "mode", "model": weights, "mode": _mode_spec(m),
                                  "sh": "auto", "sh_path": a.sh_weights}
+    if a.both_precisions:
+        for m in modes:
+            o = _other_precision(m)
+            specs[f"{m}@{o}/shipped"] = {**common, "kind": "mode", "model": weights,
+                                         "mode": _mode_spec(m, precision=o), "sh": "auto", "sh_path": a.sh_weights}
     if a.compile:
         specs["best+compile/shipped"] = {**common, "kind": "mode", "model": weights, "mode": _mode_spec("best", True)}
     print(f"bench: {len(specs)} variants, threads {threads}, data {data or '(none: noise images, no accuracy)'}",
@@ -258,6 +333,12 @@ def run_bench(a: argparse.Namespace) -> dict:
                     fp32, bf16 = (base, alt) if auto["precision"] == "fp32" else (alt, base)
                     drift_out[m] = {**drift(fp32["metrics"], bf16["metrics"]), "n_samples": dl}
                 print(f"bench: accuracy {m} done ({time.perf_counter() - t_start:.0f} s)", file=sys.stderr,
+                      flush=True)
+        output_drift = {}
+        if a.output_drift > 0:
+            for m in modes:
+                output_drift[m] = workers[f"{m}/shipped"].ask(cmd="output_drift", images=a.output_drift, pixels=4)
+                print(f"bench: output drift {m} done ({time.perf_counter() - t_start:.0f} s)", file=sys.stderr,
                       flush=True)
         savings = {}
         if not a.no_savings:
@@ -313,9 +394,12 @@ def run_bench(a: argparse.Namespace) -> dict:
                          "load_s": ready[n]["load_s"]} for n in workers},
         "modes": {m: MODES[m].to_dict() for m in modes},
         "latency": latency, "memory": memory, "accuracy": accuracy, "drift": drift_out, "savings": savings,
+        "output_drift": output_drift,
         "accuracy_columns": {k: ".".join(v) for k, v in HEADLINE.items()},
     }
     res["targets"] = _targets(res)
+    res["precision_table"] = precision_table(res)
+    res["policy_check"] = policy_check(res)
     res["wall_s"] = time.perf_counter() - t_start
     return res
 
@@ -346,6 +430,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--compile", action="store_true", help="also time best+compile variants and compile the renderer")
     p.add_argument("--no-paper", action="store_true", help="skip the paper-width variants")
     p.add_argument("--no-accuracy", action="store_true")
+    p.add_argument("--both-precisions", action="store_true", help="also time every mode in the precision auto does "
+                   "not pick here (MODE@bf16 / MODE@fp32 variants): the per-mode bf16 speed-up model.runtime's "
+                   "policy is decided from")
+    p.add_argument("--output-drift", type=int, default=0, metavar="K", help="compare each mode's outputs in bf16 "
+                   "and fp32 on K photos x 4 pixels (no labels needed; bounds the held-out drift)")
     p.add_argument("--no-savings", action="store_true")
     p.add_argument("--out", type=Path, default=None, help="output directory (default: $URBANLIGHT_HOME/bench/TIME)")
     return p

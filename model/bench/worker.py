@@ -8,6 +8,8 @@
 - ``{"cmd": "accuracy", "limit": n, "precision": "fp32" | "bf16" | null}`` → ``{"metrics": {...}, "wall_s"}``
 - ``{"cmd": "savings", "repeats": r, "compile": false, "skip_bf16": null}`` → the measured savings of issue 6
   (see :func:`savings`)
+- ``{"cmd": "output_drift", "images": k, "pixels": n}`` → how much this mode's outputs change with bf16 instead of
+  fp32 on the same k photos and n pixels each, no labels needed (see :meth:`Variant.output_drift`)
 - ``{"cmd": "quit"}``
 
 Nothing else is written to stdout.
@@ -144,6 +146,38 @@ class Variant:
         res = evaluate_runner(r, Path(data), limit)
         return {"metrics": headline(res), "n_samples": limit, "wall_s": time.perf_counter() - t0,
                 "precision": r.precision}
+
+
+    @torch.no_grad()
+    def output_drift(self, images: int = 4, pixels: int = 4) -> dict:
+        """The change of this mode's outputs, bf16 against fp32, on the same photos: the angle between the sun
+        directions (degrees; where fp32 sees a sun), the RMS of the local panoramas' difference relative to the RMS
+        of fp32's, and of the domes. Each bounds the change of a labelled metric: |E_ang(bf16) - E_ang(fp32)| <= the
+        angle between the two directions, |RMSE(bf16) - RMSE(fp32)| <= RMS(P_bf16 - P_fp32) (triangle inequality),
+        so angle / E_ang and the panorama difference / the local RMSE bound the held-out drift without held-out
+        data."""
+        from model.modes import ModeRunner
+
+        r = self.runner
+        runners = {p: ModeRunner(self.model, dataclasses.replace(r.mode, precision=p), r.sh_head, r.sh_info)
+                   for p in ("fp32", "bf16")}
+        ang, d_loc, n_loc, d_dome, n_dome = [], 0.0, 0.0, 0.0, 0.0
+        for k in range(images):
+            image, xy = self.images[k % len(self.images)], _pixels(pixels, 100 + k)
+            out = {p: rr.estimate(image, xy) for p, rr in runners.items()}
+            a, b = out["fp32"], out["bf16"]
+            if bool(a["global"].has_sun.all()):
+                cos = (a["global"].sun_dir * b["global"].sun_dir).sum(-1).clamp(-1.0, 1.0)
+                ang += torch.rad2deg(torch.arccos(cos)).tolist()
+            d_loc += float(((a["P_local"] - b["P_local"]) ** 2).sum())
+            n_loc += float((a["P_local"] ** 2).sum())
+            d_dome += float(((a["dome"].P_global - b["dome"].P_global) ** 2).sum())
+            n_dome += float((a["dome"].P_global ** 2).sum())
+        return {"images": images, "pixels": pixels, "sunny": len(ang),
+                "sun_angle_mean_deg": sum(ang) / len(ang) if ang else None, "sun_angle_max_deg": max(ang, default=None),
+                "local_rel_rms": (d_loc / n_loc) ** 0.5 if n_loc > 0 else None,
+                "dome_rel_rms": (d_dome / n_dome) ** 0.5 if n_dome > 0 else None,
+                "local_abs_rms": (d_loc / max(1, images * pixels * 3 * 64 * 128)) ** 0.5}
 
 
 SLOW_RATIO, SLOW_S = 20.0, 2.0
@@ -355,6 +389,8 @@ def main(argv: list[str] | None = None) -> int:
                 reply({"peak_rss_mb": peak, "rss_mb": cur})
             elif c == "accuracy":
                 reply(v.accuracy(cmd["data"], int(cmd["limit"]), cmd.get("precision")))
+            elif c == "output_drift":
+                reply(v.output_drift(int(cmd.get("images", 4)), int(cmd.get("pixels", 4))))
             elif c == "savings":
                 reply({"savings": savings(v, int(cmd.get("repeats", 5)), bool(cmd.get("compile")),
                                           cmd.get("skip_bf16"))})
