@@ -7,8 +7,8 @@ photos and the model cards. The slow test runs the blocks in order in a fresh-cl
 the repository's top-level entries linked in and ``examples/`` copied) against a service on the shipped weights
 that it starts on a free loopback port (``127.0.0.1:8000`` in the README becomes that port): the CLI writes its
 files, ``curl`` gets JSON and EXR answers, the Python blocks print shapes that must equal the shapes their
-comments state. Commands that install, build images or run the whole suite are replaced by a syntax check of
-their script.
+comments state; then the Python of docs/engines.md that needs no engine. Commands that install, build images or
+run the whole suite are replaced by a syntax check of their script.
 """
 
 from __future__ import annotations
@@ -294,3 +294,18 @@ def test_readme_runs_as_written(tmp_path):
             assert len(said) == len(printed), (said, r.stdout)
             for want, got in zip(said, printed):
                 assert want == got[-len(want):] if want else True, f"comment says {want}, printed {got}"
+
+        # the engine guide's Python that needs no engine: the sun-free panorama, the dome as a full sphere
+        from model.exr import read_exr
+
+        snippets = [c for c in blocks(ROOT / "docs/engines.md", "python") if "bpy" not in c]
+        assert len(snippets) == 2, snippets
+        for code in snippets:
+            code = code.replace("127.0.0.1:8000", f"127.0.0.1:{port}")
+            r = subprocess.run([sys.executable, "-"], input=code, cwd=work, env=env, capture_output=True, text=True,
+                               timeout=600)
+            assert r.returncode == 0, f"{code}\n{r.stderr[-3000:]}"
+        assert read_exr(work / "world.exr").shape == (64, 128, 3)
+        nosun = read_exr(work / "local_170_143_nosun.exr")
+        with_sun = read_exr(work / "out" / "sunny_street" / "local_170_143.exr")
+        assert nosun.max() < 0.01 * with_sun.max(), (nosun.max(), with_sun.max())  # the sun left the panorama
