@@ -273,6 +273,7 @@ def codes_from(obj: Any) -> dict[str, Any]:
                 "sun_irradiance": g.get("sun_irradiance"),
                 "local_codes": [list(p["local_code"]) for p in px] or None,
                 "sun_visible": [p.get("visibility_class") != "shadowed" for p in px] or None,
+                "sun_weight": [sun_weight_of(p) for p in px] or None,
                 "sun": (float(sun["azimuth_deg"]), float(sun["elevation_deg"])) if sun else None,
                 "pixels": [(p["x"], p["y"]) for p in px] or None}
     if "sky_code" in obj and "sun_code" in obj:
@@ -290,6 +291,17 @@ def codes_from(obj: Any) -> dict[str, Any]:
 
 
 _UNSET: Any = object()
+
+
+def sun_weight_of(pixel: Mapping) -> float:
+    """The sun weight ``w`` of an estimate's point, the fraction of the sun its panorama carries (SPEC §2.3):
+    1 for "lit", 0 for "shadowed", its ``sun_visibility`` (the probability that it is lit) for "uncertain"."""
+    c = pixel.get("visibility_class")
+    if c == "lit":
+        return 1.0
+    if c == "shadowed":
+        return 0.0
+    return min(1.0, max(0.0, float(pixel.get("sun_visibility") or 0.0)))
 
 
 def _sun_value(sun) -> dict | None:
@@ -343,7 +355,8 @@ def render_request(codes: Any = None, *, sun: Any = _UNSET, datetime: dt.datetim
     lc = local_codes if local_codes is not None else base.get("local_codes")
     if lc is not None:
         body["local_codes"] = np.asarray(lc, dtype=np.float64).reshape(len(lc), -1).tolist() if len(lc) else []
-    # the estimate's own pixels keep its sun verdicts unless the call gives codes, verdicts or weights of its own
+    # the estimate's own pixels keep their sun weights (sun_weight_of: the verdict's w, SPEC 2.3) unless the call
+    # gives codes, verdicts or weights of its own
     own = lc is not None and local_codes is None and sun_visible is None and sun_weight is None
     sw = sun_weight if sun_weight is not None else (base.get("sun_weight") if own else None)
     sv = sun_visible if sun_visible is not None else (base.get("sun_visible") if own and sw is None else None)

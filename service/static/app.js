@@ -291,7 +291,9 @@ function showEstimate() {
   state.codes = {
     sky_code: g.sky_code, sun_code: g.sun_code, sun_irradiance: g.sun_irradiance ?? null,
     local_codes: (est.pixels || []).map((p) => p.local_code),
-    sun_visible: (est.pixels || []).map((p) => p.visibility_class !== "shadowed"),
+    // each point's sun weight (SPEC 2.3): lit 1, shadowed 0, uncertain its probability of being lit
+    sun_weight: (est.pixels || []).map((p) => (p.visibility_class === "lit" ? 1 :
+      p.visibility_class === "shadowed" ? 0 : Math.min(1, Math.max(0, p.sun_visibility)))),
   };
   state.skySource = "";
   $("sky-source").textContent = "sky from the first photo";

@@ -93,8 +93,11 @@ class TestRender:
         c = codes_from(est)
         assert len(c["local_codes"]) == 2 and c["pixels"] == [(10, 20), (399.5, 299.5)]
         req = render_request(est.model_dump(mode="json", by_alias=True), sun=(-90, 10))
-        assert req.sun.azimuth_deg == -90 and len(req.local_codes) == 2 and len(req.sun_visible) == 2
-        assert req.sun_weight is None
+        assert req.sun.azimuth_deg == -90 and len(req.local_codes) == 2 and req.sun_visible is None
+        # the estimate's points keep their sun weights: lit 1, shadowed 0, uncertain its sun_visibility (SPEC 2.3)
+        want = [1.0 if p.visibility_class == "lit" else 0.0 if p.visibility_class == "shadowed" else p.sun_visibility
+                for p in est.pixels]
+        assert req.sun_weight == pytest.approx(want)
         assert render_request(est).sun is not None or est.sun is None  # default: the estimate's own sun
         # a fraction of the sun per code replaces the estimate's lit / shadowed verdicts
         w = render_request(est, sun_weight=[0.5, 1.0])
