@@ -43,6 +43,32 @@ def _pinned_precision(request, monkeypatch):
     yield
 
 
+CPU_LOG = os.environ.get("URBANLIGHT_TEST_CPU_LOG")
+"""If set, a file to which each test's wall and CPU seconds (this process and its waited-for children, setup and
+teardown included) are appended as JSON lines: on a shared machine CPU seconds estimate what a test costs on an idle
+one, where wall time does not."""
+
+
+@pytest.hookimpl(hookwrapper=True)
+def pytest_runtest_protocol(item, nextitem):
+    if not CPU_LOG:
+        yield
+        return
+    import json
+    import resource
+    import time
+
+    def cpu() -> float:
+        s, c = resource.getrusage(resource.RUSAGE_SELF), resource.getrusage(resource.RUSAGE_CHILDREN)
+        return s.ru_utime + s.ru_stime + c.ru_utime + c.ru_stime
+
+    w0, c0 = time.perf_counter(), cpu()
+    yield
+    with open(CPU_LOG, "a") as f:
+        f.write(json.dumps({"test": item.nodeid, "wall_s": round(time.perf_counter() - w0, 3),
+                            "cpu_s": round(cpu() - c0, 3)}) + "\n")
+
+
 TINY_SEED = 1234
 """Seed of the session's random `tiny` model."""
 

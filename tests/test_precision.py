@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import dataclasses
 
+import numpy as np
 import pytest
 import torch
 
@@ -307,3 +308,34 @@ def test_cuda_and_unknown_classes_are_fp32(monkeypatch):
     assert runtime.policy("cuda")["modes"] == {m: "fp32" for m in MODES}
     monkeypatch.setattr(runtime, "cpu_class", lambda: "riscv")
     assert [choose_precision("auto", "cpu", m) for m in MODES] == ["fp32"] * 3
+
+
+# ---------------------------------------------------------------- the service says what ran
+
+@pytest.mark.precision("auto")
+@pytest.mark.parametrize("cls", ["amx", "avx2"])
+def test_service_reports_the_precision_that_ran(monkeypatch, tmp_path, cls):
+    """GET /v1/model (before and after a mode loads) and each estimate name the precision the mode ran in."""
+    from fastapi.testclient import TestClient
+
+    from service.main import create_app
+    from service.settings import Settings
+    from tests.service.conftest import png_bytes
+
+    monkeypatch.setenv(runtime.CPU_CLASS_ENV, cls)
+    path = tmp_path / "tiny.pt"
+    LightingModel.build("tiny", seed=0).save(path, {"name": "urbanlight-tiny-test"})
+    with TestClient(create_app(Settings(weights=path, max_pixels_per_request=4, max_concurrency=1))) as c:
+        want = {m: MEASURED[cls]["modes"][m] for m in MODES}
+        before = {m["name"]: m["precision"] for m in c.get("/v1/model").json()["modes"]}
+        assert {m: before[m] for m in MODES} == want
+        for mode in ("fast", "balanced"):
+            r = c.post("/v1/estimate", files={"image": ("p.png", png_bytes(), "image/png")},
+                       data={"pixels": "[[10, 20]]", "quality": mode, "outputs": "global,local"})
+            assert r.status_code == 200, r.text
+            j = r.json()
+            assert j["model"]["precision"] == want[mode]
+            if j["global"]["sun"] is not None:
+                assert abs(float(np.linalg.norm(j["global"]["sun"]["direction"])) - 1.0) <= 1e-6
+        after = {m["name"]: (m["precision"], m["loaded"]) for m in c.get("/v1/model").json()["modes"]}
+        assert after["balanced"] == (want["balanced"], True) and after["fast"][0] == want["fast"]
