@@ -17,6 +17,7 @@ run directory is ``$URBANLIGHT_HOME/runs/RUN`` (or a path). What it does:
   ``stop_window`` (3) evaluations, or when the training time (summed over resumptions) reaches ``max_hours``;
 - the run's ``model.pt`` (a SPEC §6 checkpoint) holds the networks of the best validation evaluation, its
   ``meta.stages.stage1`` the record (steps, wall time, s/step, the validation curve, the stop reason);
+  ``latest.pt`` the networks of the last training checkpoint (for a look at a run between evaluations);
 - logs: ``{run}/stage1p.jsonl`` (training rows every ``log_every`` steps, evaluation rows with ``"val"``) and
   ``{run}/stage1p_curve.png``; shards added to the training directory while the run goes are picked up at the
   next evaluation.
@@ -185,14 +186,15 @@ def train_stage1(run: Path, preset: str | None, domes_dir: Path, val_dir: Path, 
                       "sched": sched.state_dict(), "gen": g.get_state(), "history": history, "best": best}, state_path)
         rows = [json.loads(r) for r in log_path.read_text().splitlines() if r.strip()] if log_path.exists() else []
         _plot(rows, run / f"{STAGE}_curve.png")
+        save_model({"latest": True}, run / "latest.pt")
 
-    def save_model(extra: dict) -> None:
+    def save_model(extra: dict, path: Path = model_path) -> None:
         rec = {**record_base, "steps": step, "wall_s": round(elapsed, 1), "batch": cfg.batch,
                "s_per_step": round(elapsed / max(step, 1), 3), "domes": len(domes), "val_history": history,
                "best_val_log_mae": best, "machine": cpu_info()["model"], **extra}
         m.meta.setdefault("stages", {})["stage1"] = rec
         m.meta["random_weights"] = False
-        m.save(model_path)
+        m.save(path)
 
     def evaluate() -> dict:
         was = mod.training

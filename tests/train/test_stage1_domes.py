@@ -67,6 +67,7 @@ def test_tiny_run_resumes_and_keeps_the_best(tmp_path):
     rec = m.meta["stages"]["stage1"]
     assert m.preset == "small-v2" and rec["done"] and rec["steps_total"] == 4 and len(rec["val_history"]) == 2
     assert rec["best_val_log_mae"] == min(rec["val_history"])
+    assert LightingModel.load(run / "latest.pt").meta["stages"]["stage1"]["steps"] == 4
     assert main([*common, "--set", "steps=6"]) == 0  # resumes at step 4
     rows = [json.loads(r) for r in (run / f"{STAGE}.jsonl").read_text().splitlines()]
     steps = [r["step"] for r in rows if "loss/total" in r]
