@@ -92,8 +92,8 @@ def test_hostile_run(loadtest, tmp_path):
     them (each one answered as expected counts under ``hostile``), nothing errs and /healthz stays on time."""
     out = tmp_path / "hostile.json"
     rc = loadtest.main(["--random-weights", "--preset", "tiny", "--clients", "2", "--duration", "4", "--warmup", "0",
-                        "--prime", "1", "--timeout", "60", "--hostile", "2", "--hostile-kinds",
-                        "40000000x1,10000000x4", "--out", str(out)])
+                        "--prime", "0", "--mix", "render=0.3,healthz=0.7", "--timeout", "60", "--hostile", "2",
+                        "--hostile-kinds", "40000000x1,10000000x4", "--out", str(out)])
     rep = json.loads(out.read_text())
     assert rc in (0, 1)
     assert rep["endpoints"][loadtest.HOSTILE]["count"] >= 2, rep["endpoints"][loadtest.HOSTILE]  # one each at least
