@@ -4,6 +4,10 @@ A dome is made exactly as a full sample's ``sky.exr`` (same sky sampler and comp
 at a coarser envmap to be fast, and scaled by an exposure k drawn so that ``k * E_h`` (E_h: horizontal
 illuminance of sky + sun) follows the distribution measured on rendered scenes (:data:`EXPOSURE_FIT`,
 re-fit with :func:`fit_exposure` on a rendered dataset).
+
+Only the training domain's sky models are drawn (``sky.sample_sky(..., domain="train")``; the models
+``sky.SKY_MODELS`` reserves for the out-of-domain sets never appear in a dome shard); new training sky models of
+:mod:`model.synth.sky` flow in through ``sample_sky`` and ``compose``.
 """
 
 from __future__ import annotations
@@ -17,10 +21,12 @@ import numpy as np
 
 from model.synth import GENERATOR_VERSION, sky
 
-__all__ = ["sample_domes", "write_dome_shards", "fit_exposure", "EXPOSURE_FIT", "DOME_STREAM"]
+__all__ = ["sample_domes", "write_dome_shards", "fit_exposure", "EXPOSURE_FIT", "DOME_STREAM", "DOME_DOMAIN"]
 
 DOME_STREAM = 1000
 """Lighting index used for dome seeds, so domes never repeat a scene's lighting 0/1."""
+DOME_DOMAIN = "train"
+"""The sky domain of every dome (``model.synth.sky.SKY_MODELS``): the OOD-reserved models are left out."""
 ENV_RES = (128, 256)
 EXPOSURE_FIT = {  # ln(k * E_h): mean and std, by sunny; fit_exposure on 26 development-seed scenes
     True: (1.7, 0.8),  # (seeds 2,000,000+, never the held-out set); std widened a little. Refit on train.
@@ -60,7 +66,7 @@ def sample_domes(seeds, threads: int | None = None, exposure_fit: dict | None = 
            "sunny": np.zeros(n, bool), "seed": np.array(seeds, np.int64), "exposure_k": np.zeros(n, np.float32),
            "sun_irradiance": np.zeros((n, 3), np.float32), "condition": np.zeros(n, np.int8)}
     for i, s in enumerate(seeds):
-        sp = sky.sample_sky(s, DOME_STREAM)
+        sp = sky.sample_sky(s, DOME_STREAM, domain=DOME_DOMAIN)
         sv = sky.sun_vector(sp.sun_el, sp.sun_az)
         hw, esun = ev.evaluate(sv, sp.turbidity, sp.albedo, dirs)
         res = sky.compose(sp, dirs, hw, esun)
@@ -92,7 +98,8 @@ def write_dome_shards(out: Path, seeds: range, per_shard: int = 1000, shard: tup
     man = out / "manifest.json"
     meta = json.loads(man.read_text()) if man.exists() else {"kind": "domes", "runs": []}
     meta.update(generator_version=GENERATOR_VERSION, env_res=list(ENV_RES), exposure_fit={str(a): b for a, b in
-                                                                                            EXPOSURE_FIT.items()})
+                                                                                            EXPOSURE_FIT.items()},
+                sky_domain=DOME_DOMAIN, sky_model=getattr(sky, "SKY_MODELS", {}).get(DOME_DOMAIN))
     meta["runs"].append({"seeds": [seeds.start, seeds.stop], "per_shard": per_shard, "shard": f"{k}/{nsh}"})
     man.write_text(json.dumps(meta, indent=1))
     paths = []
