@@ -14,7 +14,8 @@ run directory is ``$URBANLIGHT_HOME/runs/RUN`` (or a path). What it does:
   validation figure is its ``log_mae``; ``ReduceLROnPlateau`` (factor ``lr_factor``, patience ``lr_patience``
   evaluations) follows it;
 - stop rule: the run stops when the best validation figure improved by less than ``stop_rel`` (1 %) over the last
-  ``stop_window`` (3) evaluations, or when the training time (summed over resumptions) reaches ``max_hours``;
+  ``stop_window`` (3) evaluations, or when the training time (summed over resumptions, in hours of the process's
+  cores: CPU time / threads) reaches ``max_hours``;
 - the run's ``model.pt`` (a SPEC §6 checkpoint) holds the networks of the best validation evaluation, its
   ``meta.stages.stage1`` the record (steps, wall time, s/step, the validation curve, the stop reason);
   ``latest.pt`` the networks of the last training checkpoint (for a look at a run between evaluations);
@@ -72,6 +73,8 @@ class Stage1PlateauConfig(Stage1Config):
     stop_window: int = 3
     stop_rel: float = 0.01
     max_hours: float = 6.0
+    """Cap on the training time in hours of the whole machine's ``threads`` cores: the process CPU time divided by
+    the torch thread count (on a shared machine the wall time also counts the waits for the CPU); both are logged."""
     rotate_p: float = 1.0
     """Share of batches rotated in azimuth by a random whole number of columns."""
     ckpt_minutes: float = 5.0
@@ -158,13 +161,14 @@ def train_stage1(run: Path, preset: str | None, domes_dir: Path, val_dir: Path, 
     sched = torch.optim.lr_scheduler.ReduceLROnPlateau(opt, mode="min", factor=cfg.lr_factor,
                                                        patience=cfg.lr_patience, min_lr=cfg.lr_min)
     g = torch.Generator().manual_seed(cfg.seed + seed)
-    step, elapsed, history, best = 0, 0.0, [], math.inf
+    step, elapsed, cpu_s, history, best = 0, 0.0, 0.0, [], math.inf
+    threads = torch.get_num_threads()
     if st is not None:
         mod.load_state_dict(st["module"])
         opt.load_state_dict(st["opt"])
         sched.load_state_dict(st["sched"])
         g.set_state(st["gen"])
-        step, elapsed = int(st["step"]), float(st["elapsed"])
+        step, elapsed, cpu_s = int(st["step"]), float(st["elapsed"]), float(st.get("cpu_s", 0.0))
         history, best = list(st["history"]), float(st["best"])
         if log_path.exists():  # drop rows logged after the checkpoint
             keep = [r for r in log_path.read_text().splitlines() if r.strip() and json.loads(r)["step"] <= step]
@@ -175,22 +179,24 @@ def train_stage1(run: Path, preset: str | None, domes_dir: Path, val_dir: Path, 
     record_base = {"config": to_dict(cfg), "dome_dir": str(domes_dir), "val_dir": str(val_dir), "val_n": len(val["dome"]),
                    "loss": "model.train.stages.Stage1", "command": "python -m model.train.stage1_domes"}
     print(f"{STAGE}: {len(domes)} training domes ({n_shards} shards), {len(val['dome'])} validation domes; "
-          f"step {step}, {elapsed / 3600:.2f} h trained, best validation {best:.4f}", flush=True)
+          f"step {step}, {elapsed / 3600:.2f} h wall, {cpu_s / 3600:.2f} CPU h ({threads} threads), best validation "
+          f"{best:.4f}", flush=True)
 
     def log(row: dict) -> None:
         with open(log_path, "a") as f:
             f.write(json.dumps(row) + "\n")
 
     def checkpoint() -> None:
-        _save_atomic({"step": step, "elapsed": elapsed, "module": mod.state_dict(), "opt": opt.state_dict(),
+        _save_atomic({"step": step, "elapsed": elapsed, "cpu_s": cpu_s, "module": mod.state_dict(), "opt": opt.state_dict(),
                       "sched": sched.state_dict(), "gen": g.get_state(), "history": history, "best": best}, state_path)
         rows = [json.loads(r) for r in log_path.read_text().splitlines() if r.strip()] if log_path.exists() else []
         _plot(rows, run / f"{STAGE}_curve.png")
         save_model({"latest": True}, run / "latest.pt")
 
     def save_model(extra: dict, path: Path = model_path) -> None:
-        rec = {**record_base, "steps": step, "wall_s": round(elapsed, 1), "batch": cfg.batch,
-               "s_per_step": round(elapsed / max(step, 1), 3), "domes": len(domes), "val_history": history,
+        rec = {**record_base, "steps": step, "wall_s": round(elapsed, 1), "cpu_s": round(cpu_s, 1),
+               "threads": threads, "batch": cfg.batch, "s_per_step": round(elapsed / max(step, 1), 3),
+               "cpu_s_per_step": round(cpu_s / max(step, 1), 3), "domes": len(domes), "val_history": history,
                "best_val_log_mae": best, "machine": cpu_info()["model"], **extra}
         m.meta.setdefault("stages", {})["stage1"] = rec
         m.meta["random_weights"] = False
@@ -209,10 +215,10 @@ def train_stage1(run: Path, preset: str | None, domes_dir: Path, val_dir: Path, 
         if step >= cfg.steps:
             reason = f"steps {cfg.steps}"
             break
-        if elapsed >= cfg.max_hours * 3600:
-            reason = f"time cap {cfg.max_hours} h"
+        if cpu_s / threads >= cfg.max_hours * 3600:
+            reason = f"time cap {cfg.max_hours} h of {threads} cores"
             break
-        t0 = time.time()
+        t0, c0 = time.time(), time.process_time()
         losses = mod(*rotated_batch(domes, cfg, g))
         total = losses["total"]
         if not torch.isfinite(total):
@@ -223,8 +229,9 @@ def train_stage1(run: Path, preset: str | None, domes_dir: Path, val_dir: Path, 
         opt.step()
         step += 1
         elapsed += time.time() - t0
+        cpu_s += time.process_time() - c0
         if step % cfg.log_every == 0:
-            log({"step": step, "time": round(time.time(), 1), "elapsed_s": round(elapsed, 1),
+            log({"step": step, "time": round(time.time(), 1), "elapsed_s": round(elapsed, 1), "cpu_s": round(cpu_s, 1),
                  "s_per_step": round((time.time() - t_last) / cfg.log_every, 3), "lr": opt.param_groups[0]["lr"],
                  **{f"loss/{k}": round(float(v.detach()), 6) for k, v in losses.items()}})
             if progress:
@@ -258,8 +265,8 @@ def train_stage1(run: Path, preset: str | None, domes_dir: Path, val_dir: Path, 
         save_model({"best_step": None})
     m2 = LightingModel.load(model_path)
     rec = m2.meta["stages"]["stage1"]
-    rec.update(done=True, stop_reason=reason, steps_total=step, wall_s_total=round(elapsed, 1), val_history=history,
-               domes=len(domes))
+    rec.update(done=True, stop_reason=reason, steps_total=step, wall_s_total=round(elapsed, 1),
+               cpu_s_total=round(cpu_s, 1), val_history=history, domes=len(domes))
     m2.save(model_path)
     print(f"{STAGE}: stopped at step {step} ({reason}); best validation log MAE {best:.4f} -> {model_path}", flush=True)
     return rec

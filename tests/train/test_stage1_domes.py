@@ -76,3 +76,13 @@ def test_tiny_run_resumes_and_keeps_the_best(tmp_path):
     assert rec["steps_total"] == 6 and len(rec["val_history"]) == 3
     with pytest.raises(SystemExit, match="unknown setting"):
         main([*common, "--set", "stepz=1"])
+
+
+@pytest.mark.slow
+def test_time_cap_in_core_hours_stops_the_run(tmp_path):
+    tr, va = _shards(tmp_path / "train", 8, 4), _shards(tmp_path / "val", 4, 5)
+    run = tmp_path / "run"
+    assert main(["--run", str(run), "--preset", "tiny", "--domes", str(tr), "--val", str(va), "--no-progress",
+                 "--threads", "1", "--set", "batch=2", "--set", "max_hours=1e-9", "--set", "eval_every=100"]) == 0
+    rec = LightingModel.load(run / "model.pt").meta["stages"]["stage1"]
+    assert rec["steps_total"] == 1 and rec["stop_reason"].startswith("time cap") and rec["cpu_s_total"] > 0
