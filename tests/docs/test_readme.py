@@ -104,7 +104,7 @@ def test_every_readme_command_has_a_rule():
 def test_links_resolve():
     """Every relative link of the user-facing documents names a file of the repository."""
     docs = [README, ROOT / "MODEL_CARD.md", ROOT / "CHANGELOG.md", ROOT / "docs/training.md",
-            ROOT / "docs/engines.md", ROOT / "model/weights/README.md"]
+            ROOT / "docs/engines.md", ROOT / "docs/benchmarks-earlier.md", ROOT / "model/weights/README.md"]
     missing = []
     for doc in docs:
         for target in re.findall(r"\]\(([^)\s]+)\)", doc.read_text()):
