@@ -14,6 +14,7 @@ collect and run even while ``model.nets`` is incomplete.
 from __future__ import annotations
 
 import os
+from pathlib import Path
 
 import pytest
 import torch
@@ -67,6 +68,25 @@ def pytest_runtest_protocol(item, nextitem):
     with open(CPU_LOG, "a") as f:
         f.write(json.dumps({"test": item.nodeid, "wall_s": round(time.perf_counter() - w0, 3),
                             "cpu_s": round(cpu() - c0, 3)}) + "\n")
+
+
+SLOW_LIST = Path(__file__).with_name("slow_tests.txt")
+"""Tests marked ``slow`` by measurement (tests/select_slow.py: the heaviest, by CPU seconds, until the rest of
+``-m "not slow"`` fits its budget), besides those marked in their own files."""
+
+
+def _measured_slow() -> set[str]:
+    if not SLOW_LIST.is_file():
+        return set()
+    return {line.split(None, 1)[1].strip() for line in SLOW_LIST.read_text().splitlines()
+            if line.strip() and not line.startswith("#")}
+
+
+def pytest_collection_modifyitems(config, items):
+    slow = _measured_slow()
+    for item in items:
+        if item.nodeid in slow:
+            item.add_marker(pytest.mark.slow)
 
 
 TINY_SEED = 1234

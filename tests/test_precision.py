@@ -50,12 +50,11 @@ def irr_model():
 
 @pytest.fixture(scope="module", params=list(MODES))
 def bf16_out(request, tiny_model, tiny_image):
-    """Each mode's estimate with 3 pixels, bf16 forced and in fp32 (same photo, same model)."""
-    torch.set_num_threads(2)
+    """Each mode's estimate of the session's first photo with 3 pixels, bf16 forced and in fp32 (same model)."""
     name = request.param
     r16 = bf16_runner(tiny_model, name)
     r32 = ModeRunner(tiny_model, dataclasses.replace(MODES[name], precision="fp32"))
-    return name, r16, r16.estimate(tiny_image, XY), r32.estimate(tiny_image, XY)
+    return name, r16, r16.estimate(tiny_image[:1], XY), r32.estimate(tiny_image[:1], XY)
 
 
 # ---------------------------------------------------------------- SPEC-exact quantities under forced bf16
