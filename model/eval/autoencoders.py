@@ -16,7 +16,8 @@ sun as stage 1 composes it: ``H_hat = P_sky (1 - M_sun) + P_sun``. Figures, per 
 - ``fixed_pattern``: square root of the spatial covariance between the mean T-residual maps of two disjoint halves
   (even and odd domes): a pattern common to every output survives the average, noise does not.
 - ``border_rows``: |mean (row0 - row1) of T(H_hat) - that of T(H)|, and the same at the horizon (rows 31, 30), the
-  larger; ``seam``: |mean |col0 - col127| of T(H_hat) - that of T(H)|.
+  larger; ``seam``: |mean |col0 - col127| - mean |col(j+1) - col(j)|| of T(H_hat): the jump across the seam beside the
+  prediction's own jump between neighbouring columns elsewhere (0 when the seam is like any other column pair).
 
 Beside the model, two baselines go through the same figures: ``mean_lighting`` (the per-pixel mean linear dome of
 a set of training domes, the same for every input) and ``pca61`` (the 61-component PCA of T-space training domes,
@@ -215,7 +216,8 @@ def global_figures(H_hat: Tensor, H: Tensor, sun_dir: Tensor, sunny: Tensor) -> 
     top = ((T_hat[..., 0, :] - T_hat[..., 1, :]).mean() - (T[..., 0, :] - T[..., 1, :]).mean()).abs()
     bottom = ((T_hat[..., -1, :] - T_hat[..., -2, :]).mean() - (T[..., -1, :] - T[..., -2, :]).mean()).abs()
     f["border_rows"] = float(torch.maximum(top, bottom))
-    f["seam"] = float(((T_hat[..., 0] - T_hat[..., -1]).abs().mean() - (T[..., 0] - T[..., -1]).abs().mean()).abs())
+    jump = (T_hat[..., 1:] - T_hat[..., :-1]).abs().mean()
+    f["seam"] = float(((T_hat[..., 0] - T_hat[..., -1]).abs().mean() - jump).abs())
     return f
 
 

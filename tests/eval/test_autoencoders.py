@@ -38,7 +38,7 @@ def test_perfect_reconstruction_scores_zero():
     H, sd, sunny = _domes(8)
     f = global_figures(H, H, sd, sunny)
     assert f["log_mae"] == 0 and f["colour_angle_deg"] < 0.05 and f["sun_colour_deg"] < 0.05
-    assert f["fixed_pattern"] == 0 and f["border_rows"] == 0 and f["seam"] == 0
+    assert f["fixed_pattern"] == 0 and f["border_rows"] == 0 and f["seam"] < 0.05  # a noisy truth: its own seam
     assert f["sun_drawn"] == 1.0 and f["rainbow"] == f["rainbow_truth"] == 0.0
 
 
@@ -50,6 +50,15 @@ def test_colour_shift_and_lost_sun_are_seen():
     assert f["colour_angle_deg"] > 5 and f["sun_colour_deg"] < 0.5 and f["log_mae"] > 0.01
     f = global_figures(H * (1 - M) + 0.3 * M, H, sd, sunny)  # no sun drawn
     assert f["sun_drawn"] == 0.0
+
+
+def test_seam_sees_a_discontinuity_at_the_wrap_only():
+    x = (torch.arange(128) / 128).view(1, 1, 1, 128)
+    smooth = inverse_tonemap((1 + 0.2 * torch.sin(2 * math.pi * x)).expand(4, 3, 32, 128))  # periodic
+    ramp = inverse_tonemap((1 + 0.5 * x).expand(4, 3, 32, 128))  # jumps by 0.5 at the seam
+    H, sd, sunny = _domes(4)
+    assert global_figures(smooth, H, sd, sunny)["seam"] < 0.01
+    assert global_figures(ramp, H, sd, sunny)["seam"] > 0.4
 
 
 def test_rainbow_counts_pixels_off_the_windows_colour():
