@@ -84,8 +84,9 @@ def _measured_slow() -> set[str]:
 
 def pytest_collection_modifyitems(config, items):
     slow = _measured_slow()
+    files = tuple(t for t in slow if "::" not in t)
     for item in items:
-        if item.nodeid in slow:
+        if item.nodeid in slow or item.nodeid.startswith(files):
             item.add_marker(pytest.mark.slow)
 
 
