@@ -266,7 +266,7 @@ queue deadline (one photo at a time, in this process)."""
 
 
 class Local:
-    """The model in this process: the service's own route functions over an Engine (no HTTP)."""
+    """The model in this process: the service's own pipeline (:mod:`service.pipeline`) over an Engine (no HTTP)."""
 
     def __init__(self, a: argparse.Namespace):
         import torch
@@ -304,22 +304,22 @@ class Local:
         return card.model_copy(update={"limits": limits_of(self.service_settings)})
 
     def estimate(self, name: str, data: bytes, pixels, quality, fit, top_k):
-        from starlette.datastructures import UploadFile
+        import torch
 
+        from service import pipeline
         from service.client import EstimateResult
-        from service.routers.lighting import estimate
         from service.schemas import ESTIMATE_OUTPUTS
 
-        resp = estimate(engine=self.engine, image=UploadFile(io.BytesIO(data), filename=name),
-                        pixels=json.dumps([[x, y] for x, y in pixels]), outputs=",".join(ESTIMATE_OUTPUTS),
-                        encoding="exr", quality=quality, fit=fit, top_k=top_k, accept=None)
+        xy = torch.tensor([[float(x), float(y)] for x, y in pixels], dtype=torch.float64).reshape(-1, 2)
+        resp = pipeline.estimate(self.engine, data, xy, set(ESTIMATE_OUTPUTS), quality=quality, fit=fit,
+                                 top_k=top_k)
         return EstimateResult.from_json(resp.model_dump(mode="json", by_alias=True))
 
     def render(self, req):
+        from service import pipeline
         from service.client import RenderResult
-        from service.routers.edits import render
 
-        return RenderResult.from_json(render(req, self.engine, accept=None).model_dump(mode="json"))
+        return RenderResult.from_json(pipeline.render(self.engine, req).model_dump(mode="json"))
 
     def close(self) -> None:
         pass

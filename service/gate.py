@@ -1,26 +1,34 @@
-"""Admission of inference requests on the event loop: a waiting request holds no worker thread.
+"""The service's one admission controller: inference requests wait on the event loop, holding no worker thread.
 
-FastAPI runs the plain-``def`` inference routes in its threadpool. If they queued for :meth:`Engine.slot` there, a
-busy server would spread its inference calls over as many threads as requests wait, and every thread that has run
+FastAPI runs the plain-``def`` inference routes in its threadpool. If they queued there, a busy server would spread its inference calls over as many threads as requests wait, and every thread that has run
 the model keeps its own allocator arena and thread-local torch buffers (5-11 MB each with the shipped weights): RSS
 would creep up with the number of clients. The gate is an async dependency of ``/v1/estimate`` and ``/v1/render``
 (after the body is read, before the route): at most ``max_concurrency`` requests pass at once, ``queue_size`` more
 wait on the event loop for at most ``queue_timeout_s``, the rest get :class:`Overloaded` (a 503 with Retry-After).
-The threadpool then sees only the requests that run, and reuses the same few threads for them.
+The threadpool then sees only the requests that run, and reuses the same few threads for them. The time a request
+waited is recorded as ``request.state.queue_ms`` (the answers' ``timing_ms.queue``).
 """
 
 from __future__ import annotations
 
 import asyncio
+import time
 from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
 
 from fastapi import Request
 
-from service.inference import Overloaded
 from service.settings import Settings
 
-__all__ = ["InferenceGate", "inference_gate"]
+__all__ = ["Overloaded", "InferenceGate", "inference_gate"]
+
+
+class Overloaded(Exception):
+    """All inference slots and queue places are taken, or no slot came free in time (HTTP 503 + Retry-After)."""
+
+    def __init__(self, message: str, retry_after_s: int):
+        super().__init__(message)
+        self.retry_after_s = retry_after_s
 
 
 class InferenceGate:
@@ -74,5 +82,7 @@ class InferenceGate:
 
 async def inference_gate(request: Request) -> AsyncIterator[None]:
     """FastAPI dependency (``Depends(inference_gate, scope="function")``): hold a place of the app's gate."""
+    t0 = time.perf_counter()
     async with request.app.state.gate.slot():
+        request.state.queue_ms = (time.perf_counter() - t0) * 1e3
         yield

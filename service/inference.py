@@ -1,8 +1,8 @@
-"""Inference plumbing: the loaded models, bounded concurrency with a bounded queue, and the per-image feature cache.
+"""Inference plumbing: the loaded models by quality mode and the per-image feature cache.
 
-Torch routes are plain ``def`` (FastAPI runs them in its threadpool, off the event loop). Each takes a slot with
-:meth:`Engine.slot`: at most ``max_concurrency`` run at once, at most ``queue_size`` more wait; beyond that, or
-after waiting ``queue_timeout_s``, :class:`Overloaded` is raised and answered as a 503 with ``Retry-After``.
+Torch routes are plain ``def`` (FastAPI runs them in its threadpool, off the event loop). Admission (at most
+``max_concurrency`` at once, ``queue_size`` more waiting) is :mod:`service.gate`'s, on the event loop, before a
+route runs; in-process callers (the CLI) run one request at a time and need none.
 """
 
 from __future__ import annotations
@@ -29,66 +29,11 @@ from model.runtime import choose_precision
 from service.encoding import excerpt
 from service.settings import Settings
 
-__all__ = ["Overloaded", "Admission", "CachedImage", "FeatureCache", "Engine", "Qualities", "load_models",
+__all__ = ["CachedImage", "FeatureCache", "Engine", "Qualities", "load_models",
            "LEGACY_DEFAULT"]
 
 LEGACY_DEFAULT = "standard"
 """The default mode's name before the quality modes of issue 6; still accepted as an alias of the default."""
-
-
-class Overloaded(Exception):
-    """All inference slots and queue places are taken (HTTP 503)."""
-
-    def __init__(self, message: str, retry_after_s: int):
-        super().__init__(message)
-        self.retry_after_s = retry_after_s
-
-
-class Admission:
-    """At most ``max_concurrency`` holders at once, ``queue_size`` waiters; the rest are refused at once."""
-
-    def __init__(self, max_concurrency: int, queue_size: int, timeout_s: float, retry_after_s: int):
-        if max_concurrency < 1 or queue_size < 0:
-            raise ValueError(f"max_concurrency must be >= 1 and queue_size >= 0, got {max_concurrency}, {queue_size}")
-        self.max_concurrency = max_concurrency
-        self.capacity = max_concurrency + queue_size
-        self.timeout_s = timeout_s
-        self.retry_after_s = retry_after_s
-        self._sem = threading.Semaphore(max_concurrency)
-        self._lock = threading.Lock()
-        self._admitted = 0
-        self._running = 0
-
-    @property
-    def running(self) -> int:
-        return self._running
-
-    @property
-    def waiting(self) -> int:
-        return self._admitted - self._running
-
-    @contextmanager
-    def slot(self) -> Iterator[None]:
-        with self._lock:
-            if self._admitted >= self.capacity:
-                raise Overloaded(f"server busy: {self._running} requests running and {self.waiting} queued "
-                                 f"(limit {self.capacity}); retry later", self.retry_after_s)
-            self._admitted += 1
-        try:
-            if not self._sem.acquire(timeout=self.timeout_s):
-                raise Overloaded(f"server busy: no inference slot within {self.timeout_s:g} s; retry later",
-                                 self.retry_after_s)
-            with self._lock:
-                self._running += 1
-            try:
-                yield
-            finally:
-                with self._lock:
-                    self._running -= 1
-                self._sem.release()
-        finally:
-            with self._lock:
-                self._admitted -= 1
 
 
 @dataclass
@@ -230,7 +175,7 @@ def load_models(settings: Settings) -> Qualities:
 
 
 class Engine:
-    """What the routers use: models by quality mode, admission control and the feature cache."""
+    """What the pipeline uses: models by quality mode and the feature cache."""
 
     def __init__(self, settings: Settings, models: Qualities | dict[str, LightingModel]):
         if not models:
@@ -238,8 +183,6 @@ class Engine:
         self.settings = settings
         self.models = models
         self.default_quality = settings.default_quality if settings.default_quality in models else next(iter(models))
-        self.admission = Admission(settings.max_concurrency, settings.queue_size, settings.queue_timeout_s,
-                                   settings.retry_after_s)
         self.cache = FeatureCache(settings.cache_size)
 
     def model(self, quality: str | None) -> tuple[str, ModeRunner]:
@@ -253,15 +196,15 @@ class Engine:
         return q, self.models[q]
 
     @contextmanager
-    def slot(self) -> Iterator[None]:
-        """An inference slot (raises Overloaded); inside it torch runs without autograd."""
-        with self.admission.slot(), torch.inference_mode():
+    def inference(self) -> Iterator[None]:
+        """Torch without autograd, for the model calls of one request (admitted by :mod:`service.gate`)."""
+        with torch.inference_mode():
             yield
 
     def image(self, data: bytes, fit: str, quality: str, timing: dict[str, float]) -> tuple[CachedImage, bool, str]:
         """Decode + fit + encode an upload, or take its features from the cache.
 
-        Runs in a worker thread inside an inference slot: decoding is bounded by the output size
+        Runs in a worker thread of an admitted request: decoding is bounded by the output size
         (:func:`model.imaging.decode_fitted`: the header's pixel count and aspect ratio are checked first, then the
         image is decoded reduced), so no upload holds the event loop or more than one slot.
 

@@ -28,8 +28,8 @@ from starlette.types import ASGIApp, Message, Receive, Scope, Send
 from model import __version__
 from model.errors import InputError
 from service.encoding import json_safe
-from service.gate import InferenceGate, inference_gate
-from service.inference import Engine, Overloaded, load_models
+from service.gate import InferenceGate, Overloaded, inference_gate
+from service.inference import Engine, load_models
 from service.routers import demo, edits, health, lighting
 from service.schemas import ErrorResponse
 from service.settings import Settings, get_settings

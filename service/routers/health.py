@@ -20,10 +20,9 @@ router = APIRouter(tags=["health"])
 @router.get("/healthz", response_model=HealthResponse)
 async def healthz(engine: EngineDep, request: Request) -> HealthResponse:
     """Liveness: runs on the event loop, never waits for an inference slot."""
-    a = engine.admission
-    waiting = a.waiting + request.app.state.gate.waiting  # queued on the event loop (service/gate.py) or in a thread
+    a = request.app.state.gate  # the admission controller, service/gate.py
     return HealthResponse(status="ok", models=list(engine.models),
-                          inference=InferenceStatus(running=a.running, waiting=waiting, capacity=a.capacity,
+                          inference=InferenceStatus(running=a.running, waiting=a.waiting, capacity=a.capacity,
                                                     cached_images=len(engine.cache)))
 
 

@@ -4,33 +4,18 @@ from __future__ import annotations
 
 import json
 import math
-import time
 from typing import Annotated
 
 import torch
-from fastapi import APIRouter, Depends, File, Form, Header, HTTPException, Request, UploadFile
+from fastapi import APIRouter, Depends, File, Form, Header, Request, UploadFile
 
 from model.errors import InputError
+from service import pipeline
 from service.deps import EngineDep
-from service.encoding import exr_response, EXR_MEDIA_TYPE, b64, excerpt, finite, floats, wants_exr
-from service.outputs import (check_response_size, exr_b64, identity, in_view, pixel_panoramas, previews_out, sh_outs,
-                             sun_light_out)
-from service.previews import mask_png, panorama_png
-from service.schemas import (
-    ESTIMATE_OUTPUTS,
-    Encoding,
-    EstimateResponse,
-    FitInfo,
-    FitMethod,
-    GlobalOut,
-    ImageInfo,
-    PixelOut,
-    SunCandidate,
-    SunOut,
-    VisibilityOut,
-)
+from service.encoding import EXR_MEDIA_TYPE, excerpt, wants_exr
+from service.schemas import ESTIMATE_OUTPUTS, Encoding, EstimateResponse, FitMethod
 
-__all__ = ["router", "parse_outputs", "parse_pixels", "check_pixels_in_image"]
+__all__ = ["router", "parse_outputs", "parse_pixels"]
 
 router = APIRouter(prefix="/v1", tags=["lighting"])
 
@@ -130,19 +115,6 @@ def parse_pixels(text: str, limit: int) -> torch.Tensor:
     return torch.tensor(pts, dtype=torch.float64).reshape(-1, 2)
 
 
-def check_pixels_in_image(xy: torch.Tensor, width: int, height: int) -> None:
-    """SPEC §2.4: -0.5 <= x <= W - 0.5, -0.5 <= y <= H - 0.5 (integers are pixel centres)."""
-    for i, (x, y) in enumerate(xy.tolist()):
-        if not (-0.5 <= x <= width - 0.5 and -0.5 <= y <= height - 0.5):
-            raise InputError(f"pixels[{i}] = [{x:g}, {y:g}]: outside the {width}x{height} image; valid "
-                             f"x in [-0.5, {width - 0.5:g}], y in [-0.5, {height - 0.5:g}] "
-                             "(integers address pixel centres)")
-
-
-def _ms(t0: float) -> float:
-    return (time.perf_counter() - t0) * 1e3
-
-
 @router.post("/estimate", response_model=EstimateResponse,
              responses={200: {"content": {EXR_MEDIA_TYPE: {}},
                               "description": "JSON, or with Accept: image/x-exr the single panorama as an EXR file "
@@ -151,6 +123,7 @@ def _ms(t0: float) -> float:
                         406: {"description": "image/x-exr asked for more than one panorama"}})
 def estimate(
     engine: EngineDep,
+    request: Request,
     image: Annotated[UploadFile, File(description="JPEG, PNG or WebP (also GIF, BMP, TIFF), any aspect; at most "
                                                   "max_image_pixels pixels (else 422) in a body of at most "
                                                   "max_body_bytes (else 413): see the limits above and "
@@ -173,108 +146,10 @@ def estimate(
     accept: Annotated[str | None, Header()] = None,
     all_outputs: Annotated[list[str] | None, Depends(form_outputs)] = None,
 ):
-    """``all_outputs`` (every ``outputs`` value of a repeated field, from :func:`form_outputs`) wins over
-    ``outputs`` when given; in-process callers (the CLI) pass ``outputs`` only."""
-    t_start = time.perf_counter()
-    timing: dict[str, float] = {}
-    settings = engine.settings
+    """Parses the form into :func:`service.pipeline.estimate`'s arguments and runs it. ``all_outputs`` (every
+    ``outputs`` value of a repeated field, from :func:`form_outputs`) wins over ``outputs`` when given."""
     want = parse_outputs(all_outputs if all_outputs else outputs)
-    xy_img = parse_pixels(pixels, settings.max_pixels_per_request)
-    N = xy_img.shape[0]
-    binary = wants_exr(accept)
-    if binary and N > 1:
-        raise HTTPException(406, f"Accept: {EXR_MEDIA_TYPE} returns one panorama; this request has {N} pixels "
-                                 "(send one pixel, or none for the sky dome, or ask for JSON)")
-    q, m = engine.model(quality)
-    half = encoding == "exr-half"
-    if not binary:
-        check_response_size(N, want, half, settings.max_response_bytes, "pixels")
-    k = top_k or settings.top_k
-    data = image.file.read()
-
-    t_wait = time.perf_counter()
-    with engine.slot():
-        timing["queue"] = _ms(t_wait)
-        entry, hit, sha = engine.image(data, fit, q, timing)
-        fitted = entry.fitted
-        check_pixels_in_image(xy_img, fitted.width, fitted.height)
-        xy_net = fitted.to_net(xy_img.to(torch.float32))
-        with entry.lock:
-            f = entry.features
-            t0 = time.perf_counter()
-            g = m.global_lighting(f)
-            dome = m.decode_dome(g.z_sky, g.z_sun, g.sun_dir, g.has_sun, g.sun_irradiance)
-            has_sun = bool(g.has_sun[0])
-            E_sun = m.sun_light(g.z_sun, g.sun_dir, g.has_sun, dome=dome)
-            timing["global"] = _ms(t0)
-
-            loc = None
-            need_pano = N > 0 and (binary or ("local" in want and bool(want & {"panoramas", "sh", "previews"})))
-            if N > 0 and ("local" in want or binary):
-                t0 = time.perf_counter()
-                loc = m.local_lighting(f, xy_net[None])
-                timing["local"] = _ms(t0)
-            P_local = None
-            if need_pano and loc is not None:
-                t0 = time.perf_counter()
-                P_local = pixel_panoramas(m, loc, g, has_sun, dome)
-                timing["render"] = _ms(t0)
-            M_vis = m.visibility(f)[0, 0] if "visibility" in want else None
-
-        if binary:
-            return exr_response(P_local[0] if N == 1 else dome.P_global[0], "local" if N == 1 else "sky_dome", half)
-
-        glob = None
-        sun_light = None
-        if "global" in want:
-            sun = None
-            if has_sun:
-                sun = SunOut(azimuth_deg=finite(math.degrees(g.sun_az[0])),
-                             elevation_deg=finite(math.degrees(g.sun_el[0])), direction=floats(g.sun_dir[0]),
-                             top_k=[SunCandidate(azimuth_deg=finite(math.degrees(az)),
-                                                 elevation_deg=finite(math.degrees(el)), probability=finite(p))
-                                    for el, az, p in g.top_k(k)[0]])
-                sun_light = sun_light_out(g.sun_dir[0], E_sun[0])
-            irr = g.sun_irradiance
-            glob = GlobalOut(sky_code=floats(g.z_sky[0]), sun_code=floats(g.z_sun[0]),
-                             sun_irradiance=finite(irr[0]) if irr is not None and has_sun else None,
-                             no_sun_probability=finite(g.no_sun_prob[0]), sun=sun,
-                             sky_dome_exr=exr_b64(dome.P_global[0], half) if "sky_dome" in want else None,
-                             sky_dome_png=b64(panorama_png(dome.P_global[0])) if "previews" in want else None)
-
-        pixels_out = None
-        if "local" in want:
-            pixels_out = []
-            if loc is not None:
-                t0 = time.perf_counter()
-                shs = sh_outs(P_local) if "sh" in want else None
-                if shs is not None:
-                    timing["sh"] = _ms(t0)
-                t0 = time.perf_counter()
-                prevs = previews_out(P_local) if "previews" in want else None
-                if prevs is not None:
-                    timing["previews"] = _ms(t0)
-                t0 = time.perf_counter()
-                vis = floats(loc.sun_visibility[0])
-                seen = in_view(fitted, xy_img)
-                codes = floats(loc.z_local[0])
-                for i in range(N):
-                    pixels_out.append(PixelOut(
-                        x=float(xy_img[i, 0]), y=float(xy_img[i, 1]), x_net=finite(xy_net[i, 0]),
-                        y_net=finite(xy_net[i, 1]), in_view=seen[i], sun_visibility=min(1.0, max(0.0, vis[i])),
-                        visibility_class=loc.visibility_class[0][i], local_code=codes[i],
-                        panorama_exr=exr_b64(P_local[i], half) if "panoramas" in want else None,
-                        sh=shs[i] if shs else None, previews=prevs[i] if prevs else None))
-                timing["encode_pixels"] = _ms(t0)
-
-        visibility = None
-        if M_vis is not None:
-            visibility = VisibilityOut(width=M_vis.shape[1], height=M_vis.shape[0], png=b64(mask_png(M_vis)))
-
-    timing["total"] = _ms(t_start)
-    return EstimateResponse(
-        model=identity(m, q),
-        image=ImageInfo(width=fitted.width, height=fitted.height, sha256=sha, fit=FitInfo(**fitted.mapping()),
-                        feature_cache="hit" if hit else "miss"),
-        global_=glob, sun_light=sun_light, pixels=pixels_out, visibility=visibility,
-        timing_ms={k_: round(v, 3) for k_, v in timing.items()})
+    xy_img = parse_pixels(pixels, engine.settings.max_pixels_per_request)
+    return pipeline.estimate(engine, image.file.read(), xy_img, want, encoding=encoding, quality=quality, fit=fit,
+                             top_k=top_k, binary=wants_exr(accept),
+                             timing={"queue": getattr(request.state, "queue_ms", 0.0)})

@@ -9,8 +9,8 @@ from contextlib import contextmanager
 import httpx
 import pytest
 
-from service.gate import InferenceGate
-from service.inference import Engine, Overloaded
+from service.gate import InferenceGate, Overloaded
+from service.inference import Engine
 from tests.client.helpers import live_server, random_settings
 from tests.reliability.conftest import RENDER_BODY
 
@@ -80,7 +80,7 @@ def test_bad_arguments():
 def test_concurrent_requests_reuse_few_threads(monkeypatch):
     """24 renders, 12 at a time, run the model on at most 3 worker threads (without the gate: about 12)."""
     seen: set[int] = set()
-    original = Engine.slot
+    original = Engine.inference
 
     @contextmanager
     def recorded(self):
@@ -88,7 +88,7 @@ def test_concurrent_requests_reuse_few_threads(monkeypatch):
         with original(self):
             yield
 
-    monkeypatch.setattr(Engine, "slot", recorded)
+    monkeypatch.setattr(Engine, "inference", recorded)
 
     async def bursts(url: str) -> None:
         async with httpx.AsyncClient(base_url=url, timeout=60) as http:

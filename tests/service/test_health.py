@@ -46,9 +46,11 @@ def busy(checkpoint):
 
 class TestOverload:
     def test_503_with_retry_after_and_healthz_answers(self, busy, h):
-        engine = busy.app.state.engine
+        gate = busy.app.state.gate
         body = {"sky_code": [0.0] * 16, "sun_code": [0.0] * 45, "sun": None}
-        with engine.admission.slot():  # the only slot is taken, no queue
+        held = gate.slot()
+        busy.portal.call(held.__aenter__)  # the only slot is taken, no queue (on the app's event loop)
+        try:
             r = busy.post("/v1/render", json=body)
             assert r.status_code == 503 and r.headers["retry-after"] == "7"
             assert r.json()["error"] == "overloaded"
@@ -56,6 +58,8 @@ class TestOverload:
             assert r.status_code == 503
             hz = busy.get("/healthz")
             assert hz.status_code == 200 and hz.json()["inference"]["running"] == 1
+        finally:
+            busy.portal.call(held.__aexit__, None, None, None)
         assert busy.post("/v1/render", json=body).status_code == 200
 
 
