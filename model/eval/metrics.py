@@ -22,7 +22,8 @@ Definitions (the reported numbers mean exactly this):
   against the true boolean. ``accuracy`` decides "uncertain" by the soft visibility (lit when >= 0.5: the sun's
   weight in the composed panorama); ``accuracy_strict`` counts it as wrong; ``accuracy_confident`` is over the
   confident verdicts only.
-- Relighting (:func:`render_sphere`): an orthographic S x S view along camera-forward (+y) of a unit sphere;
+- Relighting (:func:`render_sphere`, i.e. :func:`model.lighting.relight_sphere`): an orthographic S x S view
+  along camera-forward (+y) of a unit sphere;
   image right = +x, image up = +z, the viewer at -y. Diffuse: ``rho/pi * sum_w L(w) max(0, n.w) Omega(w)``
   (rho = :data:`DIFFUSE_ALBEDO`). Glossy: a normalised Phong lobe around the mirror direction r of the view
   vector, ``(s+1)/(2 pi) * sum_w L(w) max(0, r.w)^s [n.w > 0] Omega(w)`` (s = :data:`GLOSSY_EXPONENT`, reflectance
@@ -32,14 +33,12 @@ Definitions (the reported numbers mean exactly this):
 
 from __future__ import annotations
 
-import math
-from functools import lru_cache
-
 import torch
 from torch import Tensor
 
 from model.lighting.frame import dir_to_elaz, wrap_azimuth
-from model.lighting.panorama import PANO_H, PANO_W, dir_to_pixel, pano_directions, solid_angle
+from model.lighting.panorama import PANO_H, PANO_W, dir_to_pixel, solid_angle
+from model.lighting.relight import relight_sphere, sphere_normals
 from model.lighting.tonemap import tonemap
 
 __all__ = [
@@ -262,43 +261,6 @@ def mask_iou(pred: Tensor, gt: Tensor, threshold: float = 0.5) -> Tensor:
 
 
 # ---------------------------------------------------------------------------------------------- relighting
-def sphere_normals(size: int = SPHERE_SIZE) -> tuple[Tensor, Tensor]:
-    """Normals of an orthographic view of a unit sphere along +y (the camera's forward).
-
-    Convention:
-        pixel (row i, col j) centre -> u = (j + 0.5)/size * 2 - 1 (right = +x), w = 1 - (i + 0.5)/size * 2
-        (up = +z); inside where u^2 + w^2 < 1; n = (u, -sqrt(1 - u^2 - w^2), w) faces the viewer at -y.
-
-    Returns:
-        (normals (size, size, 3), zero outside the disc; inside (size, size) bool).
-    """
-    c = (torch.arange(size, dtype=torch.float64) + 0.5) / size * 2 - 1
-    w, u = torch.meshgrid(-c, c, indexing="ij")
-    r2 = u * u + w * w
-    inside = r2 < 1.0
-    n = torch.stack([u, -torch.sqrt((1 - r2).clamp_min(0.0)), w], dim=-1) * inside[..., None]
-    return n.float(), inside
-
-
-@lru_cache(maxsize=4)
-def _sphere_weights(kind: str, size: int, exponent: float) -> tuple[Tensor, Tensor]:
-    """(64*128, P) float32 weights mapping a flattened local panorama to the P sphere pixels, and the disc mask."""
-    n, inside = sphere_normals(size)
-    n = n[inside]  # (P, 3)
-    d = pano_directions(PANO_H).reshape(-1, 3)  # (K, 3)
-    om = solid_angle(PANO_H).reshape(-1, 1)
-    ndw = d @ n.T  # (K, P)
-    if kind == "diffuse":
-        Wt = ndw.clamp_min(0.0) * (om / math.pi)
-    elif kind == "glossy":
-        v = torch.tensor([0.0, -1.0, 0.0])
-        r = 2 * (n @ v)[:, None] * n - v  # mirror of the view vector
-        Wt = (d @ r.T).clamp_min(0.0).pow(exponent) * (ndw > 0) * (om * (exponent + 1) / (2 * math.pi))
-    else:
-        raise ValueError(f"sphere kind must be 'diffuse' or 'glossy', got {kind!r}")
-    return Wt.contiguous(), inside
-
-
 def render_sphere(P: Tensor, kind: str = "diffuse", size: int = SPHERE_SIZE,
                   exponent: float = GLOSSY_EXPONENT) -> tuple[Tensor, Tensor]:
     """Render a diffuse (albedo :data:`DIFFUSE_ALBEDO`) or glossy sphere lit by local panoramas.
@@ -311,11 +273,7 @@ def render_sphere(P: Tensor, kind: str = "diffuse", size: int = SPHERE_SIZE,
     """
     if P.shape[-2:] != (PANO_H, PANO_W):
         raise ValueError(f"expected local panoramas (B, 3, {PANO_H}, {PANO_W}), got {tuple(P.shape)}")
-    Wt, inside = _sphere_weights(kind, size, float(exponent))
-    out = P.float().flatten(2) @ Wt.to(P.device)  # (B, 3, K) @ (K, Np)
-    if kind == "diffuse":
-        out = out * DIFFUSE_ALBEDO
-    return out, inside
+    return relight_sphere(P, kind, size, albedo=DIFFUSE_ALBEDO, exponent=exponent)
 
 
 def render_spheres(P: Tensor, size: int = SPHERE_SIZE) -> dict[str, Tensor]:

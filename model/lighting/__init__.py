@@ -11,6 +11,7 @@ from model.lighting.panorama import (
     roll_azimuth,
     solid_angle,
 )
+from model.lighting.relight import relight_sphere, relight_sphere_image, sphere_normals
 from model.lighting.sun import (
     NO_SUN,
     N_CELLS,
@@ -34,4 +35,5 @@ __all__ = [
     "elaz_to_dir", "dir_to_elaz", "wrap_azimuth", "pixel_elaz", "pano_directions", "solid_angle",
     "dir_to_pixel", "roll_azimuth", "cell_to_elaz", "elaz_to_cell", "sun_mask", "cos_mask", "refine_sun",
     "mean_sun_direction", "mirror_sun_probs", "splat_sun", "sun_splat", "splat_sun_subpixel", "tonemap", "inverse_tonemap", "display_tonemap",
+    "relight_sphere", "relight_sphere_image", "sphere_normals",
 ]

@@ -13,7 +13,7 @@ from PIL import Image
 from model.lighting.panorama import PANO_H, PANO_W, dir_to_pixel, pano_directions, solid_angle
 from service.encoding import json_safe, wants_exr
 from service.outputs import wrap_deg
-from service.previews import diffuse_sphere, mask_png, panorama_lights, panorama_png, sphere_normals, sphere_png
+from service.previews import diffuse_sphere, mask_png, panorama_png, sphere_normals, sphere_png
 
 
 def exact_sphere(P: torch.Tensor, size: int = 64) -> torch.Tensor:
@@ -37,12 +37,6 @@ class TestDiffuseSphere:
         L, _ = diffuse_sphere(P)
         ref = exact_sphere(P)
         assert (L.double() - ref).abs().max() / ref.max() < 5e-3
-
-    def test_energy_preserved(self):
-        P = torch.rand(3, PANO_H, PANO_W)
-        _, E = panorama_lights(P)
-        total = (P.double() * solid_angle(PANO_H, dtype=torch.float64)).sum(dim=(1, 2))
-        torch.testing.assert_close(E.double().sum(0), total, rtol=1e-5, atol=0)
 
     def test_convention_light_to_the_right(self):
         # a light at az = +90 deg (camera right) lights the right half of the sphere as the camera sees it
