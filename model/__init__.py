@@ -1,6 +1,9 @@
 """urbanlight's model package: the disentangled lighting estimator, its decoders, geometry, data and training.
 
-Public surface: :class:`LightingModel` (the facade, SPEC §6), configs and presets, errors.
+Public surface (what the service and users import, from ``model`` itself): :class:`LightingModel` (the facade,
+SPEC §6), its quality modes (:class:`QualityMode`, :data:`MODES`, :class:`ModeRunner`: a mode over a model), the
+facade's result types, configs and presets, errors; besides these the packages ``model.lighting``, ``model.exr``,
+``model.imaging``, ``model.errors``, ``model.config`` and ``model.redact``.
 """
 
 from __future__ import annotations
@@ -9,18 +12,24 @@ from model.errors import CheckpointError, InputError, ShapeError, UrbanLightErro
 
 __version__ = "0.1.0"
 
-__all__ = ["LightingModel", "get_config", "PRESETS", "UrbanLightError", "InputError", "ShapeError",
-           "CheckpointError", "__version__"]
+_LAZY = {
+    "LightingModel": "model.facade", "ImageFeatures": "model.facade", "GlobalLighting": "model.facade",
+    "LocalLighting": "model.facade", "DomeParts": "model.facade", "DEFAULT_WEIGHTS": "model.facade",
+    "SUN_IRRADIANCE_MAX": "model.facade",
+    "QualityMode": "model.modes", "MODES": "model.modes", "DEFAULT_MODE": "model.modes", "ModeRunner": "model.modes",
+    "sh_addon_path": "model.addons", "choose_precision": "model.runtime",
+    "get_config": "model.config", "PRESETS": "model.config",
+}
+"""Public names and the module that defines each; imported on first use (importing model.lighting, e.g. from the
+data generator, must not build networks)."""
+
+__all__ = [*_LAZY, "UrbanLightError", "InputError", "ShapeError", "CheckpointError", "__version__"]
 
 
 def __getattr__(name: str):
-    # Lazy: importing model.lighting (e.g. from the data generator) must not build networks.
-    if name == "LightingModel":
-        from model.facade import LightingModel
+    mod = _LAZY.get(name)
+    if mod is None:
+        raise AttributeError(f"module 'model' has no attribute {name!r}")
+    import importlib
 
-        return LightingModel
-    if name in ("get_config", "PRESETS"):
-        from model import config
-
-        return getattr(config, name)
-    raise AttributeError(f"module 'model' has no attribute {name!r}")
+    return getattr(importlib.import_module(mod), name)

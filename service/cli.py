@@ -595,7 +595,7 @@ def cmd_serve(a: argparse.Namespace) -> int:
         over["preset"] = a.preset
     settings = Settings(**over)
     if not settings.random_weights:
-        from model.facade import DEFAULT_WEIGHTS
+        from model import DEFAULT_WEIGHTS
 
         w = settings.weights or DEFAULT_WEIGHTS
         if not Path(w).is_file():

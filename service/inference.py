@@ -19,13 +19,9 @@ from pathlib import Path
 
 import torch
 
-from model import LightingModel
-from model.addons import sh_addon_path
+from model import MODES, ImageFeatures, LightingModel, ModeRunner, QualityMode, choose_precision, sh_addon_path
 from model.errors import CheckpointError, InputError
-from model.facade import ImageFeatures
 from model.imaging import FittedImage, decode_fitted
-from model.modes import MODES, ModeRunner, QualityMode
-from model.runtime import choose_precision
 from service.encoding import excerpt
 from service.settings import Settings
 
@@ -177,7 +173,7 @@ def load_models(settings: Settings) -> Qualities:
 class Engine:
     """What the pipeline uses: models by quality mode and the feature cache."""
 
-    def __init__(self, settings: Settings, models: Qualities | dict[str, LightingModel]):
+    def __init__(self, settings: Settings, models: Qualities):
         if not models:
             raise ValueError("no models")
         self.settings = settings

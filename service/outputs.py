@@ -7,9 +7,8 @@ import math
 import torch
 from torch import Tensor
 
-from model import LightingModel
+from model import DomeParts, ModeRunner
 from model.errors import InputError
-from model.facade import DomeParts
 from model.imaging import NET_H, NET_W, FittedImage
 from model.lighting.sh import dir_to_threejs, project_sh, sh_to_threejs
 from service.encoding import b64, exr_of, floats
@@ -83,7 +82,7 @@ def check_response_size(n: int, outputs: set[str], half: bool, limit: int, what:
             "previews are the large ones), or for encoding exr-half")
 
 
-def identity(m: LightingModel, quality: str) -> ModelIdentity:
+def identity(m: ModeRunner, quality: str) -> ModelIdentity:
     i = m.identity
     return ModelIdentity(name=str(i["name"]), preset=str(i["preset"]), version=str(i["version"]), sha256=i["sha256"],
                          random_weights=bool(i.get("random_weights", False)), quality=quality,
@@ -149,15 +148,15 @@ def repeat_dome(dome: DomeParts, n: int) -> DomeParts:
     return DomeParts(P_sky=rep(dome.P_sky), P_sun=rep(dome.P_sun), M_sun=rep(dome.M_sun), P_global=rep(dome.P_global))
 
 
-def pixel_panoramas(m, loc, g, has_sun: bool, dome: DomeParts) -> Tensor:
+def pixel_panoramas(m: ModeRunner, loc, g, has_sun: bool, dome: DomeParts) -> Tensor:
     """The local panoramas (N, 3, 64, 128) of one image's pixels: from the SH add-on head's coefficients when the
     mode computed them (``loc.sh_log``), else through the renderer (:func:`render_panoramas`)."""
-    if getattr(loc, "sh_log", None) is not None and hasattr(m, "local_panoramas"):
+    if loc.sh_log is not None:
         return m.local_panoramas(loc, g, dome)
     return render_panoramas(m, loc.z_local[0], g.z_sky, g.z_sun, g.sun_dir, has_sun, loc.sun_weight[0], dome)
 
 
-def render_panoramas(m: LightingModel, z_local: Tensor, z_sky: Tensor, z_sun: Tensor, sun_dir: Tensor | None,
+def render_panoramas(m: ModeRunner, z_local: Tensor, z_sky: Tensor, z_sun: Tensor, sun_dir: Tensor | None,
                      has_sun: bool, sun_on: Tensor, dome: DomeParts) -> Tensor:
     """Local panoramas of one image's pixels, in chunks.
 

@@ -16,7 +16,7 @@ from typing import Annotated, Literal
 from pydantic import BaseModel, BeforeValidator, ConfigDict, Field, WithJsonSchema
 
 from model.config import Z_LOCAL, Z_SKY, Z_SUN
-from model.facade import SUN_IRRADIANCE_MAX
+from model import SUN_IRRADIANCE_MAX
 from service.encoding import excerpt
 
 __all__ = [

@@ -38,8 +38,7 @@ def model_card(engine: EngineDep, m: ModelDep) -> ModelCardResponse:
     card["meta"] = redact_meta(card.get("meta") or {}, this_machine=True)
     out = ModelCardResponse(
         model=identity(m, engine.default_quality), qualities=list(engine.models),
-        modes=([QualityModeInfo(**engine.models.describe(q)) for q in engine.models]
-               if hasattr(engine.models, "describe") else []),
+        modes=[QualityModeInfo(**engine.models.describe(q)) for q in engine.models],
         parameters=sum(p.numel() for p in m.parameters()), card=json_safe(card),
         limits=limits_of(s))
     return ModelCardResponse.model_validate(redact_meta(out.model_dump(), this_machine=True, top=False))
