@@ -11,12 +11,14 @@ import numpy as np
 import torch
 from PIL import Image, ImageOps, UnidentifiedImageError
 
+from model.config import IMAGE_H as NET_H
+from model.config import IMAGE_W as NET_W
 from model.errors import InputError
 
 __all__ = ["NET_W", "NET_H", "MAX_IMAGE_PIXELS", "MAX_ASPECT_RATIO", "IMAGE_FORMATS", "FittedImage", "decode_image",
            "fit_image", "decode_fitted", "load_image_tensor"]
 
-NET_W, NET_H = 320, 240
+# NET_W x NET_H = 320 x 240: the network's input grid, model.config's IMAGE_W x IMAGE_H.
 MAX_IMAGE_PIXELS = 40_000_000
 """Uploads with more pixels than this are refused (decompression-bomb guard)."""
 MAX_ASPECT_RATIO = 32.0

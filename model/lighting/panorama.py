@@ -7,17 +7,14 @@ import math
 import torch
 from torch import Tensor
 
+from model.config import DOME_H, PANO_H, PANO_W
 from model.lighting.frame import dir_to_elaz, elaz_to_dir
 
 __all__ = ["PANO_W", "PANO_H", "DOME_H", "pixel_elaz", "pano_directions", "solid_angle", "dir_to_pixel",
            "roll_azimuth"]
 
-PANO_W = 128
-"""Width of every panorama (columns span 360 degrees of azimuth)."""
-PANO_H = 64
-"""Height of the local (full-sphere) panorama."""
-DOME_H = 32
-"""Height of the sky dome: rows 0..31 of the local grid."""
+# PANO_W (128 columns over 360 degrees of azimuth), PANO_H (64 rows, the full sphere) and DOME_H (32: rows 0..31,
+# the sky dome) are defined once, in model.config.
 
 
 def _check_height(height: int) -> None:

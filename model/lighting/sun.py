@@ -7,6 +7,9 @@ import math
 import torch
 from torch import Tensor
 
+from model.config import N_SUN_CELLS as N_CELLS
+from model.config import N_SUN_CLASSES as N_CLASSES
+from model.config import NO_SUN, SUN_COLS, SUN_ROWS
 from model.lighting.frame import dir_to_elaz, elaz_to_dir
 from model.lighting.panorama import DOME_H, PANO_H, PANO_W, dir_to_pixel, pano_directions, solid_angle
 from model.lighting.tonemap import inverse_tonemap
@@ -18,14 +21,9 @@ __all__ = ["SUN_ROWS", "SUN_COLS", "N_CELLS", "NO_SUN", "N_CLASSES", "cell_to_el
            "sun_patch_target", "SPLAT_ROWS", "sun_splat_weights", "sun_splat", "splat_sun_subpixel", "sun_centroid",
            "sun_energy_of", "sun_rgb_irradiance"]
 
-SUN_ROWS = 8
-"""Elevation bands of the coarse grid (band 0 at the zenith), 11.25 degrees each."""
-SUN_COLS = 32
-"""Azimuth bands of the coarse grid, 11.25 degrees each, band 0 starting at az = -180 deg."""
-N_CELLS = SUN_ROWS * SUN_COLS
-NO_SUN = N_CELLS
-"""Class index of 'no sun' (overcast, sun hidden or below the horizon)."""
-N_CLASSES = N_CELLS + 1
+# The coarse grid (model.config, defined once): SUN_ROWS = 8 elevation bands (band 0 at the zenith) and SUN_COLS = 32
+# azimuth bands (band 0 starting at az = -180 deg), 11.25 degrees each; N_CELLS = 256 cells, class NO_SUN = 256
+# for 'no sun' (overcast, sun hidden or below the horizon), N_CLASSES = 257.
 _CELL = math.pi / 16  # 11.25 degrees
 
 
