@@ -3,11 +3,11 @@
 Run the fast subset with ``URBANLIGHT_TEST_CPU_LOG=LOG`` (tests/conftest.py appends each test's wall and CPU
 seconds), then::
 
-    python tests/select_slow.py LOG [LOG ...] --budget 135 > tests/slow_tests.txt
+    python tests/select_slow.py LOG [LOG ...] --budget 80 > tests/slow_tests.txt
 
 The precision tests stay in the fast subset (``--keep``); a line naming a file marks all its tests.
 
-The heaviest tests are listed until the rest costs at most ``--budget`` CPU seconds (135 CPU s: under 90 s on an
+The heaviest tests are listed until the rest costs at most ``--budget`` CPU seconds (80 CPU s: under 90 s on an
 idle 2-core machine even with little parallelism). CPU seconds, not wall time, because the project's machines are
 shared: wall time there says more about the other jobs than about the test. tests/conftest.py marks every listed
 test ``slow``; the whole suite (``.ci/run``) still runs them.
@@ -44,7 +44,7 @@ def select(rows: list[dict], budget: float, keep: tuple[str, ...] = KEEP,
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("logs", nargs="+")
-    p.add_argument("--budget", type=float, default=135.0, help="CPU seconds the fast subset may cost")
+    p.add_argument("--budget", type=float, default=80.0, help="CPU seconds the fast subset may cost")
     p.add_argument("--keep", action="append", default=list(KEEP), help="node-id prefix kept in the fast subset")
     a = p.parse_args(argv)
     rows = {}
