@@ -1,7 +1,7 @@
 """Scene seeds reserved for evaluation, shared by the data generator, training and evaluation (no torch import).
 
 Held-out (SPEC §4) and validation scenes are rendered into their own directories; training packs leave them out
-(:func:`model.train.data.pack`) and ``python -m model.synth generate`` skips them when it writes a training set.
+(:func:`model.data.samples.pack`) and ``python -m model.synth generate`` skips them when it writes a training set.
 """
 
 from __future__ import annotations

@@ -28,7 +28,7 @@ from model.eval import metrics as M  # noqa: E402
 from model.eval.run import Scorer, _VIS_CODE, collate, load_sample, resolve_model  # noqa: E402
 from model.lighting.compose import pad_dome, weigh_sun  # noqa: E402
 from model.lighting.sun import scale_sun_irradiance, sun_energy_of, sun_mask, sun_radiance  # noqa: E402
-from model.train.data import list_samples  # noqa: E402
+from model.data.samples import list_samples  # noqa: E402
 
 
 @torch.no_grad()

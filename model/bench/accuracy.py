@@ -10,7 +10,7 @@ from torch import Tensor
 
 from model.eval import metrics as M
 from model.eval.run import Scorer, collate, load_sample
-from model.train.data import list_samples
+from model.data.samples import list_samples
 
 __all__ = ["predict_runner", "evaluate_runner", "headline", "drift", "HEADLINE"]
 

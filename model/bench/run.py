@@ -456,7 +456,7 @@ def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else argv
     a = build_parser().parse_args(argv)
     a.argv = list(argv)
-    from model.train.paths import data_dir, home
+    from model.data.paths import data_dir, home
 
     if a.data is None and data_dir("heldout").is_dir():
         a.data = data_dir("heldout")

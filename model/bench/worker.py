@@ -62,7 +62,7 @@ def _images(data: str | None, n: int = 8) -> list[torch.Tensor]:
     out = []
     if data:
         from model.eval.run import load_sample
-        from model.train.data import list_samples
+        from model.data.samples import list_samples
 
         out = [load_sample(d)["image"][None] for d in list_samples(Path(data))[:n]]
     g = torch.Generator().manual_seed(0)

@@ -86,7 +86,7 @@ def load_domes(path: Path, limit: int | None = None) -> dict[str, Tensor]:
             n += k
     else:
         from model.exr import read_exr
-        from model.train.data import list_samples, read_meta, sun_dir_from_meta
+        from model.data.samples import list_samples, read_meta, sun_dir_from_meta
 
         for d in list_samples(path) if path.is_dir() else []:
             if limit is not None and n >= limit:
@@ -289,8 +289,8 @@ def evaluate_local(model, data: Path, limit: int | None = None, sky_clip: float 
     from model.eval.run import load_sample
     from model.lighting.compose import compose_local_sun
     from model.lighting.sun import cos_mask
-    from model.train.data import list_samples
-    from model.train.stages import clip_local
+    from model.data.samples import list_samples
+    from model.lighting.tonemap import clip_local
 
     st = model.meta.get("stages", {})
     sky_clip = sky_clip or float(st.get("stage1", {}).get("config", {}).get("sky_clip", 50.0))

@@ -25,8 +25,8 @@ from torch import Tensor
 
 from model.exr import read_exr
 from model.lighting.panorama import DOME_H, PANO_H, PANO_W, pano_directions
-from model.train.data import list_samples, read_meta
-from model.train.paths import home
+from model.data.samples import list_samples, read_meta
+from model.data.paths import home
 
 __all__ = ["BASELINE_FORMAT", "MeanLighting", "load_mean_lighting", "mean_lighting"]
 

@@ -3,7 +3,7 @@
 Reads any directory in the sample layout of SPEC §3, needing only the required files (``image.png``, ``meta.json``
 with ``sunny``, ``sun``, ``pixels``, ``pixel_sun_visible``; ``sky.exr``; ``local_{i}.exr``); ``visibility.png`` and
 ``local_{i}_mask.png`` add the visibility-map and silhouette scores where present. Runs the model (and, with
-``--camera-shift``, the model again on photos passed through :func:`model.train.augment.camera_shift` with a fixed
+``--camera-shift``, the model again on photos passed through :func:`model.data.augment.camera_shift` with a fixed
 seed per sample) and the mean-lighting baseline through the same metrics (:mod:`model.eval.metrics`), prints a
 table and writes the JSON. This module alone writes that JSON (STYLE §9).
 
@@ -35,9 +35,9 @@ from model.facade import LightingModel
 from model.imaging import NET_H, NET_W, load_image_tensor
 from model.provenance import scene_ranges, training_overlap
 from model.splits import HELDOUT_SCENES
-from model.train.augment import camera_shift
-from model.train.data import list_samples, read_meta, sun_dir_from_meta
-from model.train.paths import data_dir, home
+from model.data.augment import camera_shift
+from model.data.samples import list_samples, read_meta, sun_dir_from_meta
+from model.data.paths import data_dir, home
 
 __all__ = [
     "CAMERA_SHIFT_SEED",

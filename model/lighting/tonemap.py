@@ -8,7 +8,7 @@ import torch
 from torch import Tensor
 
 __all__ = ["MU", "T_MAX", "H_MAX", "tonemap", "inverse_tonemap", "display_tonemap", "srgb_encode",
-           "srgb_decode", "radiometric_distortion", "sample_distortion"]
+           "srgb_decode", "radiometric_distortion", "sample_distortion", "clip_local"]
 
 MU = 16.0
 """mu of the log mapping."""
@@ -99,3 +99,9 @@ def radiometric_distortion(H: Tensor, params: dict[str, Tensor]) -> Tensor:
     wb = params["wb"].to(H).view(shape)
     g = params["gamma"].to(H).view(B, *([1] * (H.dim() - 1)))
     return (H.clamp_min(0.0) * e * wb).pow(1.0 / g)
+
+
+def clip_local(L: Tensor, S: Tensor, clip: float) -> Tensor:
+    """Local panorama with its local-content pixels (S = 1) clipped to ``clip``; visible sky keeps full HDR (the
+    label space of the local autoencoder's losses)."""
+    return L * (1 - S) + L.clamp_max(clip) * S

@@ -47,7 +47,7 @@ def collect(m: LightingModel, data_dirs: list[Path], camera_shift: bool = False,
     Returns a dict of ``logit`` (P, 1, 240, 320) float16, ``p_sun`` (P,), ``has_sun`` (P,) bool, ``xy`` (P, N, 2),
     ``pixel_vis`` (P, N) bool, ``valid`` (P, N) bool, ``vis`` (P, 240, 320) (-1 where a photo has no map)."""
     from model.eval.run import camera_shifted, collate, load_sample
-    from model.train.data import list_samples
+    from model.data.samples import list_samples
 
     dirs = [d for root in data_dirs for d in list_samples(Path(root))][:limit]
     if not dirs:

@@ -37,9 +37,9 @@ from model.redact import redact_meta
 from model.runtime import cpu_info
 from model.train import stages as S
 from model.train.config import stage_config, to_dict
-from model.train.data import DomeSource, pack
+from model.data.samples import DomeSource, pack
 from model.train.loop import dist_setup, is_main, train_loop
-from model.train.paths import runs_dir
+from model.data.paths import runs_dir
 
 __all__ = ["main"]
 

@@ -33,9 +33,9 @@ from model.lighting.tonemap import tonemap
 from model.nets.estimator_net import gather_patches
 from model.nets.sh_head import LOCAL_CLIP, SH_ORDER, SKY_CLIP, SHHead
 from model.redact import redact_meta
-from model.train.data import PackedDataset, pack
-from model.train.paths import home
-from model.train.stages import clip_local
+from model.data.samples import PackedDataset, pack
+from model.data.paths import home
+from model.lighting.tonemap import clip_local
 
 __all__ = ["SHHeadConfig", "sh_targets", "extract_sh_data", "train_sh_head", "main"]
 

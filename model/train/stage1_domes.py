@@ -44,10 +44,10 @@ from model.lighting.panorama import PANO_W, roll_azimuth
 from model.nets import build_info_encoders
 from model.runtime import cpu_info
 from model.train import stages as S
-from model.train.augment import rotate_dir_z
+from model.data.augment import rotate_dir_z
 from model.train.config import Stage1Config, to_dict
-from model.train.data import DomeSource
-from model.train.paths import runs_dir
+from model.data.samples import DomeSource
+from model.data.paths import runs_dir
 
 __all__ = ["STAGE", "Stage1PlateauConfig", "main", "rotated_batch", "stop_rule", "train_stage1"]
 

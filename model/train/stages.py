@@ -18,18 +18,13 @@ from model.facade import LightingModel
 from model.lighting.panorama import PANO_W, roll_azimuth
 from model.lighting.sun import (N_CELLS, NO_SUN, cell_directions, cos_mask, mean_sun_direction, sun_class,
                                sun_mask, sun_patch_target, sun_radiance)
-from model.lighting.tonemap import inverse_tonemap, tonemap
-from model.train.augment import TRAIN_JPEG_QUALITY, camera_shift, maybe_distort, rotate_dir_z
+from model.lighting.tonemap import clip_local, inverse_tonemap, tonemap
+from model.data.augment import TRAIN_JPEG_QUALITY, camera_shift, maybe_distort, rotate_dir_z
 from model.train.config import Stage1Config, Stage2Config, Stage3Config, Stage3GlobalConfig
-from model.train.data import PackedDataset
+from model.data.samples import PackedDataset
 from model.train.losses import code_l2, log_energy_loss, masked_l1, masked_l2, sun_energy, sun_position_ce
 
-__all__ = ["Stage1", "Stage1SunDecoder", "measured_energy_loss", "stage1d_batch", "Stage2", "Stage3", "Stage3Global", "Stage3Vis", "stage3g_batch", "stage3v_batch", "Stage3Irradiance", "stage3i_batch", "sun_irradiance_targets", "soft_sun_targets", "expected_direction_loss", "extract_global_codes", "extract_local_codes", "clip_local"]
-
-
-def clip_local(L: Tensor, S: Tensor, clip: float) -> Tensor:
-    """Local panorama with its local-content pixels (S = 1) clipped to ``clip``; visible sky keeps full HDR."""
-    return L * (1 - S) + L.clamp_max(clip) * S
+__all__ = ["Stage1", "Stage1SunDecoder", "measured_energy_loss", "stage1d_batch", "Stage2", "Stage3", "Stage3Global", "Stage3Vis", "stage3g_batch", "stage3v_batch", "Stage3Irradiance", "stage3i_batch", "sun_irradiance_targets", "soft_sun_targets", "expected_direction_loss", "extract_global_codes", "extract_local_codes"]
 
 
 class Stage1(nn.Module):

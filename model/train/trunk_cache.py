@@ -4,7 +4,7 @@ With ``freeze_backbone`` the EfficientNet-Lite0 trunk never changes during stage
 a forward pass that only the global heads (sky code, sun code, sun position) need. This module runs the trunk
 once per (photo, variant) and stores its three feature maps as float16 in one memory-mapped array under the
 packed dataset's cache directory. A *variant* is the clean photo or a camera-pipeline perturbation of it
-(:func:`model.train.augment.camera_shift` with a per-(sample, variant) seed), each optionally mirrored left-right.
+(:func:`model.data.augment.camera_shift` with a per-(sample, variant) seed), each optionally mirrored left-right.
 
 Mirroring is a free, exact augmentation of the global lighting: a photo flipped about its vertical centre line
 sees the world mirrored through the camera's x = 0 plane, so every direction's azimuth changes sign (SPEC §2.1:
@@ -32,8 +32,8 @@ from torch import Tensor
 from model.facade import LightingModel
 from model.lighting.tonemap import tonemap
 from model.nets.effnet import FEATURE_CHANNELS
-from model.train.augment import TRAIN_JPEG_QUALITY, camera_shift
-from model.train.data import PackedDataset
+from model.data.augment import TRAIN_JPEG_QUALITY, camera_shift
+from model.data.samples import PackedDataset
 
 __all__ = ["Variant", "default_variants", "TrunkCache", "FusedCache", "build_trunk_cache", "build_fused_cache",
            "mirror_dir", "mirror_dome"]

@@ -12,7 +12,7 @@ from PIL import Image
 
 from model.eval.baselines import mean_lighting
 from model.eval.run import Scorer, collate, load_sample, main, resolve_model
-from model.train.data import list_samples
+from model.data.samples import list_samples
 from tests.train.fake_data import make_fake_dataset
 
 PREDICTORS = ("model", "model_camera_shift", "baseline")

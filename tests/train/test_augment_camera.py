@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import torch
 
-from model.train.augment import TRAIN_JPEG_QUALITY, camera_shift, jpeg, unseen_camera
+from model.data.augment import TRAIN_JPEG_QUALITY, camera_shift, jpeg, unseen_camera
 
 
 def _photos(seed=0, B=3):

@@ -9,7 +9,7 @@ import pytest
 from PIL import Image
 
 from model.exr import write_exr, write_mask_png
-from model.train.data import pack
+from model.data.samples import pack
 
 
 def _photo_sample(root, name, sunny, seed):

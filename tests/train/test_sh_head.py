@@ -10,7 +10,7 @@ from model.addons import load_sh_head, save_sh_head
 from model.errors import CheckpointError
 from model.modes import MODES, ModeRunner
 from model.nets.sh_head import SHHead
-from model.train.data import pack
+from model.data.samples import pack
 from model.train.sh_head import SHHeadConfig, extract_sh_data, main, sh_targets, train_sh_head
 from tests.train.fake_data import make_fake_dataset
 

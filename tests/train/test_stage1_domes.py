@@ -11,7 +11,7 @@ import torch
 from model.facade import LightingModel
 from model.lighting.panorama import roll_azimuth
 from model.lighting.sun import sun_mask
-from model.train.data import DomeSource
+from model.data.samples import DomeSource
 from model.train.stage1_domes import STAGE, Stage1PlateauConfig, main, rotated_batch, stop_rule
 
 

@@ -16,7 +16,7 @@ from model.lighting.tonemap import tonemap
 from model.train import stages as S
 from model.train.cli import main as train_main
 from model.train.config import stage_config
-from model.train.data import DomeSource, pack
+from model.data.samples import DomeSource, pack
 from tests.train.fake_data import make_fake_dataset
 
 

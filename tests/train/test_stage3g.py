@@ -17,7 +17,7 @@ from model.lighting.frame import elaz_to_dir
 from model.lighting.panorama import dir_to_pixel
 from model.lighting.sun import NO_SUN, sun_class
 from model.train.cli import main as train_main
-from model.train.data import pack
+from model.data.samples import pack
 from model.train.stages import soft_sun_targets
 from model.train.trunk_cache import (Variant, _variant_images, build_fused_cache, build_trunk_cache, mirror_dir,
                                      mirror_dome)
@@ -203,7 +203,7 @@ def test_trunk_cache_matches_live_trunk(fake, tmp_path):
 @pytest.mark.slow
 def test_trunk_cache_grown_dataset_reuses_its_prefix(fake, tmp_path):
     """A dataset that grew computes only its new samples; the copied rows equal a fresh build's."""
-    from model.train.data import PackedDataset
+    from model.data.samples import PackedDataset
 
     m = LightingModel.build("tiny", estimator={"backbone": "effnet_lite0"})
     full = pack(fake, cache=tmp_path / "c", progress=False)
@@ -241,7 +241,7 @@ def test_trunk_cache_reuses_samples_wherever_they_sit(fake, tmp_path, monkeypatc
     """New samples that sort between old ones (a render filling a gap of scene seeds) do not make the whole cache
     recompute: every shared sample's row is copied by name, only the new one is computed, and an interrupted fill
     resumes from the rows it finished."""
-    from model.train.data import PackedDataset
+    from model.data.samples import PackedDataset
     from model.train import trunk_cache as tc
 
     m = LightingModel.build("tiny", estimator={"backbone": "effnet_lite0"})

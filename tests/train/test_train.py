@@ -15,7 +15,7 @@ import torch
 from model import LightingModel
 from model.train.cli import main as train_main
 from model.train.config import stage_config
-from model.train.data import pack
+from model.data.samples import pack
 from tests.train.fake_data import make_fake_dataset
 
 ROOT = Path(__file__).resolve().parents[2]
