@@ -86,7 +86,8 @@ def measured_energy_loss(H_hat: Tensor, H: Tensor, sun_dir: Tensor, sunny: Tenso
 class Stage1SunDecoder(nn.Module):
     """Stage 1d: D_sun refitted with the sun energy measured as the evaluation measures it; E_sky, E_sun, D_sky frozen.
 
-    The decoded dome is composed as at inference (P_sky (1 - M_sun) + P_sun), the sun's energy taken from it with
+    The decoded dome is composed as stage 1 composes it (P_sky (1 - M_sun) + P_sun, D_sun's patch drawn; inference
+    draws a sub-pixel splat of the patch's energy instead), the sun's energy taken from it with
     :func:`model.eval.metrics.sun_energy` (the 9x9 window's excess over the median of the ring outside it, times the
     solid angle) at the true sun, and compared in log ratio per channel with the same estimator on the true dome.
     Stage 1's L1 terms keep the patch's shape and D_sun's output outside the mask at zero.

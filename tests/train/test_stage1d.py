@@ -66,9 +66,12 @@ class TestStage1SunDecoder:
         after = m.state_dict()
         changed = {k.split(".")[0] for k in after if not torch.equal(after[k], before[k])}
         assert changed == {"sun_decoder"}  # encoders, sky decoder, estimator untouched
-        # the logged median is the evaluation's estimator on the composed dome
+        # the logged median is the evaluation's estimator on stage 1's composition of the decoded dome
         with torch.no_grad():
-            dome = m.decode_dome(m.sky_encoder(tonemap(H.clamp_max(50.0))), m.sun_encoder(tonemap(H)), d).P_global
+            M_ = S.sun_mask(d, present=s)
+            P_sky = S.inverse_tonemap(m.sky_decoder(m.sky_encoder(tonemap(H.clamp_max(50.0)))))
+            u = m.sun_decoder(m.sun_encoder(tonemap(H)), M_)
+            dome = P_sky * (1 - M_) + S.sun_radiance(u, d, m.cfg.global_ae.sun_solid_angle_norm)
             lr = M.sun_energy_log_ratio(M.sun_energy(dome, d), M.sun_energy(H, d))
             assert float(mod(H, d, s)["abs_log_ratio_median"]) == pytest.approx(float(lr.abs().median()), rel=1e-3, abs=1e-4)
 
