@@ -38,7 +38,7 @@ from model.runtime import cpu_info
 from model.train import stages as S
 from model.train.config import stage_config, to_dict
 from model.data.samples import DomeSource, pack
-from model.train.loop import dist_setup, is_main, train_loop
+from model.train.loop import dist_setup, dist_teardown, is_main, train_loop
 from model.data.paths import runs_dir
 
 __all__ = ["main"]
@@ -487,6 +487,13 @@ def main(argv: list[str] | None = None) -> int:
     if args.threads:
         torch.set_num_threads(args.threads)
     dist_setup(args.device)
+    try:
+        return _run_stages(args, run)
+    finally:
+        dist_teardown()
+
+
+def _run_stages(args, run: Path) -> int:
     m = _load_run_model(run, args.preset, args.seed or 0, args.backbone, args.start_from)
     if is_main():
         run.mkdir(parents=True, exist_ok=True)  # a run given as a path: code caches are written before any stage

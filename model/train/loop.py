@@ -29,7 +29,7 @@ from torch import nn
 
 from model.runtime import PRECISION_ENV, autocast, choose_precision, probe_training
 
-__all__ = ["dist_setup", "is_main", "train_loop", "plot_losses"]
+__all__ = ["dist_setup", "dist_teardown", "is_main", "train_loop", "plot_losses"]
 
 
 def dist_setup(device: str) -> tuple[int, int]:
@@ -41,6 +41,13 @@ def dist_setup(device: str) -> tuple[int, int]:
     if dist.is_initialized():
         return dist.get_rank(), dist.get_world_size()
     return 0, 1
+
+
+def dist_teardown() -> None:
+    """Wait for every rank, then close the process group (a rank exiting with gloo's threads alive can abort)."""
+    if dist.is_initialized():
+        dist.barrier()
+        dist.destroy_process_group()
 
 
 def is_main() -> bool:
