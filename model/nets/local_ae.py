@@ -23,6 +23,15 @@ __all__ = ["LocalEncoder", "LocalRenderer", "SilhouetteDecoder", "SphereLocalRen
            "appearance_renderer", "silhouette_decoder"]
 
 
+
+def _check_app_inputs(z_local: Tensor, z_sky: Tensor, z_sun: Tensor, M_cos: Tensor) -> None:
+    """Shapes of R_app's inputs (both variants): (B, 64), (B, 16), (B, 45), (B, 1, 64, 128)."""
+    check_shape(z_local, ["B", Z_LOCAL], "z_local")
+    b = z_local.shape[0]
+    check_shape(z_sky, [b, Z_SKY], "z_sky")
+    check_shape(z_sun, [b, Z_SUN], "z_sun")
+    check_shape(M_cos, [b, 1, PANO_H, PANO_W], "M_cos")
+
 class LocalEncoder(CodeEncoder):
     """E_local: local panorama (B, 3, 64, 128) log space → z_local (B, 64) (notes §2.2).
 
@@ -109,11 +118,7 @@ class LocalRenderer(nn.Module):
         ]))
 
     def forward(self, z_local: Tensor, z_sky: Tensor, z_sun: Tensor, M_cos: Tensor) -> Tensor:
-        check_shape(z_local, ["B", Z_LOCAL], "z_local")
-        b = z_local.shape[0]
-        check_shape(z_sky, [b, Z_SKY], "z_sky")
-        check_shape(z_sun, [b, Z_SUN], "z_sun")
-        check_shape(M_cos, [b, 1, PANO_H, PANO_W], "M_cos")
+        _check_app_inputs(z_local, z_sky, z_sun, M_cos)
         x = self.content(self.fc(torch.cat([z_local, z_sky], dim=1)).view(-1, *self.seed_shape))
         x = torch.cat([x, tile_code(z_sun, PANO_H, PANO_W), M_cos.to(x.dtype)], dim=1)
         return self.shading(x)
@@ -201,11 +206,7 @@ class SphereLocalRenderer(nn.Module):
         kaiming_init_(self)
 
     def forward(self, z_local: Tensor, z_sky: Tensor, z_sun: Tensor, M_cos: Tensor) -> Tensor:
-        check_shape(z_local, ["B", Z_LOCAL], "z_local")
-        b = z_local.shape[0]
-        check_shape(z_sky, [b, Z_SKY], "z_sky")
-        check_shape(z_sun, [b, Z_SUN], "z_sun")
-        check_shape(M_cos, [b, 1, PANO_H, PANO_W], "M_cos")
+        _check_app_inputs(z_local, z_sky, z_sun, M_cos)
         zc = torch.cat([z_local, z_sky], dim=1)
         x = self.content(self.fc(zc).view(-1, *self.seed_shape), zc)
         x = torch.cat([x, M_cos.to(x.dtype)], dim=1)
