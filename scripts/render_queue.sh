@@ -1,8 +1,9 @@
 #!/usr/bin/env bash
 # Render the clean data sets in order, resumably (each `generate` skips finished samples), into $URBANLIGHT_HOME/data.
 #   nohup nice -n 5 bash scripts/render_queue.sh > "$URBANLIGHT_HOME/logs/render_queue.log" 2>&1 &
-# Evaluation sets first (val_ood, heldout_v2, test_ood, val_v4), then training data in alternating chunks of
-# photo-only samples (one lighting per scene) and full samples (two lightings per scene, for the pair losses).
+# Evaluation sets first (val_ood, heldout_v2, test_ood), the first training chunks, the in-domain validation set
+# val_v4, then training data in alternating chunks of photo-only samples (one lighting per scene) and full samples
+# (two lightings per scene, for the pair losses).
 # DRY_RUN=1 prints the commands instead of running them.
 set -uo pipefail
 cd "$(dirname "$0")/.."
@@ -19,8 +20,8 @@ run() {  # out seeds lightings [flags...]
 run val_ood 2000000:2000300 1
 run heldout_v2 1000000:1000500 1
 run test_ood 2000300:2000600 1
-run val_v4 1576:1826 1
 for i in $(seq 0 19); do
   run train_photo_v4 $((100000 + 2000 * i)):$((102000 + 2000 * i)) 1 --photo-only
   run train_full_v4 $((250 * i)):$((250 * i + 250)) 2
+  if [ "$i" = 0 ]; then run val_v4 1576:1826 1; fi
 done
