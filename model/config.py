@@ -298,10 +298,17 @@ PRESETS["small-v2"] = UrbanLightConfig(
     local_ae=LocalAEConfig(width=0.25, decoder="sphere"),
     estimator=EstimatorNetConfig(width=0.25, backbone="effnet_lite0", sun_head="compact", sun_irradiance_head=True),
 )
-"""Named presets. ``paper`` = the published widths (speed reference only, SPEC §5). ``small-v2``: the shipped
-``urbanlight-small`` architecture (width 0.25; the estimator with the effnet_lite0 trunk, the compact sun head and
-the sun-irradiance head; the solid-angle-normalised sun) with the "sphere" decoders of groups 1 and 2, whose
-departure from the supplement's layer lists is :data:`SPHERE_DECODER_NOTES`."""
+PRESETS["urbanlight-small"] = UrbanLightConfig(
+    name="urbanlight-small",
+    global_ae=GlobalAEConfig(width=0.25, sun_solid_angle_norm=True),
+    local_ae=LocalAEConfig(width=0.25),
+    estimator=EstimatorNetConfig(width=0.25, backbone="effnet_lite0", sun_head="compact", sun_irradiance_head=True),
+)
+"""Named presets. ``urbanlight-small``: the shipped ``model/weights/urbanlight-small.pt`` architecture (width 0.25,
+the paper's decoders, the solid-angle-normalised sun, the frozen effnet_lite0 trunk, the compact sun-position head
+and the sun-irradiance head), which ``python -m model.train recipe urbanlight-small`` builds. ``paper`` = the
+published widths (speed reference only, SPEC §5). ``small-v2``: ``urbanlight-small`` with the "sphere" decoders of
+groups 1 and 2, whose departure from the supplement's layer lists is :data:`SPHERE_DECODER_NOTES`."""
 
 
 def _replace_group(key: str, group: Any, value: Any) -> Any:

@@ -83,6 +83,19 @@ class TestParamCounts:
     def test_intended_differences_are_noted(self, golden):
         assert {"sun_position_head", "local_feature"} <= set(golden["notes"])
 
+    def test_urbanlight_small_is_the_shipped_architecture(self):
+        from model.config import config_from_dict
+
+        ck = torch.load(Path(__file__).resolve().parents[2] / "model/weights/urbanlight-small.pt", map_location="cpu",
+                        weights_only=True)
+        shipped = config_from_dict(ck["config"])
+        assert dataclasses.replace(shipped, name="x") == dataclasses.replace(get_config("urbanlight-small"), name="x")
+        from model.facade import LightingModel
+
+        built = LightingModel.build("urbanlight-small").state_dicts()
+        assert {k: {n: t.shape for n, t in sd.items()} for k, sd in ck["state_dicts"].items()} == {
+            k: {n: t.shape for n, t in sd.items()} for k, sd in built.items()}
+
     def test_small_v2_differs_from_small_only_in_the_decoders(self):
         v2, small = param_counts("small-v2"), param_counts("small")
         decoders = {"sky_decoder", "sun_decoder", "silhouette_decoder", "appearance_renderer"}
@@ -139,7 +152,7 @@ class TestWidthRule:
 class TestConfig:
     def test_presets(self):
         assert {n: c.estimator.width for n, c in PRESETS.items()} == {
-            "paper": 1.0, "base": 0.5, "small": 0.25, "tiny": 0.125, "small-v2": 0.25,
+            "paper": 1.0, "base": 0.5, "small": 0.25, "tiny": 0.125, "small-v2": 0.25, "urbanlight-small": 0.25,
         }
         for name, cfg in PRESETS.items():
             assert cfg.name == name
