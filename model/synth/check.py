@@ -260,14 +260,26 @@ def check_dataset(d: Path, target: int | None = None, read_arrays: bool = True, 
     st = None
     if study is not None and Path(study).is_file():
         st = json.loads(Path(study).read_text())
+        def f(v, k):
+            x = v.get(k)
+            return "-" if x is None else f"{x:.4f}"
+
+        fl = st.get("ref_floor", {})
         for name, v in st.get("summary", {}).items():
             text.append(f"  denoise study (a), {len(st['rows'])} scenes vs {st['ref_spp']} spp, {name}: mean abs. rel. "
-                        f"error {v['mare']:.4f} (target <= 0.05), sun-lit {v['mare_sun'] or float('nan'):.4f}, shadow "
-                        f"{v['mare_shadow'] or float('nan'):.4f}, {v['seconds']:.2f} s a photo")
+                        f"error {f(v, 'mare')} (worst {f(v, 'worst')}; target <= 0.05), surfaces {f(v, 'mare_surface')}, "
+                        f"sun-lit {f(v, 'mare_sun')}, shadow {f(v, 'mare_shadow')}; net of the reference's noise "
+                        f"({fl.get('scenes', 0)} scenes): sun-lit {f(v, 'net_sun')}, shadow {f(v, 'net_shadow')}, "
+                        f"away from shadow edges {f(v, 'net_sun_interior')} / {f(v, 'net_shadow_interior')}; "
+                        f"{v['seconds']:.2f} s a photo")
+        if fl:
+            text.append(f"  denoise study reference noise floor (mean abs. rel.): surfaces {f(fl, 'floor_surface')}, "
+                        f"sun-lit {f(fl, 'floor_sun')}, shadow {f(fl, 'floor_shadow')}")
     text += [f"  ERROR {e}" for e in errs[:50]]
     return {"text": "\n".join(t for t in text if t), "errors": errs, "count": n, "target": tgt,
             "kinds": dict(kinds), "domains": dict(domains), "views": views, "noise": noise,
             "denoise_study": st["summary"] if st else None,
+            "denoise_study_ref_floor": st.get("ref_floor") if st else None,
             "counted": nc, "counted_scenes_paired": c_pairs, "reserved": dict(reserved),
             "sunny_fraction": len(sunny) / max(n, 1), "elevation_hist": hist, "conditions": dict(conds),
             "exposure_fit": {str(k): v for k, v in fit.items()}}

@@ -237,6 +237,8 @@ def main(argv=None) -> int:
     ds.add_argument("--ref-spp", type=int, default=1024)
     ds.add_argument("--threads", type=int, default=None)
     ds.add_argument("--json", default=None)
+    ds.add_argument("--save", default=None, help="directory for each scene's arrays (SEED.npz: reference halves, "
+                                                 "candidates, visibility, surface mask, albedo)")
     ds.set_defaults(fn=lambda a: __import__("model.synth.study", fromlist=["main_study"]).main_study(a))
     a = ap.parse_args(argv)
     return a.fn(a)

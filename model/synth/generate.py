@@ -330,7 +330,7 @@ def render_scene(R, seed: int, cfg: GenConfig, lightings: list[int] | None = Non
         samples.append({"name": sample_name(seed, li), "image": img_ldr, "sky": res["dome"] * k,
                         "locals": locals_, "masks": masks, "visibility": res["vis"], "meta": meta,
                         "_city": scw, "_camera": cam, "_sun_irradiance_raw": res["e_sun"], "_linear": res["img"],
-                        "_hit": hits["hit"].reshape(H, W)})
+                        "_hit": hits["hit"].reshape(H, W), "_rseed": res["rseed"]})
     for smp in samples:  # not in meta.json: files stay byte-identical for a seed
         smp["seconds"] = (time.time() - t0) / max(len(samples), 1)
     return samples

@@ -131,6 +131,39 @@ class TestDenoise:
         assert noise_level(out) < noise_level(noisy)
 
 
+
+class TestDenoiseStudy:
+    def test_interior_leaves_out_the_edge_band(self):
+        from model.synth.study import interior
+
+        m = np.zeros((20, 30), bool)
+        m[5:15, 10:30] = True  # touches the right border
+        inner = interior(m, 2)
+        ys, xs = np.nonzero(inner)
+        assert (ys.min(), ys.max(), xs.min(), xs.max()) == (7, 12, 12, 29)  # the border extends the mask
+        assert not (inner & ~m).any() and interior(m, 0).sum() == m.sum()
+
+    def test_reference_floor_and_net_error(self):
+        from model.synth.denoise import relative_error
+        from model.synth.study import _floors, net, region_figures, region_masks
+
+        rng = np.random.default_rng(3)
+        truth = rng.uniform(0.5, 1.5, (120, 160, 3))
+        h1, h2 = (truth + rng.normal(0, 0.2, truth.shape) for _ in range(2))
+        ref = 0.5 * (h1 + h2)
+        vis = np.zeros((120, 160), np.float32)
+        vis[:, :80] = 1
+        masks = region_masks(vis, np.ones((120, 160), bool))
+        fl = _floors(h1, h2, masks)
+        # the floor is the reference's own mean |error| against the truth, per region
+        assert fl["floor_sun"] == pytest.approx(relative_error(ref, truth, vis > 0.5), rel=0.03)
+        assert fl["floor_shadow"] == pytest.approx(relative_error(ref, truth, vis < 0.5), rel=0.03)
+        x = truth + rng.normal(0, 0.1, truth.shape)
+        fig = region_figures(x, ref, masks)
+        assert fig["mare_sun"] > 1.2 * relative_error(x, truth, vis > 0.5)  # the noisy reference inflates it
+        assert net(fig["mare_sun"], fl["floor_sun"]) == pytest.approx(relative_error(x, truth, vis > 0.5), rel=0.05)
+        assert net(None, 0.1) is None and net(0.05, 0.1) == 0.0
+
 class TestSamples:
     def test_photo_only_sample(self, renderer, tmp_path, capsys):
         from model.synth.cli import main
