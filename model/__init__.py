@@ -1,9 +1,10 @@
 """urbanlight's model package: the disentangled lighting estimator, its decoders, geometry, data and training.
 
 Public surface (what the service and users import, from ``model`` itself): :class:`LightingModel` (the facade,
-SPEC §6), its quality modes (:class:`QualityMode`, :data:`MODES`, :class:`ModeRunner`: a mode over a model), the
-facade's result types, configs and presets, errors; besides these the packages ``model.lighting``, ``model.exr``,
-``model.imaging``, ``model.errors``, ``model.config`` and ``model.redact``.
+SPEC §6, the one model object: ``LightingModel.load(path, mode="balanced")``, ``m.with_mode("fast")``), the quality
+modes it runs (:class:`QualityMode`, :data:`MODES`, :data:`DEFAULT_MODE`), the facade's result types, configs and
+presets, errors; besides these the packages ``model.lighting``, ``model.exr``, ``model.imaging``, ``model.errors``,
+``model.config`` and ``model.redact``.
 """
 
 from __future__ import annotations
@@ -16,7 +17,7 @@ _LAZY = {
     "LightingModel": "model.facade", "ImageFeatures": "model.facade", "GlobalLighting": "model.facade",
     "LocalLighting": "model.facade", "DomeParts": "model.facade", "DEFAULT_WEIGHTS": "model.facade",
     "SUN_IRRADIANCE_MAX": "model.facade",
-    "QualityMode": "model.modes", "MODES": "model.modes", "DEFAULT_MODE": "model.modes", "ModeRunner": "model.modes",
+    "QualityMode": "model.modes", "MODES": "model.modes", "DEFAULT_MODE": "model.modes",
     "sh_addon_path": "model.addons", "choose_precision": "model.runtime",
     "get_config": "model.config", "PRESETS": "model.config",
 }

@@ -1,13 +1,21 @@
-"""The facade ``LightingModel`` (SPEC §6): the one object the service, CLI, evaluation and bench use.
+"""The facade ``LightingModel`` (SPEC §6): the one model object the service, CLI, evaluation, bench and users hold.
 
 It composes the estimator and the frozen decoders as in SPEC §1 and computes only what a call asks for:
 ``encode`` runs the backbone once per image; ``global_lighting`` runs the code and sun heads; the visibility map
 and the hourglass local features are computed lazily and cached on the :class:`ImageFeatures`; the sun decoder
-runs only for images with a sun; every pixel of a call goes through the renderer as one batch.
+runs only for images with a sun.
+
+A model runs either the reference path (``mode=None``: the networks as trained, fp32, the visibility head's full
+map, every pixel of a call through the renderer as one batch; what training and evaluation use) or a quality mode
+of :mod:`model.modes` (``LightingModel.load(path, mode="balanced")``, ``m.with_mode("fast")``): the same
+computation with the mode's precision, input size, visibility evaluation, renderer batches and local decoder. A
+mode's model is a view: it shares the modules, and so the weights, of the model it was made from.
 """
 
 from __future__ import annotations
 
+import contextlib
+import copy
 import itertools
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -22,21 +30,20 @@ from model.errors import CheckpointError, InputError, check_shape
 from model.lighting.compose import compose_local_sun
 from model.lighting.frame import dir_to_elaz
 from model.lighting.panorama import DOME_H, solid_angle
-from model.lighting.sun import (LOG_IRRADIANCE_RANGE, NO_SUN, cos_mask, mean_sun_direction, sun_mask, sun_radiance,
-                                sun_rgb_irradiance, sun_splat, top_k_cells)
+from model.lighting.sun import (LOG_IRRADIANCE_RANGE, NO_SUN, cos_mask, mean_sun_direction, mirror_sun_probs,
+                                sun_mask, sun_radiance, sun_rgb_irradiance, sun_splat, top_k_cells)
 from model.lighting.tonemap import inverse_tonemap
-from model.nets import OPTIONAL_ESTIMATOR_PARTS, build_networks
+from model.modes import QualityMode, _ModeStrategy, sh_panoramas
+from model.nets import ESTIMATOR_PARTS, OPTIONAL_ESTIMATOR_PARTS, build_networks
+from model.nets.estimator_net import gather_patches
 from model.nets.fold import count_batchnorm, fold_batchnorm
 
 __all__ = ["LightingModel", "ImageFeatures", "GlobalLighting", "LocalLighting", "DomeParts", "DEFAULT_WEIGHTS",
-           "ESTIMATOR_PARTS", "DECODER_PARTS", "SUN_IRRADIANCE_MAX", "ENCODER_PARTS", "map_patches", "classify_patches",
-           "prepare_pixels", "empty_local", "sun_fields"]
+           "SUN_IRRADIANCE_MAX", "map_patches", "classify_patches"]
 
 DEFAULT_WEIGHTS = Path(__file__).parent / "weights" / "urbanlight-small.pt"
 ENCODER_PARTS = ("sky_encoder", "sun_encoder", "local_encoder")
 DECODER_PARTS = ("sky_decoder", "sun_decoder", "silhouette_decoder", "appearance_renderer")
-ESTIMATOR_PARTS = ("backbone", "visibility_head", "sky_code_head", "sun_code_head", "sun_position_head",
-                   "local_feature", "local_code_head")
 VIS_PATCH = 7
 """Side of the M_vis patch around a pixel that decides lit / shadowed / uncertain."""
 VIS_LIT, VIS_SHADOW = 0.75, 0.25
@@ -63,7 +70,7 @@ class ImageFeatures:
     M_vis: Tensor | None = None
     global_: "GlobalLighting | None" = None
     extras: dict = field(default_factory=dict)
-    """Further per-image intermediates kept by an execution path (model.modes), e.g. the visibility head's
+    """Further per-image intermediates kept by a quality mode (model.modes), e.g. the visibility head's
     statistics for windowed visibility; reused, like the fields above, by every later call on the same image."""
 
 
@@ -98,7 +105,8 @@ class LocalLighting:
     sun_visibility: Tensor  # (B, N) in [0, 1]
     visibility_class: list[list[str]] = field(default_factory=list)  # (B, N) of "lit" | "shadowed" | "uncertain"
     sh_log: Tensor | None = None
-    """(B, N, 36, 3) order-5 SH of the log-space panorama from the SH add-on head (model.modes), else None."""
+    """(B, N, 36, 3) order-5 SH of the log-space panorama from the SH add-on head (a mode with
+    ``local_decoder="sh"`` and the add-on), else None."""
 
     @property
     def sun_on(self) -> Tensor:
@@ -138,9 +146,13 @@ def _finite(x: Tensor, name: str) -> Tensor:
 
 
 class LightingModel(nn.Module):
-    """SOLD-Net-style disentangled lighting estimator with its frozen decoders (SPEC §1, §6)."""
+    """SOLD-Net-style disentangled lighting estimator with its frozen decoders (SPEC §1, §6).
 
-    def __init__(self, cfg: UrbanLightConfig, meta: dict | None = None, sha256: str | None = None):
+    ``mode`` is None on the reference path, else the :class:`~model.modes.QualityMode` this model runs
+    (:meth:`with_mode`)."""
+
+    def __init__(self, cfg: UrbanLightConfig, meta: dict | None = None, sha256: str | None = None,
+                 path: Path | None = None):
         super().__init__()
         self.cfg = cfg
         nets = build_networks(cfg)
@@ -149,7 +161,11 @@ class LightingModel(nn.Module):
         self.estimator = nets["estimator"]
         self.meta = dict(meta or {})
         self.sha256 = sha256
+        self.path = path
+        """The checkpoint file the weights were loaded from (None: built, or the shipped default's location is
+        assumed for add-ons)."""
         self._inference_cache: dict = {}  # a plain dict: its modules are not submodules (nor in the state dict)
+        self._mode: _ModeStrategy | None = None
         self.eval()
         for p in self.parameters():
             p.requires_grad_(False)
@@ -163,10 +179,14 @@ class LightingModel(nn.Module):
         return m
 
     @classmethod
-    def load(cls, path: str | Path | None = None, device: str = "cpu") -> LightingModel:
-        """Load a checkpoint (None = the shipped default weights); a wrong or corrupt file raises CheckpointError."""
+    def load(cls, path: str | Path | None = None, device: str = "cpu", mode: str | QualityMode | None = None,
+             sh_path: str | Path | None = None) -> LightingModel:
+        """Load a checkpoint (None = the shipped default weights); a wrong or corrupt file raises CheckpointError.
+
+        ``mode``: None = the reference path, else a quality mode ("fast", "balanced", "best" or a
+        :class:`~model.modes.QualityMode`; see :meth:`with_mode`, and ``sh_path`` there)."""
         path = Path(path) if path is not None else DEFAULT_WEIGHTS
-        if path is None or not path.is_file():
+        if not path.is_file():
             raise CheckpointError(f"{path}: no such checkpoint file (train one with `python -m model.train`, "
                                   "or use LightingModel.build(preset) for random weights)")
         ck = load_checkpoint(path, required=ENCODER_PARTS + DECODER_PARTS + ESTIMATOR_PARTS)
@@ -174,9 +194,41 @@ class LightingModel(nn.Module):
             cfg = config_from_dict(ck["config"])
         except Exception as e:
             raise CheckpointError(f"{path}: bad config ({type(e).__name__}: {e})") from None
-        m = cls(cfg, meta=ck["meta"], sha256=file_sha256(path))
+        m = cls(cfg, meta=ck["meta"], sha256=file_sha256(path), path=path)
         m.load_state_dicts(ck["state_dicts"], source=str(path))
-        return m.to(device)
+        m = m.to(device)
+        return m if mode is None else m.with_mode(mode, sh_path=sh_path)
+
+    def with_mode(self, mode: str | QualityMode | None, sh_path: str | Path | None = None,
+                  sh_head: nn.Module | None = None) -> LightingModel:
+        """This model run another way: a view that shares every module (the weights are not copied), on the
+        reference path (``mode=None``) or in a quality mode (a name of :data:`model.modes.MODES` or a
+        :class:`~model.modes.QualityMode`).
+
+        A mode with ``local_decoder="sh"`` uses ``sh_head`` if given (e.g. an untrained head, for timing), else
+        the SH add-on ``sh_path`` (default: ``NAME-sh.pt`` beside this model's checkpoint, :attr:`path`) when it
+        exists and was trained on these features; without it the renderer decodes the panoramas and
+        ``identity["note"]`` says why. Raises ValueError for an unknown mode name."""
+        view = copy.copy(self)  # a shallow copy: the same submodules, parameters and caches
+        view._mode = None if mode is None else _ModeStrategy.create(self, mode, sh_path=sh_path, weights_path=self.path,
+                                                                    sh_head=sh_head)
+        return view
+
+    @property
+    def mode(self) -> QualityMode | None:
+        """The quality mode this model runs; None on the reference path."""
+        return None if self._mode is None else self._mode.mode
+
+    @property
+    def render_batch(self) -> int | None:
+        """Most pixels per renderer call in this mode (:func:`model.modes.render_batch_size`); None on the reference
+        path (every pixel of a call in one batch)."""
+        return None if self._mode is None else self._mode.render_batch
+
+    @property
+    def precision(self) -> str:
+        """"fp32" or "bf16": the precision the networks run in (the reference path: fp32)."""
+        return "fp32" if self._mode is None else self._mode.precision
 
     def _optional_parts(self) -> tuple[str, ...]:
         return tuple(n for n in OPTIONAL_ESTIMATOR_PARTS if hasattr(self.estimator, n))
@@ -231,9 +283,14 @@ class LightingModel(nn.Module):
 
     @property
     def identity(self) -> dict:
-        return {"name": self.meta.get("name", f"urbanlight-{self.cfg.name}"), "preset": self.cfg.name,
-                "version": self.meta.get("version", __version__), "sha256": self.sha256,
-                "random_weights": bool(self.meta.get("random_weights", False))}
+        """Name, preset, version, checkpoint sha256 and, in a quality mode, how it runs (quality, precision,
+        local_decoder, visibility, input_size, compiled, sun_mirror, and a ``note`` where it falls back)."""
+        out = {"name": self.meta.get("name", f"urbanlight-{self.cfg.name}"), "preset": self.cfg.name,
+               "version": self.meta.get("version", __version__), "sha256": self.sha256,
+               "random_weights": bool(self.meta.get("random_weights", False))}
+        if self._mode is not None:
+            out.update(self._mode.identity())
+        return out
 
     @property
     def card(self) -> dict:
@@ -261,6 +318,17 @@ class LightingModel(nn.Module):
         return hit[2]
 
     # ---------------------------------------------------------------- estimation
+    def _ctx(self):
+        """The precision context of this model's networks (bf16 autocast in a bf16 mode; none on the reference path,
+        so a caller's own autocast applies)."""
+        return contextlib.nullcontext() if self._mode is None else self._mode.ctx()
+
+    def _features(self, image: Tensor) -> Tensor:
+        """F_global (B, C, 30, 40) of validated photos (B, 3, 240, 320)."""
+        if self._mode is None:
+            return self.estimator.forward_features(image)
+        return self._mode.features(image)
+
     @torch.no_grad()
     def encode(self, image: Tensor) -> ImageFeatures:
         """Run the backbone once per image. image: (B, 3, 240, 320) or (3, 240, 320), values in [0, 1]."""
@@ -268,41 +336,62 @@ class LightingModel(nn.Module):
             image = image[None]
         check_shape(image, ["B", 3, 240, 320], "image")
         image = _finite(image.to(self.device, torch.float32), "image").clamp(0.0, 1.0)
-        return ImageFeatures(image=image, F_global=self.estimator.forward_features(image))
+        return ImageFeatures(image=image, F_global=self._features(image))
 
     @torch.no_grad()
     def global_lighting(self, f: ImageFeatures) -> GlobalLighting:
-        """Codes, sun distribution and sun direction (cached on ``f``)."""
+        """Codes, sun distribution and sun direction (cached on ``f``). With the mode's ``sun_mirror`` the sun
+        distribution is the mean of the photo's and the left-right mirrored photo's (mirrored back)."""
         if f.global_ is None:
-            z_sky, z_sun, logits = self.estimator.global_codes(f.F_global)
-            log_e = self.estimator.sun_log_irradiance(f.F_global)
-            irr = None if log_e is None else torch.exp(log_e.float().nan_to_num(0.0).clamp(*LOG_IRRADIANCE_RANGE))
-            f.global_ = GlobalLighting(z_sky=z_sky.float(), z_sun=z_sun.float(),
-                                       **sun_fields(torch.softmax(logits.float(), dim=1)), sun_irradiance=irr)
+            with self._ctx():
+                z_sky, z_sun, logits = self.estimator.global_codes(f.F_global)
+                log_e = self.estimator.sun_log_irradiance(f.F_global)
+                irr = None if log_e is None else torch.exp(log_e.float().nan_to_num(0.0).clamp(*LOG_IRRADIANCE_RANGE))
+                probs = torch.softmax(logits.float(), dim=1)
+                if self.mode is not None and self.mode.sun_mirror:
+                    F_mirror = self._features(f.image.flip(-1))
+                    p_mirror = torch.softmax(self.estimator.sun_position_head(F_mirror).float(), dim=1)
+                    probs = 0.5 * (probs + mirror_sun_probs(p_mirror))
+            f.global_ = GlobalLighting(z_sky=z_sky.float(), z_sun=z_sun.float(), **_sun_fields(probs),
+                                       sun_irradiance=irr)
         return f.global_
 
     @torch.no_grad()
     def visibility(self, f: ImageFeatures) -> Tensor:
-        """Sun visibility map M_vis (B, 1, 240, 320), 1 = lit (cached on ``f``)."""
+        """Sun visibility map M_vis (B, 1, 240, 320), 1 = lit (cached on ``f``); in a mode the head's exact
+        polyphase form."""
         if f.M_vis is None:
-            f.M_vis = self.estimator.visibility(f.F_global).float()
+            with self._ctx():
+                F_global = f.F_global
+                f.M_vis = (self.estimator.visibility(F_global) if self._mode is None else
+                           self._mode.fast_vis.full(F_global)).float()
         return f.M_vis
 
     @torch.no_grad()
     def local_lighting(self, f: ImageFeatures, xy_net: Tensor) -> LocalLighting:
-        """Local codes and sun visibility at pixels xy_net (B, N, 2) or (N, 2) of the 320x240 grid."""
-        xy_net = prepare_pixels(xy_net, f.F_global.shape[0], self.device)
+        """Local codes and sun visibility (and, with the SH add-on head, log-space SH) at pixels xy_net (B, N, 2) or
+        (N, 2) of the 320x240 grid."""
+        xy_net = _prepare_pixels(xy_net, f.F_global.shape[0], self.device)
         g = self.global_lighting(f)
         if xy_net.shape[1] == 0:
-            return empty_local(xy_net)
-        if f.F_local is None:
-            f.F_local = self.estimator.local_features(f.F_global)
-        z_local = self.estimator.local_codes(f.F_local, xy_net).float()
-        vis, cls = self._pixel_visibility(f, xy_net, g)
-        return LocalLighting(xy_net=xy_net, z_local=z_local, sun_visibility=vis, visibility_class=cls)
+            return _empty_local(xy_net)
+        s = self._mode
+        with self._ctx():
+            if f.F_local is None:
+                f.F_local = self.estimator.local_features(f.F_global) if s is None else s.hourglass(f.F_global)
+            patches = gather_patches(f.F_local, xy_net, self.estimator.cfg.patch_window)
+            z_local = self.estimator.local_code_head(patches).float()
+            sh = s.sh_head(patches).float() if s is not None and s.sh_head is not None else None
+        vis, cls = classify_patches(self._visibility_patches(f, xy_net), g)
+        return LocalLighting(xy_net=xy_net, z_local=z_local, sun_visibility=vis, visibility_class=cls, sh_log=sh)
 
-    def _pixel_visibility(self, f: ImageFeatures, xy_net: Tensor, g: GlobalLighting):
-        return classify_patches(map_patches(self.visibility(f), xy_net), g)
+    def _visibility_patches(self, f: ImageFeatures, xy_net: Tensor) -> Tensor:
+        """M_vis patches (B, N, 7, 7) at the pixels: from the full map, or from windows where the mode says."""
+        if self._mode is not None:
+            p = self._mode.window_visibility(f.F_global, f.extras, xy_net, have_map=f.M_vis is not None)
+            if p is not None:
+                return p
+        return map_patches(self.visibility(f), xy_net)
 
     # ---------------------------------------------------------------- decoding (edits use these directly)
     def _check_codes(self, z_sky: Tensor, z_sun: Tensor) -> tuple[Tensor, Tensor]:
@@ -329,6 +418,11 @@ class LightingModel(nn.Module):
                 units x sr) wherever it is placed (``GlobalLighting.sun_irradiance``, or a user's own value);
                 None leaves the energy to z_sun and the position, as D_sun decodes it.
         """
+        with self._ctx():
+            return self._decode_dome(z_sky, z_sun, sun_dir, has_sun, sun_irradiance)
+
+    def _decode_dome(self, z_sky: Tensor, z_sun: Tensor, sun_dir: Tensor | None, has_sun: Tensor | None,
+                     sun_irradiance: Tensor | None) -> DomeParts:
         z_sky, z_sun = self._check_codes(z_sky, z_sun)
         B = z_sky.shape[0]
         if sun_irradiance is not None:
@@ -362,7 +456,8 @@ class LightingModel(nn.Module):
 
         The direct sun follows the point's verdict, not the silhouette: the panorama carries ``w`` times the dome's
         sun splat at the sun's direction whatever ``M_sil`` is there
-        (:func:`model.lighting.compose.compose_local_sun`).
+        (:func:`model.lighting.compose.compose_local_sun`). The reference path renders every pixel in one batch, a
+        mode in batches of its renderer batch size (:func:`model.modes.render_batch_size`).
 
         Args:
             z_local: (N, 64).  z_sky: (N, 16).  z_sun: (N, 45).  sun_dir: (N, 3) or None.
@@ -376,26 +471,43 @@ class LightingModel(nn.Module):
         """
         check_shape(z_local, ["N", 64], "local_code")
         N = z_local.shape[0]
-        z_local = _finite(z_local.to(self.device, torch.float32), "local_code").clamp(-CODE_LIMIT, CODE_LIMIT)
-        z_sky, z_sun = self._check_codes(z_sky, z_sun)
-        check_shape(z_sky, [N, 16], "sky_code")
-        if dome is None:
-            dome = self.decode_dome(z_sky, z_sun, sun_dir, has_sun)
-        has = dome.M_sun.flatten(1).amax(1) > 0
-        if sun_dir is None:
-            sun_dir = torch.zeros(N, 3, device=self.device)
-        M_cos = cos_mask(sun_dir.to(self.device, torch.float32), present=has)
-        P_app = inverse_tonemap(self.appearance_renderer(z_local, z_sky, z_sun, M_cos).float())
-        M_sil = self.silhouette_decoder(z_local).float()
-        w = None if sun_on is None else _finite(sun_on.float(), "sun_on")
-        return compose_local_sun(dome.P_sky, dome.P_sun, P_app, M_sil, w), M_sil
+        B = N if self._mode is None else self._mode.render_batch
+        if N > B:
+            if dome is None:
+                dome = self.decode_dome(z_sky, z_sun, sun_dir, has_sun)
+            parts = []
+            for s in range(0, N, B):
+                sl = slice(s, s + B)
+                parts.append(self.render_local(
+                    z_local[sl], z_sky[sl], z_sun[sl], None if sun_dir is None else sun_dir[sl],
+                    None if has_sun is None else has_sun[sl], None if sun_on is None else sun_on[sl],
+                    DomeParts(*(t[sl] for t in (dome.P_sky, dome.P_sun, dome.M_sun, dome.P_global)))))
+            return torch.cat([p[0] for p in parts]), torch.cat([p[1] for p in parts])
+        with self._ctx():
+            z_local = _finite(z_local.to(self.device, torch.float32), "local_code").clamp(-CODE_LIMIT, CODE_LIMIT)
+            z_sky, z_sun = self._check_codes(z_sky, z_sun)
+            check_shape(z_sky, [N, 16], "sky_code")
+            if dome is None:
+                dome = self.decode_dome(z_sky, z_sun, sun_dir, has_sun)
+            has = dome.M_sun.flatten(1).amax(1) > 0
+            if sun_dir is None:
+                sun_dir = torch.zeros(N, 3, device=self.device)
+            M_cos = cos_mask(sun_dir.to(self.device, torch.float32), present=has)
+            if self._mode is None:
+                T_app = self.appearance_renderer(z_local, z_sky, z_sun, M_cos).float()
+                M_sil = self.silhouette_decoder(z_local).float()
+            else:
+                T_app, M_sil = self._mode.render(z_local, z_sky, z_sun, M_cos)
+            P_app = inverse_tonemap(T_app)
+            w = None if sun_on is None else _finite(sun_on.float(), "sun_on")
+            return compose_local_sun(dome.P_sky, dome.P_sun, P_app, M_sil, w), M_sil
 
     @torch.no_grad()
-    def sun_light(self, z_sun: Tensor, sun_dir: Tensor, has_sun: Tensor | None = None,
-                  dome: DomeParts | None = None) -> Tensor:
-        """RGB irradiance (B, 3) of the dome's sun: ``sum max(P_global - P_sky, 0) * Omega`` over the dome, the sun's
-        energy of SPEC §2.3 (the splat's irradiance; its mean over RGB is the decoded ``sun_irradiance``)."""
-        if dome is None:
+    def sun_light(self, dome: DomeParts, has_sun: Tensor | None = None) -> Tensor:
+        """RGB irradiance (B, 3) of a decoded dome's sun: ``sum max(P_global - P_sky, 0) * Omega`` over the dome, the
+        sun's energy of SPEC §2.3 (the splat's irradiance; its mean over RGB is the decoded ``sun_irradiance``);
+        zero where ``has_sun`` (B,) is False."""
+        if not isinstance(dome, DomeParts):
             raise InputError("sun_light needs the decoded dome (call decode_dome first)")
         om = solid_angle(DOME_H, device=dome.P_global.device, dtype=torch.float64)
         E = ((dome.P_global.double() - dome.P_sky.double()).clamp_min(0.0) * om).sum(dim=(-2, -1)).float()
@@ -403,26 +515,59 @@ class LightingModel(nn.Module):
             E = E * has_sun.to(E.dtype)[:, None].to(E.device)
         return E
 
+    @torch.no_grad()
+    def local_panoramas(self, loc: LocalLighting, g: GlobalLighting, dome: DomeParts, b: int = 0) -> Tensor:
+        """Image ``b``'s local panoramas (N, 3, 64, 128), linear HDR: from the SH add-on head's coefficients where
+        ``local_lighting`` computed them (``loc.sh_log``), else through the renderer; each pixel's sun weighted by
+        ``loc.sun_weight``. ``dome`` is the decoded dome of the image batch (or of image ``b`` alone)."""
+        return self._local_panoramas(loc, g, dome, b)[0]
+
+    def _local_panoramas(self, loc: LocalLighting, g: GlobalLighting, dome: DomeParts, b: int) -> tuple[Tensor, Tensor]:
+        N = loc.z_local.shape[1]
+        on = loc.sun_weight[b].to(self.device)
+        one = DomeParts(*(t[b:b + 1] if t.shape[0] > 1 else t for t in (dome.P_sky, dome.P_sun, dome.M_sun,
+                                                                         dome.P_global)))
+        if loc.sh_log is not None:
+            with self._ctx():
+                M_sil = (self.silhouette_decoder(loc.z_local[b]) if self._mode is None else
+                         self._mode.silhouette(loc.z_local[b])).float()
+            return sh_panoramas(loc.sh_log[b], one, on, M_sil), M_sil
+        rep = lambda t: t[:1].expand(N, *t.shape[1:]).contiguous()  # noqa: E731
+        return self.render_local(loc.z_local[b], rep(g.z_sky[b:b + 1]), rep(g.z_sun[b:b + 1]),
+                                 rep(g.sun_dir[b:b + 1]), rep(g.has_sun[b:b + 1]), on,
+                                 dome=DomeParts(*(rep(t) for t in (one.P_sky, one.P_sun, one.M_sun, one.P_global))))
+
     # ---------------------------------------------------------------- convenience
     @torch.no_grad()
-    def estimate(self, image: Tensor, xy_net: Tensor | None = None) -> dict:
-        """Everything for one batch: global lighting, dome, and (if pixels are given) local panoramas."""
+    def estimate(self, image: Tensor, xy_net: Tensor | None = None, visibility_map: bool = False) -> dict:
+        """Everything for one batch: keys ``features``, ``global``, ``dome`` and, with pixels, ``local``,
+        ``P_local`` (B, N, 3, 64, 128) and ``M_sil`` (B, N, 1, 64, 128); ``visibility_map`` adds ``M_vis`` (in a
+        mode, otherwise only what the pixels need is computed). The reference path renders all B x N pixels in
+        one batch, a mode each image's pixels in its renderer batches."""
         f = self.encode(image)
         g = self.global_lighting(f)
         dome = self.decode_dome(g.z_sky, g.z_sun, g.sun_dir, g.has_sun, g.sun_irradiance)
         out = {"features": f, "global": g, "dome": dome}
+        if visibility_map:
+            out["M_vis"] = self.visibility(f)
         if xy_net is not None:
             loc = self.local_lighting(f, xy_net)
             B, N = loc.z_local.shape[:2]
-            rep = lambda t: t.repeat_interleave(N, dim=0)  # noqa: E731
-            dome_px = DomeParts(*(rep(t) for t in (dome.P_sky, dome.P_sun, dome.M_sun, dome.P_global)))
-            P, M_sil = self.render_local(loc.z_local.reshape(B * N, 64), rep(g.z_sky), rep(g.z_sun), rep(g.sun_dir),
-                                         rep(g.has_sun), loc.sun_weight.reshape(B * N).to(self.device), dome=dome_px)
-            out.update(local=loc, P_local=P.reshape(B, N, 3, 64, 128), M_sil=M_sil.reshape(B, N, 1, 64, 128))
+            if self._mode is None:
+                rep = lambda t: t.repeat_interleave(N, dim=0)  # noqa: E731
+                dome_px = DomeParts(*(rep(t) for t in (dome.P_sky, dome.P_sun, dome.M_sun, dome.P_global)))
+                P, M_sil = self.render_local(loc.z_local.reshape(B * N, 64), rep(g.z_sky), rep(g.z_sun),
+                                             rep(g.sun_dir), rep(g.has_sun), loc.sun_weight.reshape(B * N).to(self.device),
+                                             dome=dome_px)
+                P, M_sil = P.reshape(B, N, 3, 64, 128), M_sil.reshape(B, N, 1, 64, 128)
+            else:
+                parts = [self._local_panoramas(loc, g, dome, b) for b in range(B)]
+                P, M_sil = torch.stack([p[0] for p in parts]), torch.stack([p[1] for p in parts])
+            out.update(local=loc, P_local=P, M_sil=M_sil)
         return out
 
 
-def prepare_pixels(xy_net: Tensor, B: int, device) -> Tensor:
+def _prepare_pixels(xy_net: Tensor, B: int, device) -> Tensor:
     """Pixel positions (N, 2) (the same for every image) or (B, N, 2) → finite float32 (B, N, 2) on ``device``."""
     if xy_net.dim() == 2:
         xy_net = xy_net[None].expand(B, -1, -1)
@@ -430,7 +575,7 @@ def prepare_pixels(xy_net: Tensor, B: int, device) -> Tensor:
     return _finite(xy_net.to(device, torch.float32), "xy_net")
 
 
-def sun_fields(probs: Tensor) -> dict[str, Tensor]:
+def _sun_fields(probs: Tensor) -> dict[str, Tensor]:
     """GlobalLighting's sun fields from a sun distribution (B, 257): the probabilities, the no-sun verdict and the
     direction (:func:`model.lighting.sun.mean_sun_direction`) with its elevation and azimuth."""
     d = mean_sun_direction(probs)
@@ -440,7 +585,7 @@ def sun_fields(probs: Tensor) -> dict[str, Tensor]:
             "sun_el": el, "sun_az": az}
 
 
-def empty_local(xy_net: Tensor) -> LocalLighting:
+def _empty_local(xy_net: Tensor) -> LocalLighting:
     """The local lighting of a request with no pixels (xy_net (B, 0, 2))."""
     B, dev = xy_net.shape[0], xy_net.device
     return LocalLighting(xy_net, torch.zeros(B, 0, 64, device=dev), torch.zeros(B, 0, device=dev), [[] for _ in range(B)])

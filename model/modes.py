@@ -1,12 +1,14 @@
-"""Quality modes: documented trades of speed for accuracy over one set of weights (SPEC §5, issue 6).
+"""Quality modes: documented trades of speed for accuracy over one set of weights (SPEC §5).
 
-A :class:`QualityMode` says *how* a :class:`~model.facade.LightingModel` is run; a :class:`ModeRunner` runs it.
-Every mode computes only what a call needs (the facade's rules: the backbone once per image, the global heads
-only for the global estimate, the hourglass only when pixels are asked for, the sun decoder only for images with
-a sun, a shadowed pixel's panorama without the sun, the pixels of a call through the renderer in batches (of
-up to RENDER_BATCH, fewer for wide renderers: larger batches were slower on the measured CPUs), every
-per-image intermediate cached on :class:`~model.facade.ImageFeatures`), and every mode evaluates the M_vis head
-in an exact polyphase form (:mod:`model.nets.fast_vis`, ~2.6x fewer multiply-adds). They differ in:
+A :class:`QualityMode` says *how* a :class:`~model.facade.LightingModel` is run: ``LightingModel.load(path,
+mode="balanced")`` or ``m.with_mode("fast")`` give a model that runs that way (a view sharing the weights); the
+mode's machinery (:class:`_ModeStrategy`) is private to the facade. Every mode computes only what a call needs (the
+facade's rules: the backbone once per image, the global heads only for the global estimate, the hourglass only when
+pixels are asked for, the sun decoder only for images with a sun, a shadowed pixel's panorama without the sun, the
+pixels of a call through the renderer in batches (of up to RENDER_BATCH, fewer for wide renderers: larger batches
+were slower on the measured CPUs), every per-image intermediate cached on :class:`~model.facade.ImageFeatures`),
+and every mode evaluates the M_vis head in an exact polyphase form (:mod:`model.nets.fast_vis`, ~2.6x fewer
+multiply-adds). They differ in:
 
 ====================  =================================  ======================  ===================
 field                 fast                               balanced (default)      best
@@ -20,18 +22,17 @@ sun_mirror            no                                 no                     
 
 ``precision="auto"`` is model.runtime's policy (:func:`model.runtime.choose_precision` with the mode's name): bf16
 autocast only for a mode measured faster with bf16 on this CPU class and within the drift limit
-(:data:`model.runtime.MEASURED`), elsewhere fp32. Only the networks run under autocast: every tensor a runner
+(:data:`model.runtime.MEASURED`), elsewhere fp32. Only the networks run under autocast: every tensor a mode
 returns is float32, and the SPEC-exact quantities (unit sun direction, probabilities, energies, clamps) are
 computed in float32 outside it. ``compile`` (off by default, ``URBANLIGHT_COMPILE=1`` in the service, ``--compile``
 in the bench) wraps the backbone, hourglass, renderer and silhouette decoder in ``torch.compile`` and falls back to
-eager, with the reason in :attr:`ModeRunner.identity`, if compiling fails. The modes share the model object: a
-service holding all three keeps one copy of the weights.
+eager, with the reason in the model's ``identity["compiled"]``, if compiling fails.
 
 Example:
     >>> from model import LightingModel
-    >>> r = ModeRunner(LightingModel.build("tiny"), MODES["balanced"])
-    >>> out = r.estimate(torch.rand(1, 3, 240, 320), torch.tensor([[100.0, 120.0]]))
-    >>> out["P_local"].shape, r.identity["visibility"]
+    >>> m = LightingModel.build("tiny").with_mode("balanced")
+    >>> out = m.estimate(torch.rand(1, 3, 240, 320), torch.tensor([[100.0, 120.0]]))
+    >>> out["P_local"].shape, m.identity["visibility"]
     (torch.Size([1, 1, 3, 64, 128]), 'pixels')
 """
 
@@ -42,25 +43,25 @@ import logging
 import weakref
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
 from model.config import F_GLOBAL_H, F_GLOBAL_W, IMAGE_H, IMAGE_W, PANO_H, PANO_W
-from model.errors import CheckpointError, InputError, check_shape
-from model.facade import (DomeParts, GlobalLighting, ImageFeatures, LightingModel, LocalLighting, classify_patches,
-                          empty_local, map_patches, prepare_pixels, sun_fields)
+from model.errors import CheckpointError
 from model.lighting.compose import compose_local_sun
 from model.lighting.sh_order import eval_sh_grid
-from model.lighting.sun import cos_mask, mirror_sun_probs
 from model.lighting.tonemap import inverse_tonemap, tonemap
-from model.nets.estimator_net import gather_patches
 from model.nets.fast_vis import FastVisibility
 from model.nets.sh_head import SKY_CLIP, SHHead
 from model.runtime import autocast, base_mode, choose_precision
 
-__all__ = ["QualityMode", "MODES", "DEFAULT_MODE", "ModeRunner", "sh_panoramas", "fast_visibility",
+if TYPE_CHECKING:
+    from model.facade import DomeParts
+
+__all__ = ["QualityMode", "MODES", "DEFAULT_MODE", "sh_panoramas", "fast_visibility",
            "WINDOW_MAX_PIXELS", "RENDER_BATCH", "render_batch_size"]
 
 log = logging.getLogger("urbanlight.modes")
@@ -119,8 +120,6 @@ class QualityMode:
     windows with cheaper approximate statistics (proxy_stats). Beyond WINDOW_MAX_PIXELS pixels the map is used."""
     compile: bool = False
     """Wrap the backbone, hourglass, renderer and silhouette decoder in torch.compile (eager if it fails)."""
-    channels_last: bool = False
-    """Feed the convolutions channels-last tensors (measured slower on AVX-512-only CPUs; for AMX machines)."""
     sun_mirror: bool = False
     """Average the sun distribution with that of the left-right mirrored photo (mirrored back: az -> -az), a
     second backbone pass for the global estimate. The codes, visibility and local panoramas stay those of the photo
@@ -166,12 +165,14 @@ DEFAULT_MODE = "balanced"
 _FAST_VIS: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
 
 
-def fast_visibility(m: LightingModel) -> FastVisibility:
-    """The polyphase / windowed M_vis evaluator of a model (built once per model, shared by its runners)."""
-    fv = _FAST_VIS.get(m)
+def fast_visibility(m: nn.Module) -> FastVisibility:
+    """The polyphase / windowed M_vis evaluator of a model (built once per visibility head, shared by every mode
+    of the model)."""
+    head = m.estimator.visibility_head
+    fv = _FAST_VIS.get(head)
     if fv is None:
-        fv = FastVisibility(m.estimator.visibility_head).to(m.device)
-        _FAST_VIS[m] = fv
+        fv = FastVisibility(head).to(m.device)
+        _FAST_VIS[head] = fv
     return fv
 
 
@@ -230,42 +231,49 @@ def _bucket(n: int) -> int:
     return b
 
 
-class ModeRunner:
-    """A model run the way a :class:`QualityMode` says; the facade's estimation API (duck-typed), so the service
-    and the bench call it as they would call the model. Attributes not defined here (``card``, ``cfg``,
-    ``sha256``, ``parameters``, ...) are the model's."""
+class _ModeStrategy:
+    """How a :class:`~model.facade.LightingModel` view runs its :class:`QualityMode` (private to the facade).
 
-    def __init__(self, model: LightingModel, mode: QualityMode, sh_head: SHHead | None = None,
+    The facade does the computation (one implementation of every step); this object supplies what a mode changes:
+    the precision context, the backbone at the mode's input size (BatchNorms folded), the polyphase / windowed
+    visibility evaluator, the (optionally compiled) hourglass, renderer and silhouette decoder, the renderer's batch
+    size and the SH add-on head. It holds modules of the model, never copies of its weights."""
+
+    def __init__(self, model: nn.Module, mode: QualityMode, sh_head: SHHead | None = None,
                  sh_info: dict | None = None, sh_error: str | None = None):
-        self.model = model
         self.mode = mode
+        self.device = model.device
         self.precision = choose_precision(mode.precision, model.device, base_mode(mode.name))
         self.fast_vis = fast_visibility(model)
         self.sh_head = sh_head if mode.local_decoder == "sh" else None
-        self.sh_info = sh_info
+        self.sh_info = sh_info if self.sh_head is not None else None
         if mode.local_decoder == "sh" and sh_head is None:
             self.local_decoder = "renderer"
             self.note = f"SH add-on not available ({sh_error or 'no file'}): the renderer decodes the panoramas"
         else:
             self.local_decoder = "sh_head" if self.sh_head is not None else "renderer"
             self.note = None
-        est = model.estimator
         on = bool(mode.compile)
         # BatchNorms folded into the convs (exact); compiled, the folded copy of now (a compiled graph is fixed)
-        self._backbone = _MaybeCompiled(model.inference_backbone() if on else
-                                        (lambda x: model.inference_backbone()(x)), on, "backbone")
-        self._hourglass = _MaybeCompiled(est.local_feature, on, "hourglass")
-        self._renderer = _MaybeCompiled(model.appearance_renderer, on, "appearance_renderer")
-        self._silhouette = _MaybeCompiled(model.silhouette_decoder, on, "silhouette_decoder")
+        self.backbone = _MaybeCompiled(model.inference_backbone() if on else
+                                       (lambda x: model.inference_backbone()(x)), on, "backbone")
+        self.hourglass = _MaybeCompiled(model.estimator.local_feature, on, "hourglass")
+        self.renderer = _MaybeCompiled(model.appearance_renderer, on, "appearance_renderer")
+        self.silhouette = _MaybeCompiled(model.silhouette_decoder, on, "silhouette_decoder")
         self.render_batch = render_batch_size(model.appearance_renderer)
 
     @classmethod
-    def create(cls, model: LightingModel, mode: QualityMode | str, sh_path: str | Path | None = None,
-               weights_path: str | Path | None = None) -> ModeRunner:
-        """A runner for a mode name or object; for a mode with ``local_decoder="sh"`` the add-on is loaded from
-        ``sh_path`` (default: ``NAME-sh.pt`` beside ``weights_path``, the model's checkpoint; None = the shipped
-        default) if it exists and matches the model."""
-        mode = MODES[mode] if isinstance(mode, str) else mode
+    def create(cls, model: nn.Module, mode: QualityMode | str, sh_path: str | Path | None = None,
+               weights_path: str | Path | None = None, sh_head: SHHead | None = None) -> _ModeStrategy:
+        """The strategy of a mode name or object. For a mode with ``local_decoder="sh"`` the head is ``sh_head``
+        if given (an untrained one, for timing), else the add-on loaded from ``sh_path`` (default: ``NAME-sh.pt``
+        beside ``weights_path``, the model's checkpoint; None = the shipped default) if it exists and matches."""
+        if isinstance(mode, str):
+            if mode not in MODES:
+                raise ValueError(f"mode must be one of {list(MODES)} or a QualityMode, got {mode!r}")
+            mode = MODES[mode]
+        if sh_head is not None:
+            return cls(model, mode, sh_head, {"sha256": None, "untrained": True})
         head = info = err = None
         if mode.local_decoder == "sh":
             from model.addons import load_sh_head, sh_addon_path
@@ -284,204 +292,63 @@ class ModeRunner:
                     log.warning("%s", e)
         return cls(model, mode, head, info, err)
 
-    def __getattr__(self, name):
-        if name in ("model", "mode"):
-            raise AttributeError(name)
-        return getattr(self.model, name)
-
-    # ------------------------------------------------------------------ identity
-    @property
-    def name(self) -> str:
-        return self.mode.name
+    def ctx(self):
+        return autocast(self.precision, self.device)
 
     @property
     def compiled(self) -> dict | bool:
         if not self.mode.compile:
             return False
-        failed = {m.name: m.failed for m in (self._backbone, self._hourglass, self._renderer, self._silhouette)
+        failed = {m.name: m.failed for m in (self.backbone, self.hourglass, self.renderer, self.silhouette)
                   if m.failed}
         return {"failed": failed} if failed else True
 
-    @property
     def identity(self) -> dict:
-        out = dict(self.model.identity)
-        out.update(quality=self.mode.name, precision=self.precision, local_decoder=self.local_decoder,
-                   visibility=self.mode.visibility, input_size=list(self.mode.input_size), compiled=self.compiled,
-                   sun_mirror=self.mode.sun_mirror)
+        """The mode's entries of the model's identity."""
+        out = {"quality": self.mode.name, "precision": self.precision, "local_decoder": self.local_decoder,
+               "visibility": self.mode.visibility, "input_size": list(self.mode.input_size),
+               "compiled": self.compiled, "sun_mirror": self.mode.sun_mirror}
         if self.sh_info is not None:
             out["sh_addon_sha256"] = self.sh_info["sha256"]
         if self.note:
             out["note"] = self.note
         return out
 
-    def _ctx(self):
-        return autocast(self.precision, self.model.device)
-
-    def _cl(self, x: Tensor) -> Tensor:
-        return x.contiguous(memory_format=torch.channels_last) if self.mode.channels_last and x.dim() == 4 else x
-
-    # ------------------------------------------------------------------ estimation
-    @torch.no_grad()
-    def encode(self, image: Tensor) -> ImageFeatures:
-        """Backbone once per image at the mode's input size. image: (B, 3, 240, 320) or (3, 240, 320) in [0, 1]."""
-        if image.dim() == 3:
-            image = image[None]
-        check_shape(image, ["B", 3, IMAGE_H, IMAGE_W], "image")
-        image = image.to(self.model.device, torch.float32)
-        if not torch.isfinite(image).all():
-            raise InputError("image: contains NaN or infinite values")
-        image = image.clamp(0.0, 1.0)
-        return ImageFeatures(image=image, F_global=self._features(image))
-
-    def _features(self, image: Tensor) -> Tensor:
+    def features(self, image: Tensor) -> Tensor:
         """F_global (B, C, 30, 40) of photos (B, 3, 240, 320) in [0, 1], the backbone at the mode's input size."""
         x = image
         if tuple(self.mode.input_size) != (IMAGE_H, IMAGE_W):
             x = F.interpolate(x, size=self.mode.input_size, mode="bilinear", align_corners=False, antialias=True)
-        with self._ctx():
-            F_global = self._backbone(self._cl(x)).float()  # cached and returned: float32 in every precision
+        with self.ctx():
+            F_global = self.backbone(x).float()  # cached and returned: float32 in every precision
         if tuple(F_global.shape[-2:]) != (F_GLOBAL_H, F_GLOBAL_W):
             F_global = F.interpolate(F_global, size=(F_GLOBAL_H, F_GLOBAL_W), mode="bilinear", align_corners=False)
         return F_global
 
-    @torch.no_grad()
-    def global_lighting(self, f: ImageFeatures) -> GlobalLighting:
-        """Codes, sun distribution and direction (the facade's, under the mode's precision; cached on ``f``); with
-        ``sun_mirror`` the sun distribution is the mean of the photo's and the mirrored photo's (mirrored back)."""
-        with self._ctx():
-            if f.global_ is None and self.mode.sun_mirror:
-                g = self.model.global_lighting(f)
-                F_mirror = self._features(f.image.flip(-1))
-                p_mirror = torch.softmax(self.model.estimator.sun_position_head(F_mirror).float(), dim=1)
-                f.global_ = dataclasses.replace(g, **sun_fields(0.5 * (g.sun_probs + mirror_sun_probs(p_mirror))))
-            return self.model.global_lighting(f)
-
-    @torch.no_grad()
-    def visibility(self, f: ImageFeatures) -> Tensor:
-        """The full M_vis map (B, 1, 240, 320), exact polyphase evaluation (cached on ``f``)."""
-        if f.M_vis is None:
-            with self._ctx():
-                f.M_vis = self.fast_vis.full(f.F_global).float()
-        return f.M_vis
-
-    def _vis_patches(self, f: ImageFeatures, xy_net: Tensor) -> Tensor:
+    def window_visibility(self, F_global: Tensor, extras: dict, xy_net: Tensor, have_map: bool) -> Tensor | None:
+        """M_vis patches (B, N, 7, 7) from windows around the pixels (the visibility head's statistics cached in
+        ``extras``, the image's :attr:`~model.facade.ImageFeatures.extras`); None where the full map is to be used
+        (mode "map", the map already computed, or more than WINDOW_MAX_PIXELS pixels)."""
         how = self.mode.visibility
-        if f.M_vis is not None or how == "map" or xy_net.shape[1] > WINDOW_MAX_PIXELS[how]:
-            return map_patches(self.visibility(f), xy_net)
+        if have_map or how == "map" or xy_net.shape[1] > WINDOW_MAX_PIXELS[how]:
+            return None
         key = ("vis_windows", how)
-        cached = f.extras.get(key)
-        with self._ctx():
+        cached = extras.get(key)
+        with self.ctx():
             if cached is None:
-                R = self.fast_vis.res(f.F_global)
+                R = self.fast_vis.res(F_global)
                 stats = self.fast_vis.phase_stats(R) if how == "pixels" else self.fast_vis.proxy_stats(R)
-                f.extras[key] = cached = (R, stats)
+                extras[key] = cached = (R, stats)
             R, stats = cached
-            return self.fast_vis.at_pixels(f.F_global, xy_net, stats=stats, R=R).float()
+            return self.fast_vis.at_pixels(F_global, xy_net, stats=stats, R=R).float()
 
-    @torch.no_grad()
-    def local_lighting(self, f: ImageFeatures, xy_net: Tensor) -> LocalLighting:
-        """Local codes, sun visibility (and, with the SH head, log-space SH) at pixels xy_net (B, N, 2) or (N, 2)."""
-        xy_net = prepare_pixels(xy_net, f.F_global.shape[0], self.model.device)
-        g = self.global_lighting(f)
-        if xy_net.shape[1] == 0:
-            return empty_local(xy_net)
-        est = self.model.estimator
-        with self._ctx():
-            if f.F_local is None:
-                f.F_local = self._hourglass(self._cl(f.F_global))
-            patches = gather_patches(f.F_local, xy_net, est.cfg.patch_window)
-            z_local = est.local_code_head(patches).float()
-            sh = self.sh_head(patches).float() if self.sh_head is not None else None
-        vis, cls = classify_patches(self._vis_patches(f, xy_net), g)
-        return LocalLighting(xy_net=xy_net, z_local=z_local, sun_visibility=vis, visibility_class=cls, sh_log=sh)
-
-    # ------------------------------------------------------------------ decoding
-    @torch.no_grad()
-    def decode_dome(self, z_sky: Tensor, z_sun: Tensor, sun_dir: Tensor | None, has_sun: Tensor | None = None,
-                    sun_irradiance: Tensor | None = None):
-        with self._ctx():
-            return self.model.decode_dome(z_sky, z_sun, sun_dir, has_sun, sun_irradiance)
-
-    @torch.no_grad()
-    def sun_light(self, z_sun: Tensor, sun_dir: Tensor, has_sun: Tensor | None = None, dome: DomeParts | None = None):
-        return self.model.sun_light(z_sun, sun_dir, has_sun, dome=dome)
-
-    @torch.no_grad()
-    def render_local(self, z_local: Tensor, z_sky: Tensor, z_sun: Tensor, sun_dir: Tensor | None,
-                     has_sun: Tensor | None = None, sun_on: Tensor | None = None,
-                     dome: DomeParts | None = None) -> tuple[Tensor, Tensor]:
-        """The facade's ``render_local`` (D_sil and R_app) under the mode's precision / compile, in batches of at
-        most ``self.render_batch`` pixels. Same arguments and results as :meth:`LightingModel.render_local`."""
+    def render(self, z_local: Tensor, z_sky: Tensor, z_sun: Tensor, M_cos: Tensor) -> tuple[Tensor, Tensor]:
+        """R_app's tone-mapped output and D_sil's silhouette (float32) of at most ``render_batch`` pixels; compiled,
+        the batch is padded to 1, 4 or ``render_batch`` pixels (at most two compiled shapes)."""
         N = z_local.shape[0]
-        B = self.render_batch
-        if N > B:
-            if dome is None:
-                dome = self.decode_dome(z_sky, z_sun, sun_dir, has_sun)
-            parts = []
-            for s in range(0, N, B):
-                sl = slice(s, s + B)
-                parts.append(self.render_local(
-                    z_local[sl], z_sky[sl], z_sun[sl], None if sun_dir is None else sun_dir[sl],
-                    None if has_sun is None else has_sun[sl], None if sun_on is None else sun_on[sl],
-                    DomeParts(*(t[sl] for t in (dome.P_sky, dome.P_sun, dome.M_sun, dome.P_global)))))
-            return torch.cat([p[0] for p in parts]), torch.cat([p[1] for p in parts])
-        if not self.mode.compile:
-            with self._ctx():
-                return self.model.render_local(z_local, z_sky, z_sun, sun_dir, has_sun, sun_on, dome)
-        m = self.model
-        check_shape(z_local, ["N", 64], "local_code")
-        N = z_local.shape[0]
-        if not torch.isfinite(z_local).all():
-            raise InputError("local_code: contains NaN or infinite values")
-        z_local = z_local.to(m.device, torch.float32)
-        z_sky, z_sun = m._check_codes(z_sky, z_sun)
-        if dome is None:
-            dome = self.decode_dome(z_sky, z_sun, sun_dir, has_sun)
-        has = dome.M_sun.flatten(1).amax(1) > 0
-        if sun_dir is None:
-            sun_dir = torch.zeros(N, 3, device=m.device)
-        M_cos = cos_mask(sun_dir.to(m.device, torch.float32), present=has)
-        n = min(_bucket(N), self.render_batch)  # N <= render_batch here: a pair is not padded to 4
+        n = min(_bucket(N), self.render_batch) if self.mode.compile else N  # a pair is not padded to 4
         pad = (lambda t: torch.cat([t, t[-1:].expand(n - N, *t.shape[1:])])) if n > N else (lambda t: t)  # noqa: E731
-        with self._ctx():
-            P_app = inverse_tonemap(self._renderer(pad(z_local), pad(z_sky), pad(z_sun), pad(M_cos))[:N].float())
-            M_sil = self._silhouette(pad(z_local))[:N].float()
-        if sun_on is not None and not torch.isfinite(sun_on.float()).all():
-            raise InputError("sun_on: contains NaN or infinite values")
-        return compose_local_sun(dome.P_sky, dome.P_sun, P_app, M_sil, None if sun_on is None else sun_on.float()), M_sil
-
-    def local_panoramas(self, loc: LocalLighting, g: GlobalLighting, dome: DomeParts, b: int = 0) -> Tensor:
-        """Image ``b``'s local panoramas (N, 3, 64, 128): from the SH head when this mode has it, else rendered.
-
-        ``dome`` is the image's decoded dome (batch 1 or the image batch).
-        """
-        N = loc.z_local.shape[1]
-        on = loc.sun_weight[b]
-        one = DomeParts(*(t[b:b + 1] if t.shape[0] > 1 else t for t in (dome.P_sky, dome.P_sun, dome.M_sun,
-                                                                         dome.P_global)))
-        if loc.sh_log is not None:
-            with self._ctx():
-                M_sil = self._silhouette(loc.z_local[b])
-            return sh_panoramas(loc.sh_log[b], one, on, M_sil)
-        rep = lambda t: t[:1].expand(N, *t.shape[1:]).contiguous()  # noqa: E731
-        P, _ = self.render_local(loc.z_local[b], rep(g.z_sky[b:b + 1]), rep(g.z_sun[b:b + 1]),
-                                 rep(g.sun_dir[b:b + 1]), rep(g.has_sun[b:b + 1]), on,
-                                 dome=DomeParts(*(rep(t) for t in (one.P_sky, one.P_sun, one.M_sun, one.P_global))))
-        return P
-
-    @torch.no_grad()
-    def estimate(self, image: Tensor, xy_net: Tensor | None = None, visibility_map: bool = False) -> dict:
-        """Everything for one batch, as :meth:`LightingModel.estimate` (keys features, global, dome and, with pixels,
-        local and P_local); ``visibility_map`` also computes the full map (else only what the pixels need)."""
-        f = self.encode(image)
-        g = self.global_lighting(f)
-        dome = self.decode_dome(g.z_sky, g.z_sun, g.sun_dir, g.has_sun, g.sun_irradiance)
-        out = {"features": f, "global": g, "dome": dome}
-        if visibility_map:
-            out["M_vis"] = self.visibility(f)
-        if xy_net is not None:
-            loc = self.local_lighting(f, xy_net)
-            B = loc.z_local.shape[0]
-            P = torch.stack([self.local_panoramas(loc, g, dome, b) for b in range(B)])
-            out.update(local=loc, P_local=P)
-        return out
+        with self.ctx():
+            T_app = self.renderer(pad(z_local), pad(z_sky), pad(z_sun), pad(M_cos))[:N].float()
+            M_sil = self.silhouette(pad(z_local))[:N].float()
+        return T_app, M_sil

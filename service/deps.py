@@ -11,7 +11,7 @@ from typing import Annotated
 
 from fastapi import Depends, Request
 
-from model import ModeRunner
+from model import LightingModel
 from service.inference import Engine
 from service.settings import Settings
 
@@ -25,12 +25,12 @@ async def get_engine(request: Request) -> Engine:
 EngineDep = Annotated[Engine, Depends(get_engine)]
 
 
-async def get_model(engine: EngineDep) -> ModeRunner:
-    """The default quality mode over its model (what every route holds: a :class:`model.ModeRunner`)."""
+async def get_model(engine: EngineDep) -> LightingModel:
+    """The model in the default quality mode (what every route holds: a :class:`model.LightingModel`)."""
     return engine.models[engine.default_quality]
 
 
-ModelDep = Annotated[ModeRunner, Depends(get_model)]
+ModelDep = Annotated[LightingModel, Depends(get_model)]
 
 
 async def get_app_settings(request: Request) -> Settings:

@@ -19,17 +19,13 @@ from pathlib import Path
 
 import torch
 
-from model import MODES, ImageFeatures, LightingModel, ModeRunner, QualityMode, choose_precision, sh_addon_path
+from model import MODES, ImageFeatures, LightingModel, QualityMode, choose_precision, sh_addon_path
 from model.errors import CheckpointError, InputError
 from model.imaging import FittedImage, decode_fitted
 from service.encoding import excerpt
 from service.settings import Settings
 
-__all__ = ["CachedImage", "FeatureCache", "Engine", "Qualities", "load_models",
-           "LEGACY_DEFAULT"]
-
-LEGACY_DEFAULT = "standard"
-"""The default mode's name before the quality modes of issue 6; still accepted as an alias of the default."""
+__all__ = ["CachedImage", "FeatureCache", "Engine", "Qualities", "load_models"]
 
 
 @dataclass
@@ -77,8 +73,8 @@ def _public_source(spec: str) -> str:
 
 class Qualities(Mapping):
     """The quality modes a service offers, by name: ``fast``, ``balanced``, ``best`` over ``settings.weights`` plus
-    ``settings.extra_qualities``. A mode's :class:`~model.modes.ModeRunner` is made on first use; modes over the same
-    weights share one :class:`~model.LightingModel` (one copy of the weights in memory). The default mode's model is
+    ``settings.extra_qualities``. A mode's model (:meth:`model.LightingModel.with_mode`) is made on first use; modes
+    over the same weights are views of one :class:`~model.LightingModel` (one copy of the weights in memory). The default mode's model is
     loaded at once, so a bad checkpoint fails at start-up; an extra checkpoint's file must exist at start-up and is
     loaded on first use."""
 
@@ -96,7 +92,7 @@ class Qualities(Mapping):
             raise ValueError(f"default_quality {settings.default_quality!r} is not one of the modes "
                              f"{list(self._specs)}")
         self._models: dict[str, LightingModel] = {}
-        self._runners: dict[str, ModeRunner] = {}
+        self._runners: dict[str, LightingModel] = {}
         self._lock = threading.Lock()
         self.base(self._specs[settings.default_quality][1])
 
@@ -125,7 +121,7 @@ class Qualities(Mapping):
                 self._models[source] = m
             return m
 
-    def __getitem__(self, name: str) -> ModeRunner:
+    def __getitem__(self, name: str) -> LightingModel:
         r = self._runners.get(name)
         if r is not None:
             return r
@@ -136,8 +132,7 @@ class Qualities(Mapping):
             if r is None:
                 st = self.settings
                 default = source == "default" and not st.random_weights
-                r = ModeRunner.create(m, mode, sh_path=st.sh_weights if default else None,
-                                      weights_path=st.weights if default else source)
+                r = m.with_mode(mode, sh_path=st.sh_weights if default else None)
                 self._runners[name] = r
             return r
 
@@ -154,9 +149,10 @@ class Qualities(Mapping):
                    precision=r.precision if r is not None else choose_precision(mode.precision, self.settings.device,
                                                                                 mode.name))
         if r is not None:
-            out["local_decoder"] = r.local_decoder
-            if r.note:
-                out["note"] = r.note
+            i = r.identity
+            out["local_decoder"] = i["local_decoder"]
+            if i.get("note"):
+                out["note"] = i["note"]
         elif mode.local_decoder == "sh":
             st = self.settings
             sh = st.sh_weights or (None if st.random_weights or source != "default" else sh_addon_path(st.weights))
@@ -181,14 +177,11 @@ class Engine:
         self.default_quality = settings.default_quality if settings.default_quality in models else next(iter(models))
         self.cache = FeatureCache(settings.cache_size)
 
-    def model(self, quality: str | None) -> tuple[str, ModeRunner]:
-        """(mode name, its runner); ``None`` and the old name ``standard`` mean the default mode."""
+    def model(self, quality: str | None) -> tuple[str, LightingModel]:
+        """(mode name, the model in that mode); ``None`` means the default mode."""
         q = quality or self.default_quality
-        if q == LEGACY_DEFAULT and q not in self.models:
-            q = self.default_quality
         if q not in self.models:
-            raise InputError(f"quality: unknown mode {excerpt(q)}; this server offers {list(self.models)} (and "
-                             f"{LEGACY_DEFAULT!r}, the former name of the default {self.default_quality!r})")
+            raise InputError(f"quality: unknown mode {excerpt(q)}; this server offers {list(self.models)}")
         return q, self.models[q]
 
     @contextmanager

@@ -7,7 +7,7 @@ import math
 import torch
 from torch import Tensor
 
-from model import DomeParts, ModeRunner
+from model import DomeParts, LightingModel
 from model.errors import InputError
 from model.imaging import NET_H, NET_W, FittedImage
 from model.lighting.sh import dir_to_threejs, project_sh, sh_to_threejs
@@ -16,7 +16,7 @@ from service.previews import panorama_png, sphere_png
 from service.schemas import ModelIdentity, PixelPreviews, SHOut, SunLight
 
 __all__ = ["RENDER_CHUNK", "response_bytes", "check_response_size", "identity", "wrap_deg", "in_view", "sun_light_out", "sh_outs", "previews_out", "exr_b64",
-           "render_panoramas", "pixel_panoramas", "repeat_dome"]
+           "render_panoramas", "repeat_dome"]
 
 RENDER_CHUNK = 64
 """Local panoramas are decoded in batches of this many pixels (bounds peak memory)."""
@@ -82,7 +82,7 @@ def check_response_size(n: int, outputs: set[str], half: bool, limit: int, what:
             "previews are the large ones), or for encoding exr-half")
 
 
-def identity(m: ModeRunner, quality: str) -> ModelIdentity:
+def identity(m: LightingModel, quality: str) -> ModelIdentity:
     i = m.identity
     return ModelIdentity(name=str(i["name"]), preset=str(i["preset"]), version=str(i["version"]), sha256=i["sha256"],
                          random_weights=bool(i.get("random_weights", False)), quality=quality,
@@ -148,17 +148,9 @@ def repeat_dome(dome: DomeParts, n: int) -> DomeParts:
     return DomeParts(P_sky=rep(dome.P_sky), P_sun=rep(dome.P_sun), M_sun=rep(dome.M_sun), P_global=rep(dome.P_global))
 
 
-def pixel_panoramas(m: ModeRunner, loc, g, has_sun: bool, dome: DomeParts) -> Tensor:
-    """The local panoramas (N, 3, 64, 128) of one image's pixels: from the SH add-on head's coefficients when the
-    mode computed them (``loc.sh_log``), else through the renderer (:func:`render_panoramas`)."""
-    if loc.sh_log is not None:
-        return m.local_panoramas(loc, g, dome)
-    return render_panoramas(m, loc.z_local[0], g.z_sky, g.z_sun, g.sun_dir, has_sun, loc.sun_weight[0], dome)
-
-
-def render_panoramas(m: ModeRunner, z_local: Tensor, z_sky: Tensor, z_sun: Tensor, sun_dir: Tensor | None,
+def render_panoramas(m: LightingModel, z_local: Tensor, z_sky: Tensor, z_sun: Tensor, sun_dir: Tensor | None,
                      has_sun: bool, sun_on: Tensor, dome: DomeParts) -> Tensor:
-    """Local panoramas of one image's pixels, in chunks.
+    """Local panoramas of one image's pixels from codes (``/v1/render``), in chunks.
 
     Args:
         z_local: (N, 64).  z_sky: (1, 16).  z_sun: (1, 45).  sun_dir: (1, 3) toward the sun or None.

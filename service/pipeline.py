@@ -19,7 +19,7 @@ from model.errors import InputError
 from model.lighting.frame import elaz_to_dir
 from service.encoding import EXR_MEDIA_TYPE, b64, exr_response, finite, floats
 from service.inference import Engine
-from service.outputs import (check_response_size, exr_b64, identity, in_view, pixel_panoramas, previews_out,
+from service.outputs import (check_response_size, exr_b64, identity, in_view, previews_out,
                              render_panoramas, sh_outs, sun_light_out, wrap_deg)
 from service.previews import mask_png, panorama_png
 from service.schemas import (EstimateResponse, FitInfo, GlobalOut, ImageInfo, PixelOut, RenderRequest,
@@ -118,7 +118,7 @@ def estimate(engine: Engine, data: bytes, xy_img: torch.Tensor, want: set[str], 
             g = m.global_lighting(f)
             dome = m.decode_dome(g.z_sky, g.z_sun, g.sun_dir, g.has_sun, g.sun_irradiance)
             has_sun = bool(g.has_sun[0])
-            E_sun = m.sun_light(g.z_sun, g.sun_dir, g.has_sun, dome=dome)
+            E_sun = m.sun_light(dome, g.has_sun)
             timing["global"] = _ms(t0)
 
             loc = None
@@ -130,7 +130,7 @@ def estimate(engine: Engine, data: bytes, xy_img: torch.Tensor, want: set[str], 
             P_local = None
             if need_pano and loc is not None:
                 t0 = time.perf_counter()
-                P_local = pixel_panoramas(m, loc, g, has_sun, dome)
+                P_local = m.local_panoramas(loc, g, dome)
                 timing["render"] = _ms(t0)
             M_vis = m.visibility(f)[0, 0] if "visibility" in want else None
 
@@ -243,7 +243,7 @@ def render(engine: Engine, req: RenderRequest, *, binary: bool = False,
             return exr_response(P_local[0] if N == 1 else dome.P_global[0], "local" if N == 1 else "sky_dome", half)
         sun_light = None
         if drawn and "sun_light" in want:
-            E = m.sun_light(z_sun, sun_dir, has, dome=dome)
+            E = m.sun_light(dome, has)
             sun_light = sun_light_out(sun_dir[0], E[0])
         t0 = time.perf_counter()
         out = RenderResponse(

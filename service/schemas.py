@@ -317,7 +317,6 @@ class QualityModeInfo(BaseModel):
     visibility: str
     input_size: list[int]
     compile: bool
-    channels_last: bool
     sun_mirror: bool = Field(False, description="The sun distribution averaged with the mirrored photo's.")
     note: str | None = None
 

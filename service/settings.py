@@ -28,8 +28,7 @@ class Settings(BaseSettings):
     """Seed of the random-weights model."""
     default_quality: str = "balanced"
     """Mode of requests that name none: one of the built-in modes ``fast``, ``balanced``, ``best`` (model/modes.py;
-    all three run ``weights``, sharing one copy of it) or of ``extra_qualities``. ``standard`` (the name before
-    issue 6) is accepted in requests as an alias of this mode."""
+    all three run ``weights``, sharing one copy of it) or of ``extra_qualities``."""
     extra_qualities: dict[str, str] = Field(default_factory=dict)
     """More quality modes: name -> checkpoint path, or ``preset:NAME`` for random weights (JSON in the env). They
     run the ``best`` execution path on their own model, loaded on first use; a built-in name is replaced."""

@@ -535,7 +535,7 @@ class TestSunLight:
         z_sky, z_sun = _codes(2)
         s = _sun(40.0, 10.0).expand(2, 3)
         dome = tiny_model.decode_dome(z_sky, z_sun, s)
-        E = tiny_model.sun_light(z_sun, s, dome=dome)
+        E = tiny_model.sun_light(dome)
         assert E.shape == (2, 3) and _finite(E) and (E >= 0).all()
 
     def test_convention_matches_integral(self, tiny_model):
@@ -543,22 +543,22 @@ class TestSunLight:
         s = _sun(40.0, 10.0)[None]
         dome = tiny_model.decode_dome(z_sky, z_sun, s)
         want = ((dome.P_global - dome.P_sky).clamp_min(0) * solid_angle(32)).sum(dim=(-2, -1))
-        torch.testing.assert_close(tiny_model.sun_light(z_sun, s, dome=dome), want)
+        torch.testing.assert_close(tiny_model.sun_light(dome), want)
         torch.testing.assert_close(want, (dome.P_sun * solid_angle(32)).sum(dim=(-2, -1)), rtol=1e-4, atol=1e-6)
 
     def test_zero_without_sun(self, tiny_model):
         z_sky, z_sun = _codes(2)
         s = _sun(40.0, 10.0).expand(2, 3)
         dome = tiny_model.decode_dome(z_sky, z_sun, None)
-        assert float(tiny_model.sun_light(z_sun, s, dome=dome).abs().sum()) == 0
+        assert float(tiny_model.sun_light(dome).abs().sum()) == 0
         dome = tiny_model.decode_dome(z_sky, z_sun, s)
-        E = tiny_model.sun_light(z_sun, s, torch.tensor([True, False]), dome=dome)
+        E = tiny_model.sun_light(dome, torch.tensor([True, False]))
         assert float(E[1].abs().sum()) == 0
 
     def test_exception(self, tiny_model):
         z_sky, z_sun = _codes(1)
         with pytest.raises(InputError, match="dome"):
-            tiny_model.sun_light(z_sun, _sun(40.0, 10.0)[None])
+            tiny_model.sun_light(z_sun)
 
 
 class TestEstimate:

@@ -1,5 +1,6 @@
 """model/modes.py: the quality modes run the facade's computation (exactly for `best`), compute only what is asked,
-cache per image, and fall back cleanly (SH add-on missing, torch.compile failing)."""
+cache per image, share the weights of the model they view, and fall back cleanly (SH add-on missing, torch.compile
+failing)."""
 
 from __future__ import annotations
 
@@ -9,7 +10,7 @@ import pytest
 import torch
 
 from model import LightingModel
-from model.modes import DEFAULT_MODE, MODES, RENDER_BATCH, WINDOW_MAX_PIXELS, ModeRunner, QualityMode, _MaybeCompiled
+from model.modes import DEFAULT_MODE, MODES, RENDER_BATCH, WINDOW_MAX_PIXELS, QualityMode, _MaybeCompiled
 
 XY = torch.tensor([[-0.5, -0.5], [319.5, 239.5], [160.3, 120.7], [33.0, 200.0]])
 
@@ -21,7 +22,7 @@ def ref(tiny_model, tiny_image):
 
 @pytest.fixture(scope="module", params=list(MODES))
 def runner(request, tiny_model):
-    return ModeRunner.create(tiny_model, request.param)
+    return tiny_model.with_mode(request.param)
 
 
 class TestModes:
@@ -45,11 +46,33 @@ class TestModes:
         ident = runner.identity
         assert ident["quality"] == runner.mode.name and ident["precision"] in ("fp32", "bf16")
         assert ident["local_decoder"] == "renderer"  # no add-on for a random model
-        assert runner.parameters is not None and runner.preset == "tiny"  # delegated to the model
+        assert isinstance(runner, LightingModel) and runner.preset == "tiny" and runner.mode is MODES[runner.mode.name]
+
+    def test_a_mode_is_a_view_sharing_the_weights(self, tiny_model):
+        views = [tiny_model.with_mode(n) for n in MODES]
+        assert tiny_model.mode is None and [v.mode.name for v in views] == list(MODES)
+        base = dict(tiny_model.named_parameters())
+        for v in views:
+            assert v is not tiny_model and v.estimator is tiny_model.estimator
+            got = dict(v.named_parameters())
+            assert got.keys() == base.keys() and all(got[k].data_ptr() == base[k].data_ptr() for k in base)
+        back = views[0].with_mode(None)
+        assert back.mode is None and back.identity == tiny_model.identity and "quality" not in back.identity
+        with pytest.raises(ValueError, match="mode must be one of"):
+            tiny_model.with_mode("standard")
+
+    def test_load_in_a_mode(self, tiny_model, tmp_path, tiny_image):
+        path = tmp_path / "tiny.pt"
+        tiny_model.save(path)
+        m = LightingModel.load(path, mode="best")
+        assert m.mode.name == "best" and m.identity["quality"] == "best" and m.path == path
+        assert LightingModel.load(path).mode is None
+        want = tiny_model.with_mode("best").estimate(tiny_image, XY)
+        torch.testing.assert_close(m.estimate(tiny_image, XY)["P_local"], want["P_local"])
 
     def test_best_is_the_facade(self, tiny_model, tiny_image, ref):
         """best without its mirror averaging of the sun is exactly the facade."""
-        r = ModeRunner(tiny_model, dataclasses.replace(MODES["best"], sun_mirror=False))
+        r = tiny_model.with_mode(dataclasses.replace(MODES["best"], sun_mirror=False))
         if r.precision != "fp32":
             pytest.skip("bf16 machine")
         out = r.estimate(tiny_image, XY)
@@ -61,12 +84,12 @@ class TestModes:
     def test_render_batches_equal_one_call(self, tiny_model, tiny_image):
         g = torch.Generator().manual_seed(5)
         xy = torch.rand(RENDER_BATCH * 2 + 1, 2, generator=g) * torch.tensor([319.0, 239.0])
-        r = ModeRunner(tiny_model, dataclasses.replace(MODES["best"], precision="fp32", sun_mirror=False))
+        r = tiny_model.with_mode(dataclasses.replace(MODES["best"], precision="fp32", sun_mirror=False))
         P, P_ref = r.estimate(tiny_image, xy)["P_local"], tiny_model.estimate(tiny_image, xy)["P_local"]
         torch.testing.assert_close(P, P_ref, rtol=1e-4, atol=1e-4)
 
     def test_balanced_close_to_best(self, tiny_model, tiny_image, ref):
-        r = ModeRunner.create(tiny_model, "balanced")
+        r = tiny_model.with_mode("balanced")
         f = r.encode(tiny_image)
         loc = r.local_lighting(f, XY)
         assert f.M_vis is None and ("vis_windows", "pixels") in f.extras  # no full map computed
@@ -74,14 +97,14 @@ class TestModes:
         torch.testing.assert_close(loc.z_local, ref["local"].z_local)
 
     def test_many_pixels_use_the_map(self, tiny_model, tiny_image):
-        r = ModeRunner.create(tiny_model, "balanced")
+        r = tiny_model.with_mode("balanced")
         f = r.encode(tiny_image[:1])
         xy = torch.rand(WINDOW_MAX_PIXELS["pixels"] + 1, 2) * torch.tensor([319.0, 239.0])
         r.local_lighting(f, xy)
         assert f.M_vis is not None
 
     def test_global_only_skips_local(self, tiny_model, tiny_image):
-        r = ModeRunner.create(tiny_model, "fast")
+        r = tiny_model.with_mode("fast")
         f = r.encode(tiny_image)
         r.global_lighting(f)
         assert f.F_local is None and f.M_vis is None and not f.extras
@@ -89,14 +112,14 @@ class TestModes:
     @pytest.mark.parametrize("backbone", ["sold", "effnet_lite0"])
     def test_low_input_size(self, backbone, tiny_image):
         m = LightingModel.build("tiny", estimator={"backbone": backbone})
-        r = ModeRunner(m, dataclasses.replace(MODES["fast"], input_size=(120, 160)))
+        r = m.with_mode(dataclasses.replace(MODES["fast"], input_size=(120, 160)))
         f = r.encode(tiny_image)
         assert f.F_global.shape[-2:] == (30, 40) and f.image.shape[-2:] == (240, 320)
         out = r.estimate(tiny_image, XY)
         assert torch.isfinite(out["P_local"]).all()
 
     def test_bf16_runs(self, tiny_model, tiny_image):
-        r = ModeRunner(tiny_model, dataclasses.replace(MODES["balanced"], precision="bf16"))
+        r = tiny_model.with_mode(dataclasses.replace(MODES["balanced"], precision="bf16"))
         out = r.estimate(tiny_image[:1], XY[:2])
         assert r.precision == "bf16" and torch.isfinite(out["P_local"]).all()
 
@@ -124,7 +147,7 @@ class TestCompileFallback:
 
     def test_compiled_mode_identity(self, tiny_model, monkeypatch):
         monkeypatch.setattr(torch, "compile", lambda fn, **kw: (_ for _ in ()).throw(RuntimeError("unsupported")))
-        r = ModeRunner(tiny_model, dataclasses.replace(MODES["best"], compile=True))
+        r = tiny_model.with_mode(dataclasses.replace(MODES["best"], compile=True))
         out = r.estimate(torch.rand(1, 3, 240, 320), XY[:3])
         assert torch.isfinite(out["P_local"]).all() and r.identity["compiled"]["failed"]
 
@@ -134,7 +157,7 @@ class TestSunMirror:
 
     def test_is_the_mean_with_the_mirrored_photo(self, tiny_model, tiny_image):
         assert MODES["best"].sun_mirror and not MODES["balanced"].sun_mirror and not MODES["fast"].sun_mirror
-        r = ModeRunner(tiny_model, dataclasses.replace(MODES["best"], precision="fp32"))
+        r = tiny_model.with_mode(dataclasses.replace(MODES["best"], precision="fp32"))
         g = r.global_lighting(r.encode(tiny_image))
         plain = tiny_model.global_lighting(tiny_model.encode(tiny_image))
         flipped = tiny_model.global_lighting(tiny_model.encode(tiny_image.flip(-1))).sun_probs
@@ -149,7 +172,7 @@ class TestSunMirror:
     def test_mirror_equivariant(self, tiny_model, tiny_image):
         """The mirrored photo gets the mirrored sun: same elevation, negated azimuth (the plain path has no such
         guarantee)."""
-        r = ModeRunner(tiny_model, dataclasses.replace(MODES["best"], precision="fp32"))
+        r = tiny_model.with_mode(dataclasses.replace(MODES["best"], precision="fp32"))
         a = r.global_lighting(r.encode(tiny_image))
         b = r.global_lighting(r.encode(tiny_image.flip(-1)))
         torch.testing.assert_close(b.sun_el, a.sun_el, rtol=0, atol=1e-5)
@@ -157,7 +180,7 @@ class TestSunMirror:
         torch.testing.assert_close(b.no_sun_prob, a.no_sun_prob, rtol=0, atol=1e-6)
 
     def test_cached_and_second_pass_only_once(self, tiny_model, tiny_image):
-        r = ModeRunner(tiny_model, dataclasses.replace(MODES["best"], precision="fp32"))
+        r = tiny_model.with_mode(dataclasses.replace(MODES["best"], precision="fp32"))
         f = r.encode(tiny_image[:1])
         calls = []
         orig = r._features
@@ -182,28 +205,25 @@ class TestRenderBatch:
     def test_runner_uses_it_and_batches_stay_exact(self, tiny_model, tiny_image, monkeypatch):
         import model.modes as modes
 
-        r = ModeRunner(tiny_model, dataclasses.replace(MODES["best"], precision="fp32", sun_mirror=False))
+        r = tiny_model.with_mode(dataclasses.replace(MODES["best"], precision="fp32", sun_mirror=False))
         assert r.render_batch == modes.render_batch_size(tiny_model.appearance_renderer)
+        assert tiny_model.render_batch is None  # the reference path: one batch
+        r._mode.render_batch = 2
         calls = []
-        real = tiny_model.render_local
-
-        def spy(z, *a, **k):
-            calls.append(z.shape[0])
-            return real(z, *a, **k)
-
-        monkeypatch.setattr(tiny_model, "render_local", spy)
-        r.render_batch = 2
-        xy = torch.rand(5, 2, generator=torch.Generator().manual_seed(1)) * torch.tensor([319.0, 239.0])
-        P = r.estimate(tiny_image, xy)["P_local"]
+        h = tiny_model.appearance_renderer.register_forward_pre_hook(lambda mod, args: calls.append(args[0].shape[0]))
+        try:
+            xy = torch.rand(5, 2, generator=torch.Generator().manual_seed(1)) * torch.tensor([319.0, 239.0])
+            P = r.estimate(tiny_image, xy)["P_local"]
+        finally:
+            h.remove()
         assert calls[:3] == [2, 2, 1] and max(calls) == 2  # (one call per panorama set the request needs)
-        monkeypatch.setattr(tiny_model, "render_local", real)
         torch.testing.assert_close(P, tiny_model.estimate(tiny_image, xy)["P_local"], rtol=1e-3, atol=1e-4)
 
     def test_compiled_path_pads_to_the_batch_not_past_it(self, tiny_model, tiny_image, monkeypatch):
         # torch.compile refused: the compiled path runs eagerly, with the padding it would compile for
         monkeypatch.setattr(torch, "compile", lambda fn, **kw: (_ for _ in ()).throw(RuntimeError("unsupported")))
-        r = ModeRunner(tiny_model, dataclasses.replace(MODES["best"], precision="fp32", sun_mirror=False, compile=True))
-        r.render_batch = 2
+        r = tiny_model.with_mode(dataclasses.replace(MODES["best"], precision="fp32", sun_mirror=False, compile=True))
+        r._mode.render_batch = 2
         seen = []
         h = tiny_model.appearance_renderer.register_forward_pre_hook(lambda mod, args: seen.append(args[0].shape[0]))
         try:

@@ -22,7 +22,7 @@ from model.facade import LightingModel
 from model.lighting.frame import elaz_to_dir
 from model.lighting.panorama import DOME_H, solid_angle
 from model.lighting.sun import mean_sun_direction
-from model.modes import MODES, ModeRunner
+from model.modes import MODES
 from model.runtime import DRIFT_LIMIT, MEASURED, PRECISION_ENV, choose_precision, exact
 
 EPS = torch.finfo(torch.float32).eps
@@ -38,8 +38,8 @@ rounding: a bf16 output of T ~ 4 is 1/64 coarse; the shipped weights drift 0.1-0
 data, README). bf16 on AMX rounds the same inputs (issue 23 saw 0.0062 on z_local)."""
 
 
-def bf16_runner(model, name: str) -> ModeRunner:
-    return ModeRunner(model, dataclasses.replace(MODES[name], precision="bf16"))
+def bf16_runner(model, name: str) -> LightingModel:
+    return model.with_mode(dataclasses.replace(MODES[name], precision="bf16"))
 
 
 @pytest.fixture(scope="module")
@@ -53,7 +53,7 @@ def bf16_out(request, tiny_model, tiny_image):
     """Each mode's estimate of the session's first photo with 3 pixels, bf16 forced and in fp32 (same model)."""
     name = request.param
     r16 = bf16_runner(tiny_model, name)
-    r32 = ModeRunner(tiny_model, dataclasses.replace(MODES[name], precision="fp32"))
+    r32 = tiny_model.with_mode(dataclasses.replace(MODES[name], precision="fp32"))
     return name, r16, r16.estimate(tiny_image[:1], XY), r32.estimate(tiny_image[:1], XY)
 
 
@@ -231,7 +231,7 @@ def test_render_of_an_estimate_reproduces_its_panoramas_in_bf16(tiny_model, tiny
 def test_cpu_class_env_reproduces_another_class(monkeypatch, tiny_model):
     monkeypatch.setenv(runtime.CPU_CLASS_ENV, "amx")
     assert runtime.cpu_class() == "amx"
-    assert ModeRunner.create(tiny_model, "balanced").precision == MEASURED["amx"]["modes"]["balanced"]
+    assert tiny_model.with_mode("balanced").precision == MEASURED["amx"]["modes"]["balanced"]
     monkeypatch.setenv(runtime.CPU_CLASS_ENV, "z80")
     with pytest.raises(ValueError, match="URBANLIGHT_CPU_CLASS"):
         runtime.cpu_class()
@@ -266,7 +266,7 @@ def test_tests_are_pinned_to_fp32():
 @pytest.mark.precision("bf16")
 def test_marker_forces_bf16(tiny_model):
     assert choose_precision("auto", mode="fast") == "bf16"
-    assert ModeRunner.create(tiny_model, "fast").identity["precision"] == "bf16"
+    assert tiny_model.with_mode("fast").identity["precision"] == "bf16"
 
 
 @pytest.mark.precision("auto")
@@ -276,7 +276,7 @@ def test_auto_follows_the_measured_table(monkeypatch, tiny_model, cls):
     for mode in MODES:
         want = MEASURED.get(cls, {}).get("modes", {}).get(mode, "fp32")
         assert choose_precision("auto", "cpu", mode) == want
-        assert ModeRunner.create(tiny_model, mode).precision == want
+        assert tiny_model.with_mode(mode).precision == want
         assert choose_precision("auto", "cpu", f"{mode}+compile") == want
     assert choose_precision("auto", "cpu") == "fp32"  # no mode (training without its probe, helpers): fp32
     assert runtime.policy()["modes"] == {m: MEASURED.get(cls, {}).get("modes", {}).get(m, "fp32") for m in MODES}

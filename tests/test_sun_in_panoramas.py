@@ -45,7 +45,7 @@ def test_dome_sun_is_the_reference_at_random_directions_and_the_zenith(tiny_mode
     dome = tiny_model.decode_dome(z_sky, z_sun, d, None, E)
     S = dome.P_global - dome.P_sky
     torch.testing.assert_close(sun_energy_of(S).mean(-1), E, rtol=1e-2, atol=0)
-    torch.testing.assert_close(tiny_model.sun_light(z_sun, d, dome=dome).mean(-1), E, rtol=1e-2, atol=0)
+    torch.testing.assert_close(tiny_model.sun_light(dome).mean(-1), E, rtol=1e-2, atol=0)
     ang = _angle_deg(sun_centroid(S), d)
     assert float(ang.max()) < 1.0, ang
 
@@ -115,7 +115,7 @@ def test_no_sun_anywhere(tiny_model):
     for dome in (tiny_model.decode_dome(z_sky, z_sun, None, None, torch.tensor([5.0, 5.0])),
                  tiny_model.decode_dome(z_sky, z_sun, d, torch.tensor([False, False]), torch.tensor([5.0, 5.0]))):
         assert float(dome.P_sun.abs().sum()) == 0.0 and torch.equal(dome.P_global, dome.P_sky)
-        assert float(tiny_model.sun_light(z_sun, d, dome=dome).abs().sum()) == 0.0
+        assert float(tiny_model.sun_light(dome).abs().sum()) == 0.0
     one = type(dome)(*(t[:1] for t in (dome.P_sky, dome.P_sun, dome.M_sun, dome.P_global)))
     P, _ = tiny_model.render_local(z_local[:1], z_sky[:1], z_sun[:1], None, sun_on=torch.ones(1), dome=one)
     P0, _ = tiny_model.render_local(z_local[:1], z_sky[:1], z_sun[:1], None, sun_on=torch.zeros(1), dome=one)

@@ -104,10 +104,10 @@ class TestHead:
         s = _sun(40.0, 30.0)[None]
         for target in (500.0, 2.0, 0.05):
             dome = irr_model.decode_dome(z_sky, z_sun, s, None, torch.tensor([target]))
-            E = irr_model.sun_light(z_sun, s, dome=dome)
+            E = irr_model.sun_light(dome)
             assert float(E.mean()) == pytest.approx(target, rel=1e-2)
             plain = irr_model.decode_dome(z_sky, z_sun, s)  # the colour is the decoded sun's
-            C = irr_model.sun_light(z_sun, s, dome=plain)
+            C = irr_model.sun_light(plain)
             torch.testing.assert_close(E / E.mean(), C / C.mean(), rtol=1e-4, atol=1e-6)
 
     @pytest.mark.parametrize("bad", [[-1.0], [float("nan")], [float("inf")], [SUN_IRRADIANCE_MAX * 2]])

@@ -29,7 +29,7 @@ HEADLINE = {
 
 
 def predict_runner(r, image: Tensor, xy_net: Tensor) -> dict[str, Tensor]:
-    """model.eval's prediction dict from a :class:`model.modes.ModeRunner` (or anything with its ``estimate``)."""
+    """model.eval's prediction dict from a :class:`model.LightingModel` in a quality mode (``r.estimate``)."""
     B, N = xy_net.shape[:2]
     out = r.estimate(image, xy_net if N else None)
     g = out["global"]

@@ -72,7 +72,8 @@ def _images(data: str | None, n: int = 8) -> list[torch.Tensor]:
 
 
 class Variant:
-    """A model and how it is run: ``kind`` "reference" (model.bench.reference) or "mode" (a ModeRunner)."""
+    """A model and how it is run: ``kind`` "reference" (model.bench.reference) or "mode" (the model in a quality
+    mode, :meth:`model.facade.LightingModel.with_mode`)."""
 
     def __init__(self, spec: dict):
         from model.modes import QualityMode
@@ -81,6 +82,7 @@ class Variant:
         self.model = _load_model(spec["model"])
         self.kind = spec["kind"]
         self.runner = None
+        self._sh_head = None
         if self.kind == "mode":
             mode = QualityMode(**{**spec["mode"], "input_size": tuple(spec["mode"]["input_size"])})
             self.runner = self._runner(mode, spec.get("sh"))
@@ -88,14 +90,15 @@ class Variant:
 
     def _runner(self, mode, sh: str | None):
         from model.addons import local_patch_features
-        from model.modes import ModeRunner
         from model.nets.sh_head import SHHead
 
         if mode.local_decoder == "sh" and sh == "random":  # timing-only head (same architecture, untrained)
             torch.manual_seed(0)
-            head = SHHead(local_patch_features(self.model)).eval().requires_grad_(False)
-            return ModeRunner(self.model, mode, head, {"sha256": None, "untrained": True})
-        return ModeRunner.create(self.model, mode, sh_path=self.spec.get("sh_path"))
+            self._sh_head = SHHead(local_patch_features(self.model)).eval().requires_grad_(False)
+        return self._with_mode(mode)
+
+    def _with_mode(self, mode):
+        return self.model.with_mode(mode, sh_path=self.spec.get("sh_path"), sh_head=self._sh_head)
 
     def identity(self) -> dict:
         return (self.runner.identity if self.runner is not None else
@@ -135,13 +138,10 @@ class Variant:
 
     def accuracy(self, data: str, limit: int, precision: str | None) -> dict:
         from model.bench.accuracy import evaluate_runner, headline
-        from model.modes import ModeRunner
 
         r = self.runner
         if precision is not None and precision != r.precision:
-            r = ModeRunner(self.model, dataclasses.replace(r.mode, precision=precision), r.sh_head, r.sh_info)
-            r.note = self.runner.note
-            r.local_decoder = self.runner.local_decoder
+            r = self._with_mode(dataclasses.replace(r.mode, precision=precision))
         t0 = time.perf_counter()
         res = evaluate_runner(r, Path(data), limit)
         return {"metrics": headline(res), "n_samples": limit, "wall_s": time.perf_counter() - t0,
@@ -156,11 +156,8 @@ class Variant:
         angle between the two directions, |RMSE(bf16) - RMSE(fp32)| <= RMS(P_bf16 - P_fp32) (triangle inequality),
         so angle / E_ang and the panorama difference / the local RMSE bound the held-out drift without held-out
         data."""
-        from model.modes import ModeRunner
-
         r = self.runner
-        runners = {p: ModeRunner(self.model, dataclasses.replace(r.mode, precision=p), r.sh_head, r.sh_info)
-                   for p in ("fp32", "bf16")}
+        runners = {p: self._with_mode(dataclasses.replace(r.mode, precision=p)) for p in ("fp32", "bf16")}
         ang, d_loc, n_loc, d_dome, n_dome = [], 0.0, 0.0, 0.0, 0.0
         for k in range(images):
             image, xy = self.images[k % len(self.images)], _pixels(pixels, 100 + k)
@@ -218,7 +215,7 @@ def savings(v: Variant, repeats: int, with_compile: bool = False, skip_bf16: str
     ``skip_bf16`` (the reason) the bf16 rows are listed untimed."""
     from model.bench.reference import reference_request
     from model.facade import DomeParts
-    from model.modes import MODES, RENDER_BATCH, ModeRunner
+    from model.modes import MODES, RENDER_BATCH
     from model.nets.fast_vis import FastVisibility
 
     m = v.model
@@ -239,7 +236,7 @@ def savings(v: Variant, repeats: int, with_compile: bool = False, skip_bf16: str
     out.append(_pair("visibility at 4 pixels: windows with proxy statistics instead of the full map",
                      "full map (polyphase)", "windows (pixels_proxy)", lambda: fv.full(F_global),
                      lambda: fv.at_pixels(F_global, xy4[None], stats=fv.proxy_stats(R), R=R), repeats))
-    r = ModeRunner(m, MODES["balanced"])
+    r = m.with_mode(MODES["balanced"])
 
     def request(xy):
         f = r.encode(image)
@@ -276,13 +273,14 @@ def savings(v: Variant, repeats: int, with_compile: bool = False, skip_bf16: str
                                                                                 dome.P_global))))
         out.append(_pair(f"{n} pixels through the renderer as one batch", "one by one", "one batch", one_by_one,
                          batched, max(2, repeats // 2)))
-        if 1 < r.render_batch < n:
+        render_batch = r.render_batch
+        if 1 < render_batch < n:
             chunked = lambda z=z, loc=loc: r.render_local(  # noqa: E731
                 z, rep(g0.z_sky, z.shape[0]), rep(g0.z_sun, z.shape[0]), rep(g0.sun_dir, z.shape[0]),
                 rep(g0.has_sun, z.shape[0]), loc.sun_on[0],
                 dome=DomeParts(*(rep(t, z.shape[0]) for t in (dome.P_sky, dome.P_sun, dome.M_sun, dome.P_global))))
-            out.append(_pair(f"{n} pixels through the renderer in batches of {r.render_batch} (the modes)",
-                             "one by one", f"batches of {r.render_batch}", one_by_one, chunked, max(2, repeats // 2),
+            out.append(_pair(f"{n} pixels through the renderer in batches of {render_batch} (the modes)",
+                             "one by one", f"batches of {render_batch}", one_by_one, chunked, max(2, repeats // 2),
                              f"batch size from the renderer's width (model.modes.render_batch_size; at most "
                              f"{RENDER_BATCH})"))
 
@@ -296,7 +294,7 @@ def savings(v: Variant, repeats: int, with_compile: bool = False, skip_bf16: str
     out.append(_pair("feature cache: a second request (4 pixels) on the same photo", "fresh photo", "cached features",
                      lambda: request(xy4), cached, repeats, "backbone, global heads, hourglass and visibility "
                      "statistics reused; codes and panoramas recomputed"))
-    small = ModeRunner(m, dataclasses.replace(MODES["balanced"], input_size=MODES["fast"].input_size))
+    small = m.with_mode(dataclasses.replace(MODES["balanced"], input_size=MODES["fast"].input_size))
     out.append(_pair("backbone on the photo resized to 160x120 (fast mode)", "320x240", "160x120",
                      lambda: r.global_lighting(r.encode(image)), lambda: small.global_lighting(small.encode(image)),
                      repeats, "global estimate (codes + sun position)"))

@@ -9,7 +9,6 @@ import torch
 from torch import nn
 
 from model.facade import LightingModel
-from model.modes import ModeRunner
 from model.nets.effnet import Conv2dSame
 from model.nets.fold import count_batchnorm, fold_batchnorm
 
@@ -101,9 +100,9 @@ def test_inference_cache_is_not_part_of_the_state_dict(effnet_model):
     assert not any("_inference" in k or "fold" in k for k in m.state_dict())
 
 
-def test_mode_runner_features_use_the_folded_backbone(effnet_model):
+def test_mode_features_use_the_folded_backbone(effnet_model):
     m = effnet_model
-    r = ModeRunner.create(m, "balanced")
+    r = m.with_mode("balanced")
     img = torch.rand(1, 3, 240, 320)
     with torch.no_grad():
         want = m.estimator.forward_features(img)

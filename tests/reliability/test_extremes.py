@@ -131,7 +131,7 @@ class TestHDRValues:
         P_sky = pano(background, DOME_H)
         P_sun = splat_sun(P_sky * M, d, E)
         dome = DomeParts(P_sky=P_sky, P_sun=P_sun, M_sun=M, P_global=P_sky * (1 - M) + P_sun)
-        E_service = tiny_model.sun_light(torch.zeros(1, 45), d, dome=dome)
+        E_service = tiny_model.sun_light(dome)
         E_eval = sun_energy(dome.P_global, d)
         for got in (E_service, E_eval):
             assert finite(got) and (got >= 0).all()
@@ -165,7 +165,7 @@ def decode_all(m: LightingModel, z_sky, z_sun, z_local, d) -> tuple[DomeParts, t
     n = z_sky.shape[0]
     dome = m.decode_dome(z_sky, z_sun, d)
     P, M_sil = m.render_local(z_local, z_sky, z_sun, d, dome=dome)
-    E = m.sun_light(z_sun, torch.zeros(n, 3) if d is None else d, dome=dome)
+    E = m.sun_light(dome)
     return dome, P, M_sil, E
 
 
@@ -248,7 +248,7 @@ def test_sun_irradiance_of_any_allowed_size(model, E, el, az):
     d = dir_of(el, az)
     dome = model.decode_dome(z_sky, z_sun, d, None, torch.tensor([E]))
     P, M_sil = model.render_local(z_local, z_sky, z_sun, d, dome=dome)
-    light = model.sun_light(z_sun, d, dome=dome)
+    light = model.sun_light(dome)
     assert finite(dome.P_global, P, M_sil, light) and dome.P_global.min() >= 0 and P.min() >= 0 and (light >= 0).all()
     assert float(sun_energy_of(dome.P_sun).mean()) == pytest.approx(E, rel=1e-4, abs=1e-9)
     assert float(light.mean()) == pytest.approx(E, rel=1e-2, abs=1e-9)
@@ -313,7 +313,7 @@ def test_estimate_pixels(estimates):
 
 def test_estimate_sun_light(model, estimates):
     g, dome = estimates["global"], estimates["dome"]
-    E = model.sun_light(g.z_sun, g.sun_dir, g.has_sun, dome=dome)
+    E = model.sun_light(dome, g.has_sun)
     assert finite(E) and (E >= 0).all() and (E[~g.has_sun] == 0).all()
 
 

@@ -135,7 +135,7 @@ ESTIMATE_FORMS = {  # id: (form fields, status, words of the detail)
     "pixels-at-limit": ({"pixels": json.dumps([[5, 5]] * MAX_PIXELS)}, 200, []),
     "outputs-unknown": ({"outputs": "global,everything"}, 422, ["outputs", "everything"]),
     "outputs-json-bad": ({"outputs": f"[1{'0' * 5000}]"}, 422, ["outputs"]),
-    "quality-unknown": ({"quality": "ultra"}, 422, ["quality", "ultra", "standard"]),
+    "quality-unknown": ({"quality": "ultra"}, 422, ["quality", "ultra", "balanced"]),
     "fit-unknown": ({"fit": "stretch"}, 422, ["fit"]),
     "encoding-unknown": ({"encoding": "png"}, 422, ["encoding"]),
     "top-k-zero": ({"top_k": "0"}, 422, ["top_k"]),

@@ -160,16 +160,24 @@ class TestEstimateOptions:
         assert modes["balanced"]["default"] and modes["best"]["visibility"] == "map" and modes["fast"]["description"]
         assert modes["balanced"]["source"] == modes["best"]["source"] == "weights"
 
-    @pytest.mark.parametrize("q", ["balanced", "best", "standard"])
+    @pytest.mark.parametrize("q", ["balanced", "best"])
     def test_builtin_modes_share_the_weights(self, post, client, h, q):
         j = h.strict_json(post(quality=q, pixels="[[10, 20], [200, 150]]", outputs="global,local,sh,panoramas"))
-        assert j["model"]["quality"] == ("balanced" if q == "standard" else q)
+        assert j["model"]["quality"] == q
         assert j["model"]["sha256"] == client.get("/v1/model").json()["model"]["sha256"]
         assert j["model"]["local_decoder"] == "renderer" and j["model"]["precision"] in ("fp32", "bf16")
         assert j["model"]["visibility"] == ("map" if q == "best" else "pixels")
         assert len(j["pixels"]) == 2 and j["pixels"][0]["sh"] and j["pixels"][0]["panorama_exr"]
         engine = client.app.state.engine
-        assert engine.models[j["model"]["quality"]].model is engine.models["balanced"].model  # one copy
+        other_q = "best" if q == "balanced" else "balanced"
+        ours, other = engine.models[q], engine.models[other_q]
+        assert ours is not other and ours.mode.name == q and other.mode.name == other_q
+        pa, pb = dict(ours.named_parameters()), dict(other.named_parameters())
+        assert pa.keys() == pb.keys() and all(pa[k].data_ptr() == pb[k].data_ptr() for k in pa)  # one copy
+
+    def test_former_mode_alias_is_refused(self, post):
+        r = post(quality="standard")
+        assert r.status_code == 422 and "standard" in r.text and "balanced" in r.text
 
     def test_balanced_matches_best(self, post, h):
         kw = dict(pixels="[[10, 20], [200, 150], [399, 299]]", outputs="global,local")

@@ -8,7 +8,7 @@ import torch
 from model import LightingModel
 from model.addons import load_sh_head, save_sh_head
 from model.errors import CheckpointError
-from model.modes import MODES, ModeRunner
+from model.modes import MODES
 from model.nets.sh_head import SHHead
 from model.data.samples import pack
 from model.train.sh_head import SHHeadConfig, extract_sh_data, main, sh_targets, train_sh_head
@@ -74,8 +74,8 @@ class TestAddon:
         x = torch.randn(3, head.in_features)
         torch.testing.assert_close(loaded(x), head(x))
         assert info["config"]["head"]["order"] == 5
-        r = ModeRunner.create(model, "fast", sh_path=path)
-        assert r.local_decoder == "sh_head" and "note" not in r.identity
+        r = model.with_mode("fast", sh_path=path)
+        assert r.identity["local_decoder"] == "sh_head" and "note" not in r.identity
         out = r.estimate(tiny_image, torch.tensor([[10.0, 20.0], [300.0, 200.0]]))
         assert out["local"].sh_log.shape == (2, 2, 36, 3)
         assert out["P_local"].shape == (2, 2, 3, 64, 128) and torch.isfinite(out["P_local"]).all()
@@ -124,8 +124,8 @@ class TestAddon:
             model.sha256 = None
 
     def test_fast_without_addon_says_so(self, model):
-        r = ModeRunner.create(model, MODES["fast"])
-        assert r.local_decoder == "renderer" and "SH add-on not available" in r.identity["note"]
+        r = model.with_mode(MODES["fast"])
+        assert r.identity["local_decoder"] == "renderer" and "SH add-on not available" in r.identity["note"]
 
 
 def test_cli(fake, tmp_path, monkeypatch):
