@@ -10,6 +10,7 @@
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
 import platform
@@ -72,7 +73,27 @@ def _write_manifest(out: Path, kind: str, config: dict, seeds: range, extra: dic
     os.replace(tmp, man)
 
 
+@contextlib.contextmanager
+def one_torch_thread():
+    """Torch on one thread while rendering: its label ops (tone curve, sun splat) are tiny, and OpenMP workers that
+    spin between them take the cores from Mitsuba's and OIDN's threads. Element-wise results do not depend on the
+    thread count (the written files are byte-identical); the previous count is restored."""
+    import torch
+
+    old = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(old)
+
+
 def cmd_generate(a) -> int:
+    with one_torch_thread():
+        return _generate(a)
+
+
+def _generate(a) -> int:
     from tqdm import tqdm
 
     from model.synth.generate import GenConfig, render_scene, sample_complete, sample_name, write_sample
@@ -162,13 +183,19 @@ def cmd_check(a) -> int:
 
 
 def cmd_bench(a) -> int:
+    with one_torch_thread():
+        return _bench(a)
+
+
+def _bench(a) -> int:
     import tempfile
 
     from model.synth.generate import GenConfig, render_scene, write_sample
     from model.synth.render import Renderer
 
     R = Renderer(a.quality, threads=a.threads)
-    cfg = GenConfig(quality=a.quality, lightings=2, photo_only=a.photo_only)
+    # as the data sets are rendered: photo-only sets one lighting per scene, full training sets two
+    cfg = GenConfig(quality=a.quality, lightings=1 if a.photo_only else 2, photo_only=a.photo_only)
     render_scene(R, 2_000_000, cfg)  # warm-up: kernels compile
     times, cpu = [], []
     with tempfile.TemporaryDirectory() as td:
@@ -184,7 +211,7 @@ def cmd_bench(a) -> int:
     print(json.dumps({"quality": a.quality, "photo_only": bool(a.photo_only), "variant": R.variant, "s_per_sample_median": float(np.median(times)),
                       "s_per_sample_mean": float(np.mean(times)), "s_per_sample_max": float(np.max(times)),
                       "cpu_s_per_sample": float(np.median(cpu)),
-                      "samples": a.n * cfg.lightings, "cpu": cpu_model(), "threads": a.threads or os.cpu_count(),
+                      "samples": a.n * cfg.lightings, "lightings_per_scene": cfg.lightings, "cpu": cpu_model(), "threads": a.threads or os.cpu_count(),
                       "load_avg": os.getloadavg(),
                       "note": "wall time includes waiting for other processes; cpu_s_per_sample / threads is the "
                               "wall time on otherwise idle cores"}, indent=1))
@@ -228,7 +255,7 @@ def main(argv=None) -> int:
     b = sub.add_parser("bench", help="seconds per sample on this machine")
     b.add_argument("--quality", default="default", choices=list(QUALITY_NAMES),
                    help="render settings; default: chosen for this machine's CPU class (model.synth.render)")
-    b.add_argument("--n", type=int, default=4, help="scenes (x2 lightings)")
+    b.add_argument("--n", type=int, default=4, help="scenes (x2 lightings; photo-only x1)")
     b.add_argument("--photo-only", action="store_true", help="time photo-only samples (no probes)")
     b.add_argument("--threads", type=int, default=None)
     b.set_defaults(fn=cmd_bench)

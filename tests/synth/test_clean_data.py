@@ -164,6 +164,20 @@ class TestDenoiseStudy:
         assert net(fig["mare_sun"], fl["floor_sun"]) == pytest.approx(relative_error(x, truth, vis > 0.5), rel=0.05)
         assert net(None, 0.1) is None and net(0.05, 0.1) == 0.0
 
+    def test_rendering_keeps_torch_on_one_thread_and_restores_it(self):
+        import torch
+
+        from model.synth.cli import one_torch_thread
+
+        old = torch.get_num_threads()
+        torch.set_num_threads(2)
+        try:
+            with one_torch_thread():
+                assert torch.get_num_threads() == 1
+            assert torch.get_num_threads() == 2
+        finally:
+            torch.set_num_threads(old)
+
 class TestSamples:
     def test_photo_only_sample(self, renderer, tmp_path, capsys):
         from model.synth.cli import main
