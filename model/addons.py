@@ -33,8 +33,8 @@ def local_patch_features(m: LightingModel) -> int:
 
 def features_digest(m: LightingModel) -> str:
     """sha256 of the weights the SH head's input depends on: the estimator's backbone and local feature extractor
-    (names, shapes and values) and the patch window."""
-    h = hashlib.sha256(m.cfg.estimator.patch_window.encode())
+    (names, shapes and values), after the name of the patch rule, ``centred`` (SPEC §2.4)."""
+    h = hashlib.sha256(b"centred")
     for part in ("backbone", "local_feature"):
         for k, v in sorted(getattr(m.estimator, part).state_dict().items()):
             t = v.detach().cpu().contiguous()
@@ -57,7 +57,7 @@ def save_sh_head(path: str | Path, head: SHHead, base: LightingModel, meta: dict
     """Write the add-on file for ``head`` trained on the features of ``base``."""
     config = {"addon": SH_ADDON, "head": head.config, "domain": "log", "local_clip": LOCAL_CLIP, "sky_clip": SKY_CLIP,
               "base": {"preset": base.preset, "sha256": base.sha256, "name": base.identity["name"],
-                       "patch_window": base.cfg.estimator.patch_window, "features_sha256": features_digest(base)}}
+                       "features_sha256": features_digest(base)}}
     save_checkpoint(path, config, {SH_ADDON: head.state_dict()}, dict(meta or {}))
 
 

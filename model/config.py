@@ -30,7 +30,6 @@ __all__ = [
     "F_LOCAL_W",
     "IMAGE_H",
     "IMAGE_W",
-    "LOCAL_HEADS",
     "SUN_HEADS",
     "NO_SUN",
     "N_SUN_CELLS",
@@ -38,9 +37,10 @@ __all__ = [
     "PANO_H",
     "PANO_W",
     "PATCH_SIZE",
-    "PATCH_WINDOWS",
     "PRESETS",
     "SUN_COLS",
+    "SKY_CLIP",
+    "LOCAL_CLIP",
     "SPHERE_DECODER_NOTES",
     "SUN_ROWS",
     "Z_LOCAL",
@@ -87,8 +87,6 @@ PATCH_SIZE = 3
 
 BACKBONES = ("sold", "effnet_lite0")
 """Implemented estimator backbones: "sold" (the original's) and "effnet_lite0" (ImageNet EfficientNet-Lite0)."""
-LOCAL_HEADS = ("code",)
-"""Implemented local heads. "sh" (Ours_SH, supplement §7.5) is planned, not implemented."""
 SUN_HEADS = ("paper", "compact")
 """Implemented sun-position heads (``EstimatorNetConfig.sun_head``)."""
 DECODERS = ("paper", "sphere")
@@ -109,8 +107,10 @@ SPHERE_DECODER_NOTES = (
     "path on [z_local, z_sky, z_sun]. D_sil: FiLM on z_local. Nearest up-sampling is already seam-exact."
 )
 """What ``decoder="sphere"`` changes, recorded in the preset and in every checkpoint's config by the field."""
-PATCH_WINDOWS = ("centred", "legacy")
-"""Row window of the 3x3 patch: "centred" = rows [R-1, R+2) (ours), "legacy" = rows [R-3, R) (original)."""
+SKY_CLIP = 50.0
+"""Default :attr:`GlobalAEConfig.sky_clip`: E_sky sees and D_sky reconstructs ``min(H, SKY_CLIP)``."""
+LOCAL_CLIP = 4.0
+"""Default :attr:`LocalAEConfig.local_clip`: local-content pixels are clipped to this before E_local."""
 
 
 def make_divisible(v: float, divisor: int = 8, min_value: int | None = None, round_limit: float = 0.9) -> int:
@@ -150,10 +150,15 @@ def _check_int(owner: str, name: str, value: Any, minimum: int) -> None:
         raise ValueError(f"{owner}.{name} must be an int >= {minimum}, got {value!r}")
 
 
-def _check_choice(owner: str, name: str, value: Any, choices: tuple[str, ...], planned: tuple[str, ...] = ()) -> None:
+def _check_choice(owner: str, name: str, value: Any, choices: tuple[str, ...]) -> None:
     if value not in choices:
-        hint = f" ({', '.join(map(repr, planned))} planned, not implemented)" if planned else ""
-        raise ValueError(f"{owner}.{name} must be one of {choices}{hint}, got {value!r}")
+        raise ValueError(f"{owner}.{name} must be one of {choices}, got {value!r}")
+
+
+def _check_clip(owner: str, name: str, value: Any) -> float:
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value) or value <= 0:
+        raise ValueError(f"{owner}.{name} must be a finite number > 0, got {value!r}")
+    return float(value)
 
 
 @dataclass(frozen=True)
@@ -168,10 +173,14 @@ class GlobalAEConfig:
     decoder outputs radiance (False)."""
     decoder: str = "paper"
     """D_sky / D_sun architecture: "paper" (the supplement's) or "sphere" (:data:`SPHERE_DECODER_NOTES`)."""
+    sky_clip: float = SKY_CLIP
+    """E_sky encodes and D_sky reconstructs ``tonemap(min(H, sky_clip))``: the dome with the sun clipped off (the
+    sun is D_sun's). Training, code extraction and the autoencoder evaluation read it from here."""
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "width", _check_width("GlobalAEConfig", self.width))
         _check_choice("GlobalAEConfig", "decoder", self.decoder, DECODERS)
+        object.__setattr__(self, "sky_clip", _check_clip("GlobalAEConfig", "sky_clip", self.sky_clip))
 
     def channels(self, c: int) -> int:
         """Scaled channel count of the paper's ``c``."""
@@ -186,10 +195,15 @@ class LocalAEConfig:
     """Multiplier on the paper's channel lists; channels = make_divisible(c * width, 8)."""
     decoder: str = "paper"
     """D_sil / R_app architecture: "paper" (the supplement's) or "sphere" (:data:`SPHERE_DECODER_NOTES`)."""
+    local_clip: float = LOCAL_CLIP
+    """E_local encodes ``tonemap(clip_local(P, M_sil, local_clip))``: the panorama's local content (silhouette = 1)
+    clipped to this (:func:`model.lighting.tonemap.clip_local`). Training, code extraction and the autoencoder
+    evaluation read it from here."""
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "width", _check_width("LocalAEConfig", self.width))
         _check_choice("LocalAEConfig", "decoder", self.decoder, DECODERS)
+        object.__setattr__(self, "local_clip", _check_clip("LocalAEConfig", "local_clip", self.local_clip))
 
     def channels(self, c: int) -> int:
         """Scaled channel count of the paper's ``c``."""
@@ -220,15 +234,11 @@ class EstimatorNetConfig:
     """Only for "effnet_lite0": freeze the pretrained trunk (no gradients, BN kept in eval mode under ``.train()``)
     so that only the fusion layers and the heads train; costs only the trunk's forward. False fine-tunes it.
     Ignored by "sold"."""
-    local_head: str = "code"
-    """Per-pixel head: "code" = MLP to z_local for D_sil/R_app. "sh" (Ours_SH) is planned."""
     sun_head: str = "paper"
     """Sun-position head: "paper" (C(3) R×1 at 30×40, two average pools to 3×4, FC) or "compact" (pool to
     15×20, three thin convs, dropout, FC from an 8×10 map; 0.054 vs 0.37 GFLOP forward at ``small``, 0.79 M vs
     0.27 M parameters). Trained on the same cached features, "compact" generalised far better with the data we
     have (held-out figures in the shipped model card and ``model/weights/README``)."""
-    patch_window: str = "centred"
-    """Rows of the 3x3 F_local patch: "centred" on the pixel's cell (ours) or "legacy" = [R-3, R) (original)."""
     sun_irradiance_head: bool = False
     """An extra head (the code head's layout, one output) regressing the sun's log irradiance from F_global; the
     decoded sun is then scaled to it wherever it is placed (:meth:`model.facade.LightingModel.decode_dome`). Not in
@@ -245,8 +255,6 @@ class EstimatorNetConfig:
         _check_choice(owner, "backbone", self.backbone, BACKBONES)
         if not isinstance(self.freeze_backbone, bool):
             raise ValueError(f"{owner}.freeze_backbone must be a bool, got {self.freeze_backbone!r}")
-        _check_choice(owner, "local_head", self.local_head, LOCAL_HEADS, ("sh",))
-        _check_choice(owner, "patch_window", self.patch_window, PATCH_WINDOWS)
         _check_choice(owner, "sun_head", self.sun_head, SUN_HEADS)
         if not isinstance(self.sun_irradiance_head, bool):
             raise ValueError(f"{owner}.sun_irradiance_head must be a bool, got {self.sun_irradiance_head!r}")
@@ -334,8 +342,8 @@ def get_config(name: str, /, **overrides: Any) -> UrbanLightConfig:
         TypeError: a group override that is neither its config class nor a dict.
 
     Example:
-        >>> get_config("tiny", estimator={"patch_window": "legacy"}).estimator.patch_window
-        'legacy'
+        >>> get_config("tiny", estimator={"n_res_vis": 2}).estimator.n_res_vis
+        2
     """
     if name not in PRESETS:
         raise ValueError(f"unknown preset {name!r}; valid presets: {', '.join(PRESETS)}")
@@ -357,11 +365,20 @@ def config_to_dict(cfg: UrbanLightConfig) -> dict[str, Any]:
     return dataclasses.asdict(cfg)
 
 
+_REMOVED_FIELDS: dict[str, dict[str, Any]] = {
+    "estimator": {"patch_window": "centred", "local_head": "code"},
+}
+"""Fields that checkpoints may still carry, by group, with the only value now implemented: the F_local patch is
+centred on the pixel's cell (SPEC §2.4) and the local head is the code MLP (the SH head is an add-on,
+:mod:`model.addons`)."""
+
+
 def config_from_dict(d: dict[str, Any]) -> UrbanLightConfig:
     """Inverse of :func:`config_to_dict`.
 
     The four top-level keys are required; fields missing inside a group take their defaults (so a
-    checkpoint written before a field existed still loads). Unknown keys are refused.
+    checkpoint written before a field existed still loads). A removed field (:data:`_REMOVED_FIELDS`) is
+    dropped when it holds the one value the code now implements, refused otherwise. Unknown keys are refused.
 
     Raises:
         ValueError: missing or unknown keys, invalid values.
@@ -380,6 +397,11 @@ def config_from_dict(d: dict[str, Any]) -> UrbanLightConfig:
         if not isinstance(sub, dict):
             raise TypeError(f"config[{key!r}] must be a dict, got {type(sub).__name__}")
         names = [f.name for f in dataclasses.fields(cls)]
+        sub = dict(sub)
+        for old, only in _REMOVED_FIELDS.get(key, {}).items():
+            if old in sub and sub.pop(old) != only:
+                raise ValueError(f"config[{key!r}]: {old}={d[key][old]!r} is no longer implemented (only {only!r}, "
+                                 f"which is now the rule without a field)")
         extra = sorted(set(sub) - set(names))
         if extra:
             raise ValueError(f"config[{key!r}]: unknown {cls.__name__} field(s) {extra}; valid fields: {names}")

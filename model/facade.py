@@ -379,7 +379,7 @@ class LightingModel(nn.Module):
         with self._ctx():
             if f.F_local is None:
                 f.F_local = self.estimator.local_features(f.F_global) if s is None else s.hourglass(f.F_global)
-            patches = gather_patches(f.F_local, xy_net, self.estimator.cfg.patch_window)
+            patches = gather_patches(f.F_local, xy_net)
             z_local = self.estimator.local_code_head(patches).float()
             sh = s.sh_head(patches).float() if s is not None and s.sh_head is not None else None
         vis, cls = classify_patches(self._visibility_patches(f, xy_net), g)

@@ -106,9 +106,12 @@ def load_domes(path: Path, limit: int | None = None) -> dict[str, Tensor]:
 
 # ------------------------------------------------------------------------------------------------ predictors
 @torch.no_grad()
-def reconstruct(m, H: Tensor, sun_dir: Tensor, sunny: Tensor, sky_clip: float = 50.0, batch: int = 64) -> Tensor:
+def reconstruct(m, H: Tensor, sun_dir: Tensor, sunny: Tensor, sky_clip: float | None = None,
+                batch: int = 64) -> Tensor:
     """Encode → decode at the true sun, composed as stage 1 does: ``P_sky (1 - M_sun) + P_sun`` (linear, (N, 3, 32,
-    128)). ``m`` is a :class:`model.facade.LightingModel`."""
+    128)). ``m`` is a :class:`model.facade.LightingModel`; ``sky_clip`` None = its ``cfg.global_ae.sky_clip``."""
+    if sky_clip is None:
+        sky_clip = m.cfg.global_ae.sky_clip
     norm = m.cfg.global_ae.sun_solid_angle_norm
     dev = next(m.sky_decoder.parameters()).device
     nets = (m.sky_encoder, m.sun_encoder, m.sky_decoder, m.sun_decoder)
@@ -237,7 +240,7 @@ def evaluate_autoencoders(model, data: Path, baseline_domes: Path | None = None,
     ``baseline_domes`` (None: fitted on the evaluated domes themselves, flagged in ``baselines_fit_on``)."""
     d = load_domes(data, limit)
     if sky_clip is None:
-        sky_clip = float(model.meta.get("stages", {}).get("stage1", {}).get("config", {}).get("sky_clip", 50.0))
+        sky_clip = model.cfg.global_ae.sky_clip
     H, sd, sunny, cond = d["dome"].clamp_min(0), d["sun_dir"], d["sunny"], d["condition"]
     H_hat = reconstruct(model, H, sd, sunny, sky_clip)
     res = {"model": by_condition(H_hat, H, sd, sunny, cond)}
@@ -292,9 +295,8 @@ def evaluate_local(model, data: Path, limit: int | None = None, sky_clip: float 
     from model.data.samples import list_samples
     from model.lighting.tonemap import clip_local
 
-    st = model.meta.get("stages", {})
-    sky_clip = sky_clip or float(st.get("stage1", {}).get("config", {}).get("sky_clip", 50.0))
-    local_clip = local_clip or float(st.get("stage2", {}).get("config", {}).get("local_clip", 4.0))
+    sky_clip = sky_clip or model.cfg.global_ae.sky_clip
+    local_clip = local_clip or model.cfg.local_ae.local_clip
     dirs = list_samples(Path(data).expanduser())[:limit]
     if not dirs:
         raise FileNotFoundError(f"{data}: no samples (directories with a meta.json)")

@@ -11,8 +11,7 @@ SPEC §5's compute rules fall out of the structure::
 
 Deliberate changes from the original (kept on purpose): M_vis is visibility (1 = lit); the sun head
 has 257 outputs (256 cells + "no sun", logits, no softmax); the 3×3 patch is centred on the pixel's
-cell (``patch_window="legacy"`` gives the original rows [R−3, R)); patches of all pixels are gathered
-in one op; the last MLP layer has no activation; unused blocks are not built; nothing assumes CUDA.
+cell (the original takes the rows [R−3, R) above it); patches of all pixels are gathered in one op; the last MLP layer has no activation; unused blocks are not built; nothing assumes CUDA.
 """
 
 from __future__ import annotations
@@ -34,7 +33,6 @@ from model.config import (
     IMAGE_W,
     N_SUN_CLASSES,
     PATCH_SIZE,
-    PATCH_WINDOWS,
     Z_LOCAL,
     Z_SKY,
     Z_SUN,
@@ -84,13 +82,12 @@ def pixel_cells(xy_net: Tensor) -> Tensor:
     return torch.minimum(cells.clamp(min=0), upper)
 
 
-def gather_patches(F_local: Tensor, xy_net: Tensor, window: str = "centred") -> Tensor:
+def gather_patches(F_local: Tensor, xy_net: Tensor) -> Tensor:
     """Pixel-aligned 3×3 patches of F_local for all pixels of all images, in one gather.
 
     Convention:
         - columns [C−1, C+2) around the pixel's cell (C, R) (see :func:`pixel_cells`)
-        - rows [R−1, R+2) for ``window="centred"`` (ours, SPEC §2.4); [R−3, R) for ``"legacy"`` (the
-          original's rows above the pixel)
+        - rows [R−1, R+2) (SPEC §2.4)
         - at the borders the window is shifted inward, never padded
         - flattened channel-major: feature index = c·9 + 3·dy + dx
 
@@ -98,20 +95,16 @@ def gather_patches(F_local: Tensor, xy_net: Tensor, window: str = "centred") -> 
         F_local: (B, C, 60, 80).
         xy_net: (B, N, 2), x right, y down in the 320×240 grid (SPEC §2.4). Non-finite values end up in
             a border cell; validate positions before calling.
-        window: "centred" or "legacy".
     Returns:
         patches, shape (B, N, 9·C).
     """
-    if window not in PATCH_WINDOWS:
-        raise ValueError(f"window must be one of {PATCH_WINDOWS}, got {window!r}")
     check_shape(F_local, ["B", "C", F_LOCAL_H, F_LOCAL_W], "F_local")
     B, C, H, W = F_local.shape
     check_shape(xy_net, [B, "N", 2], "xy_net")
     N = xy_net.shape[1]
     cells = pixel_cells(xy_net)
-    back = 1 if window == "centred" else PATCH_SIZE
     col0 = (cells[..., 0] - 1).clamp(0, W - PATCH_SIZE)
-    row0 = (cells[..., 1] - back).clamp(0, H - PATCH_SIZE)
+    row0 = (cells[..., 1] - 1).clamp(0, H - PATCH_SIZE)
     offs = torch.arange(PATCH_SIZE, device=F_local.device)
     rows = row0[..., None, None] + offs[:, None]  # (B, N, 3, 1)
     cols = col0[..., None, None] + offs[None, :]  # (B, N, 1, 3)
@@ -312,8 +305,6 @@ class EstimatorNet(nn.Module):
         super().__init__()
         dd = {"device": device, "dtype": dtype}
         self.cfg = cfg
-        if cfg.local_head != "code":  # room for "sh"
-            raise NotImplementedError(f"local_head {cfg.local_head!r}")
         if cfg.backbone == "sold":
             self.backbone: nn.Module = Backbone(cfg, **dd)
         elif cfg.backbone == "effnet_lite0":
@@ -358,9 +349,9 @@ class EstimatorNet(nn.Module):
         """F_local (B, C', 60, 80) and positions xy_net (B, N, 2) → z_local (B, N, 64).
 
         ``xy_net``: x right, y down in the 320×240 grid, integer values at pixel centres (SPEC §2.4).
-        The 3×3 patch follows ``cfg.patch_window`` (see :func:`gather_patches`).
+        The 3×3 patch is centred on the pixel's cell (see :func:`gather_patches`).
         """
-        return self.local_code_head(gather_patches(F_local, xy_net, self.cfg.patch_window))
+        return self.local_code_head(gather_patches(F_local, xy_net))
 
     def forward(self, image: Tensor, xy_net: Tensor | None = None) -> EstimatorOutput:
         """Every estimate at once (training); the service calls the split methods instead."""

@@ -21,16 +21,13 @@ import itertools
 
 from torch import Tensor, nn
 
+from model.config import LOCAL_CLIP, SKY_CLIP
 from model.lighting.sh_order import sh_count
 
 __all__ = ["SH_ORDER", "LOCAL_CLIP", "SKY_CLIP", "SHHead"]
 
 SH_ORDER = 5
 """Order of the predicted SH (36 coefficients per colour channel), as the paper's Ours_SH."""
-LOCAL_CLIP = 4.0
-"""Local-content pixels (silhouette = 1) of the target are clipped to this (stage 2/3's ``local_clip``)."""
-SKY_CLIP = 50.0
-"""Every pixel of the target is clipped to this before the log map (stage 1's ``sky_clip``: removes the sun)."""
 
 
 class SHHead(nn.Module):

@@ -104,7 +104,7 @@ def extract_sh_data(m: LightingModel, data: PackedDataset, batch: int = 8, progr
         F_local = est.local_features(est.forward_features(b["image"].to(m.device)))
         xy = b["pixels"].float().to(m.device)
         B, P = xy.shape[:2]
-        xs.append(gather_patches(F_local, xy, est.cfg.patch_window).reshape(B * P, -1).float().cpu())
+        xs.append(gather_patches(F_local, xy).reshape(B * P, -1).float().cpu())
         ys.append(sh_targets(b["local"].flatten(0, 1), b["mask"].flatten(0, 1)))
         sc.append(torch.from_numpy(np.repeat(data.scene_id[idx], P)))
         if bar is not None:

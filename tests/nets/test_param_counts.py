@@ -161,17 +161,20 @@ class TestConfig:
     def test_defaults(self):
         e = get_config("paper").estimator
         assert (e.n_res_backbone, e.n_res_vis, e.hourglass_stacks) == (1, 1, 2)
-        assert (e.backbone, e.local_head, e.patch_window) == ("sold", "code", "centred")
+        assert e.backbone == "sold" and not e.sun_irradiance_head
+        cfg = get_config("paper")
+        assert (cfg.global_ae.sky_clip, cfg.local_ae.local_clip) == (50.0, 4.0)
 
     def test_exception_unknown_preset_names_valid_ones(self):
         with pytest.raises(ValueError, match="paper.*base.*small.*tiny"):
             get_config("huge")
 
     def test_overrides(self):
-        cfg = get_config("tiny", estimator={"patch_window": "legacy", "n_res_vis": 2})
-        assert cfg.estimator.patch_window == "legacy" and cfg.estimator.n_res_vis == 2
-        assert cfg.estimator.width == 0.125 and cfg.global_ae == PRESETS["tiny"].global_ae
-        assert PRESETS["tiny"].estimator.patch_window == "centred"  # presets untouched
+        cfg = get_config("tiny", estimator={"hourglass_stacks": 3, "n_res_vis": 2}, global_ae={"sky_clip": 20})
+        assert cfg.estimator.hourglass_stacks == 3 and cfg.estimator.n_res_vis == 2
+        assert cfg.estimator.width == 0.125 and cfg.local_ae == PRESETS["tiny"].local_ae
+        assert cfg.global_ae.sky_clip == 20.0 and isinstance(cfg.global_ae.sky_clip, float)
+        assert PRESETS["tiny"].estimator.hourglass_stacks == 2 and PRESETS["tiny"].global_ae.sky_clip == 50.0
         assert get_config("tiny", global_ae=GlobalAEConfig(width=0.3)).global_ae.width == 0.3
         assert get_config("tiny", name="mine").name == "mine"
 
@@ -181,8 +184,10 @@ class TestConfig:
             {"depth": 3},
             {"estimator": {"depth": 3}},
             {"estimator": {"backbone": "resnet"}},
-            {"estimator": {"local_head": "sh"}},
-            {"estimator": {"patch_window": "above"}},
+            {"estimator": {"local_head": "code"}},
+            {"estimator": {"patch_window": "centred"}},
+            {"global_ae": {"sky_clip": 0.0}},
+            {"local_ae": {"local_clip": float("nan")}},
             {"estimator": {"width": 0.0}},
             {"estimator": {"n_res_backbone": -1}},
             {"estimator": {"hourglass_stacks": 0}},
@@ -193,13 +198,25 @@ class TestConfig:
         with pytest.raises((ValueError, TypeError)):
             get_config("tiny", **overrides)
 
+    def test_checkpoint_configs_with_removed_fields(self):
+        """A checkpoint's config may still name the centred patch window and the code head (fields that no longer
+        exist): they load; the original's "legacy" window, never implemented now, is refused by name."""
+        d = config_to_dict(get_config("tiny"))
+        assert "patch_window" not in d["estimator"] and "local_head" not in d["estimator"]
+        old = {**d, "estimator": {**d["estimator"], "patch_window": "centred", "local_head": "code"}}
+        assert config_from_dict(old) == get_config("tiny")
+        with pytest.raises(ValueError, match="patch_window='legacy' is no longer implemented"):
+            config_from_dict({**d, "estimator": {**d["estimator"], "patch_window": "legacy"}})
+        old_ae = {**d, "global_ae": {k: v for k, v in d["global_ae"].items() if k != "sky_clip"}}
+        assert config_from_dict(old_ae).global_ae.sky_clip == 50.0  # written before the clips were fields
+
     def test_frozen(self):
         with pytest.raises(dataclasses.FrozenInstanceError):
             PRESETS["tiny"].estimator.width = 2.0  # type: ignore[misc]
 
     @pytest.mark.parametrize("preset", list(PRESETS))
     def test_dict_round_trip(self, preset):
-        cfg = get_config(preset, estimator={"patch_window": "legacy"})
+        cfg = get_config(preset, estimator={"n_res_vis": 2}, local_ae={"local_clip": 3.5})
         d = config_to_dict(cfg)
         assert config_from_dict(d) == cfg
         assert config_from_dict(json.loads(json.dumps(d))) == cfg
@@ -220,8 +237,8 @@ class TestConfig:
 
     def test_from_dict_missing_group_field_takes_default(self):
         d = config_to_dict(PRESETS["tiny"])
-        del d["estimator"]["patch_window"]
-        assert config_from_dict(d).estimator.patch_window == "centred"
+        del d["estimator"]["hourglass_stacks"]
+        assert config_from_dict(d).estimator.hourglass_stacks == 2
 
     def test_from_dict_int_width(self):
         d = config_to_dict(PRESETS["paper"])

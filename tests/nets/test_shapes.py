@@ -149,9 +149,8 @@ class TestEveryPreset:
             outs = _outputs(net(*args))
             assert {k: tuple(v.shape) for k, v in outs.items()} == expected, (preset, name)
 
-    def test_legacy_window_and_more_res_build(self):
-        cfg = get_config("small", estimator={"patch_window": "legacy", "n_res_backbone": 2, "n_res_vis": 2,
-                                             "hourglass_stacks": 3})
+    def test_more_res_build(self):
+        cfg = get_config("small", estimator={"n_res_backbone": 2, "n_res_vis": 2, "hourglass_stacks": 3})
         net = EstimatorNet(cfg.estimator, device="meta")
         (image, xy), expected = _inputs("estimator", 1, device="meta")
         assert tuple(net(image, xy).z_local.shape) == expected["z_local"]
@@ -173,7 +172,7 @@ class TestSunHeads:
             get_config("small", estimator={"sun_head": "huge"})
 
 
-def _reference_patches(F_local: torch.Tensor, xy: torch.Tensor, window: str) -> torch.Tensor:
+def _reference_patches(F_local: torch.Tensor, xy: torch.Tensor) -> torch.Tensor:
     """Per-pixel loop, written independently from SPEC §2.4: the slow reference."""
     B, C, H, W = F_local.shape
     out = torch.empty(B, xy.shape[1], C * 9)
@@ -183,7 +182,7 @@ def _reference_patches(F_local: torch.Tensor, xy: torch.Tensor, window: str) -> 
             col = min(max(math.floor((x + 0.5) / 4), 0), W - 1)
             row = min(max(math.floor((y + 0.5) / 4), 0), H - 1)
             c0 = min(max(col - 1, 0), W - 3)
-            r0 = min(max(row - 1 if window == "centred" else row - 3, 0), H - 3)
+            r0 = min(max(row - 1, 0), H - 3)
             out[b, n] = F_local[b, :, r0:r0 + 3, c0:c0 + 3].reshape(-1)
     return out
 
@@ -201,13 +200,12 @@ class TestPixelCells:
 
 
 class TestGatherPatches:
-    @pytest.mark.parametrize("window", ["centred", "legacy"])
-    def test_matches_per_pixel_loop(self, window):
+    def test_matches_per_pixel_loop(self):
         g = torch.Generator().manual_seed(0)
         F_local = torch.randn(2, 5, 60, 80, generator=g)
         xy = torch.rand(2, 40, 2, generator=g) * torch.tensor([320.0, 240.0]) - 0.5
         xy[:, :8] = torch.tensor(CORNERS + [[-0.5, -0.5], [319.5, 239.5], [1.0, 5.0], [318.0, 6.0]])
-        assert torch.equal(gather_patches(F_local, xy, window), _reference_patches(F_local, xy, window))
+        assert torch.equal(gather_patches(F_local, xy), _reference_patches(F_local, xy))
 
     def test_convention_channel_major(self):
         F_local = torch.arange(2 * 60 * 80, dtype=torch.float32).view(1, 2, 60, 80)
@@ -248,8 +246,6 @@ class TestGatherPatches:
         assert gather_patches(torch.randn(2, 4, 60, 80), torch.zeros(2, 0, 2)).shape == (2, 0, 36)
 
     def test_exception(self):
-        with pytest.raises(ValueError, match="window"):
-            gather_patches(torch.randn(1, 4, 60, 80), torch.zeros(1, 1, 2), "above")
         with pytest.raises(ShapeError):
             gather_patches(torch.randn(1, 4, 30, 40), torch.zeros(1, 1, 2))
         with pytest.raises(ShapeError):
@@ -259,8 +255,7 @@ class TestGatherPatches:
 @pytest.fixture(scope="module")
 def nets():
     torch.manual_seed(0)
-    return {w: EstimatorNet(get_config("tiny", estimator={"patch_window": w}).estimator).eval()
-            for w in ("centred", "legacy")}
+    return {"centred": EstimatorNet(get_config("tiny").estimator).eval()}
 
 
 class TestLocalCodes:
@@ -284,12 +279,6 @@ class TestLocalCodes:
         before, after = self._codes_after_bump(nets["centred"], 28, 40)  # two cells above
         assert torch.equal(before, after)
         before, after = self._codes_after_bump(nets["centred"], 31, 41)  # diagonal neighbour below
-        assert not torch.allclose(before, after)
-
-    def test_convention_legacy_window(self, nets):
-        before, after = self._codes_after_bump(nets["legacy"], 30, 40)  # own row excluded: rows [27, 30)
-        assert torch.equal(before, after)
-        before, after = self._codes_after_bump(nets["legacy"], 28, 40)
         assert not torch.allclose(before, after)
 
     def test_last_layer_has_no_activation(self, nets):
