@@ -1,28 +1,28 @@
-"""``python -m model.train``: the three-stage pipeline, resumable, one run directory under $URBANLIGHT_HOME/runs.
+"""``python -m model.train``: four stages, a recipe, export and calibrate; one run directory per model.
 
-    python -m model.train stage1 --run small-v1 --preset small --domes DIR [--data DIR] [--steps N]
-    python -m model.train stage1d --run small-v1 --domes DIR [--data DIR]   (D_sun alone, for the measured sun energy)
-    python -m model.train stage2 --run small-v1 --data DIR
-    python -m model.train stage3g --run small-v1 --data DIR   (frozen pretrained trunk only: global heads on cached features)
-    python -m model.train stage3 --run small-v1 --data DIR
-    python -m model.train stage3t --run small-v1 --data DIR   (stage 3 with the frozen pretrained trunk fine-tuned too: a GPU)
-    python -m model.train stage3h --run small-v1 --data DIR   (after stage3: global heads only, on cached F_global)
-    python -m model.train stage3s --run small-v1 --data DIR   (a fresh "compact" sun-position head alone, on cached F_global)
-    python -m model.train stage3e --run small-v1 --data DIR   (the sun-code head alone, with the measured sun energy)
-    python -m model.train stage3v --run small-v1 --data DIR   (the visibility head alone, on cached F_global)
-    python -m model.train stage3i --run small-v1 --data DIR   (the explicit sun-irradiance head, on cached F_global)
-    python -m model.train all    --run small-v1 --preset small --domes DIR --data DIR
-    python -m model.train export --run small-v1 --out model/weights/urbanlight-small.pt
+    python -m model.train stage1 --run R [--model urbanlight-small] --domes DIR [--preset plateau --val DIR]
+    python -m model.train stage1 --run R --preset sun-energy --domes DIR [--data DIR]
+    python -m model.train stage2 --run R --data DIR
+    python -m model.train stage3 --run R --data DIR
+    python -m model.train finetune --run R --preset NAME --data DIR      (NAME: see finetune --help)
+    python -m model.train recipe urbanlight-small --data DIR [--data DIR] --domes DIR   (every step, resumable)
+    python -m model.train recipe urbanlight-small --tiny                 (the same on tiny generated data)
+    python -m model.train export --run R --out model/weights/urbanlight-small.pt
+    python -m model.train calibrate --weights W --data DIR --out W2
 
-Each stage starts from the run's ``model.pt`` (a SPEC §6 checkpoint that accumulates the stages' networks and,
-in ``meta.stages``, their steps, wall time and samples/s) and resumes from its ``{stage}.state.pt``.
-``--dry-run`` runs 2 steps on whatever data is given (or on random tensors) to check a single pass.
+A run (``$URBANLIGHT_HOME/runs/R``, or a path) holds one ``model.pt`` (a SPEC §6 checkpoint): a new run builds the
+model preset ``--model`` (its architecture is fixed from then on) or starts from ``--from WEIGHTS``. Each stage
+trains some of its networks, resumes from ``{record}.state.pt`` and records its steps, wall time, samples/s,
+precision, config and data in ``meta.stages[record]`` (the record is the preset's name, or ``--as NAME``).
+``--dry-run`` runs 2 steps on the data given to check a single pass.
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
+import shutil
 import sys
 import time
 from pathlib import Path
@@ -30,18 +30,23 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from model.data.paths import runs_dir
+from model.data.samples import DomeSource, pack
 from model.facade import LightingModel
 from model.nets import build_info_encoders
 from model.provenance import scene_ranges
 from model.redact import redact_meta
 from model.runtime import cpu_info
 from model.train import stages as S
-from model.train.config import stage_config, to_dict
-from model.data.samples import DomeSource, pack
+from model.train.config import READS, STAGE_PRESETS, STAGES, Preset, get_preset, stage_config, to_dict
 from model.train.loop import dist_setup, dist_teardown, is_main, train_loop
-from model.data.paths import runs_dir
 
-__all__ = ["main"]
+__all__ = ["main", "build_parser", "run_stage", "SH_ADDON_NAME", "DEFAULT_MODEL"]
+
+DEFAULT_MODEL = "urbanlight-small"
+"""Model preset a new run builds when no ``--model`` or ``--from`` is given: the shipped architecture."""
+SH_ADDON_NAME = "model-sh.pt"
+"""The SH add-on a run's ``sh-head`` preset writes beside its ``model.pt`` (``export`` copies it beside its output)."""
 
 
 def _overrides(args) -> dict:
@@ -54,48 +59,62 @@ def _overrides(args) -> dict:
         o.update(steps=2, batch=min(o.get("batch", 4), 4), log_every=1)
     for kv in args.set or []:
         k, _, v = kv.partition("=")
-        o[k] = json.loads(v)
+        try:
+            o[k] = json.loads(v)
+        except json.JSONDecodeError:
+            raise SystemExit(f"--set {kv}: the value must be JSON (e.g. 2.0, true, \"text\")") from None
     return o
 
 
-def _load_run_model(run: Path, preset: str | None, seed: int, backbone: str | None = None,
-                    start_from: str | None = None) -> LightingModel:
+def same_architecture(a, b) -> bool:
+    """Whether two model configs build the same networks (their preset labels aside)."""
+    return dataclasses.replace(a, name="_") == dataclasses.replace(b, name="_")
+
+
+def _load_run_model(run: Path, model: str | None, seed: int, start_from: str | None = None) -> LightingModel:
+    """The run's model: its ``model.pt``; for a new run the checkpoint ``start_from`` ("shipped" = the shipped
+    weights) or a freshly built ``model`` preset (random weights and the pretrained trunk)."""
+    from model.config import get_config
+
     path = run / "model.pt"
     if path.exists():
         m = LightingModel.load(path)
-        if preset and m.preset != preset:
-            raise SystemExit(f"{path} holds preset {m.preset!r}, not {preset!r}; use another --run")
+        if model and not same_architecture(m.cfg, get_config(model)):
+            raise SystemExit(f"{path} holds a {m.preset!r} model, not {model!r}; use another --run")
         return m
-    if start_from:  # a new run that continues from trained weights (its stages' records come along)
-        src = None if start_from == "default" else Path(start_from)
+    if start_from:  # a new run that continues from trained weights (their stage records come along)
+        src = None if start_from == "shipped" else Path(start_from)
         if src is not None and not src.is_file():
             raise SystemExit(f"--from {start_from}: no such weights file")
         m = LightingModel.load(src)
-        if preset and m.preset != preset:
-            raise SystemExit(f"--from {start_from} holds preset {m.preset!r}, not {preset!r}")
+        if model and not same_architecture(m.cfg, get_config(model)):
+            raise SystemExit(f"--from {start_from} holds a {m.preset!r} model, not {model!r}")
         m.meta.setdefault("stages", {})
-        m.meta["started_from"] = str(src or "default (the shipped weights)")
+        m.meta["started_from"] = str(src or "the shipped weights")
         return m
-    if not preset:
-        raise SystemExit(f"{path} does not exist: start with stage1 and --preset")
-    over = {"estimator": {"backbone": backbone}} if backbone else {}
-    m = LightingModel.build(preset, seed=seed, **over)
-    m.meta = {"name": f"urbanlight-{preset}", "preset": preset, "backbone": m.cfg.estimator.backbone, "stages": {}}
+    name = model or DEFAULT_MODEL
+    try:
+        m = LightingModel.build(name, seed=seed)
+    except ValueError as e:
+        raise SystemExit(f"--model: {e}") from None
+    m.meta = {"name": name if name.startswith("urbanlight") else f"urbanlight-{name}", "preset": name,
+              "backbone": m.cfg.estimator.backbone, "stages": {}}
     return m
 
 
-def _save_run_model(m: LightingModel, run: Path, stage: str, summary: dict, extra: dict) -> None:
+def _save_run_model(m: LightingModel, run: Path, record: str, summary: dict, extra: dict) -> None:
     if not is_main():
         return
-    m.meta.setdefault("stages", {})[stage] = {**summary, **extra}
+    m.meta.setdefault("stages", {})[record] = {**summary, **extra}
     m.meta["random_weights"] = False
     m.meta["machine"] = cpu_info()["model"]
     m.save(run / "model.pt")
 
 
-def _stage_done(m: LightingModel, stage: str, steps: int) -> bool:
-    st = m.meta.get("stages", {}).get(stage, {})
-    return bool(st.get("done")) and st.get("steps", 0) >= steps
+def stage_done(m: LightingModel, record: str, steps: int | None = None) -> bool:
+    """Whether the run's record says the stage finished (with at least ``steps`` steps, where given)."""
+    st = m.meta.get("stages", {}).get(record, {})
+    return bool(st.get("done")) and (steps is None or st.get("steps", 0) >= steps)
 
 
 def _data_seeds(data) -> dict:
@@ -105,120 +124,159 @@ def _data_seeds(data) -> dict:
             "scenes": scene_ranges(data.scene_id.tolist())}
 
 
-def cmd_stage1(args, m: LightingModel, run: Path) -> None:
-    cfg = stage_config("stage1", **_overrides(args))
-    packed = pack(Path(args.data)) if args.data else None
-    domes = DomeSource(Path(args.domes) if args.domes else None, packed)
-    info = build_info_encoders(m.cfg)
-    mod = S.Stage1(m, info, cfg)
-    for p in mod.parameters():
-        p.requires_grad_(True)
-    main_params = [p for n, p in mod.named_parameters() if not n.startswith(("sky_info", "sun_info"))]
-    info_params = [p for n, p in mod.named_parameters() if n.startswith(("sky_info", "sun_info"))]
-    groups = [{"params": main_params}, {"params": info_params, "lr": cfg.lr * cfg.info_lr_mult}]
-
-    def batch_fn(g):
-        idx = torch.randint(len(domes), (cfg.batch,), generator=g).numpy()
-        return S.stage1_batch(domes.batch(idx), cfg, g)
-
-    extra = {"config": to_dict(cfg), "domes": len(domes), "dome_dir": args.domes}
-    summary = train_loop("stage1", mod, groups, batch_fn, cfg, run, args.device,
-                         on_checkpoint=lambda step, s: _save_run_model(m, run, "stage1", s, extra),
-                         max_minutes=args.max_minutes)
-    _save_run_model(m, run, "stage1", summary, {**extra, "done": True})
+def _sky_clip(m: LightingModel) -> float:
+    """The sky clip E_sky was trained with: the global autoencoder config's, else stage 1's record, else 50."""
+    v = getattr(m.cfg.global_ae, "sky_clip", None)
+    if v is not None:
+        return float(v)
+    return float(m.meta.get("stages", {}).get("stage1", {}).get("config", {}).get("sky_clip", 50.0))
 
 
-def cmd_stage1d(args, m: LightingModel, run: Path) -> None:
-    """D_sun alone, refitted for the measured sun energy (see ``Stage1SunDecoder``); needs stage 1's networks."""
-    if "stage1" not in m.meta.get("stages", {}):
-        raise SystemExit("stage1d refits the stage-1 sun decoder: run stage1 first")
-    cfg = stage_config("stage1d", **_overrides(args))
-    packed = pack(Path(args.data)) if args.data else None
-    domes = DomeSource(Path(args.domes) if args.domes else None, packed)
-    m.eval()
-    for p in m.parameters():
-        p.requires_grad_(False)
-    if cfg.solid_angle_norm and not m.cfg.global_ae.sun_solid_angle_norm:
-        import dataclasses
-
-        m.cfg = dataclasses.replace(m.cfg, global_ae=dataclasses.replace(m.cfg.global_ae, sun_solid_angle_norm=True))
-    mod = S.Stage1SunDecoder(m, cfg)
-    mod.sun_decoder.requires_grad_(True)
-    extra = {"config": to_dict(cfg), "domes": len(domes), "generator_domes": domes.n_generator,
-             "dome_dir": args.domes, "data": _data_seeds(packed) if packed is not None else None}
-    summary = train_loop("stage1d", mod, [{"params": list(mod.sun_decoder.parameters())}],
-                         lambda g: S.stage1d_batch(domes, cfg, g), cfg, run, args.device,
-                         on_checkpoint=lambda step, s: _save_run_model(m, run, "stage1d", s, extra),
-                         max_minutes=args.max_minutes)
-    _save_run_model(m, run, "stage1d", summary, {**extra, "done": True})
+def _local_clip(m: LightingModel) -> float:
+    """The local clip E_local was trained with: the local autoencoder config's, else stage 2's record, else 4."""
+    v = getattr(m.cfg.local_ae, "local_clip", None)
+    if v is not None:
+        return float(v)
+    return float(m.meta.get("stages", {}).get("stage2", {}).get("config", {}).get("local_clip", 4.0))
 
 
-def _codes(m: LightingModel, run: Path, data, stage: str, local: bool = True) -> dict:
-    """Code labels for ``data``, cached per (stage weights, dataset); without ``local`` only z_sky and z_sun
-    (the global stages: z_local of every probe is most of the cost)."""
+def _needs(m: LightingModel, what: str, *records: str) -> None:
+    stages = m.meta.get("stages", {})
+    if not any(r in stages for r in records):
+        raise SystemExit(f"{what} needs the {' and '.join(records)} networks of this run: run {records[0]} first")
+
+
+def _one_data(args, what: str) -> Path:
+    dirs = args.data or []
+    if len(dirs) != 1:
+        raise SystemExit(f"{what} reads one dataset: give exactly one --data (got {len(dirs)})")
+    d = Path(dirs[0]).expanduser()
+    if not d.is_dir():
+        raise SystemExit(f"--data {d}: no such directory")
+    return d
+
+
+# ----------------------------------------------------------------------------------------------------- stage 1
+
+
+def _stage1(args, m: LightingModel, run: Path, preset: Preset, cfg, record: str) -> None:
+    if preset.name == "plateau":
+        from model.train.stage1_domes import train_stage1
+
+        if not args.val:
+            raise SystemExit("stage1 --preset plateau scores validation domes: give --val DIR")
+        for d in (args.domes, args.val):
+            if not Path(d).expanduser().is_dir():
+                raise SystemExit(f"{d}: no such directory of dome shards")
+        train_stage1(m, run, Path(args.domes).expanduser(), Path(args.val).expanduser(), cfg, record=record,
+                     seed=args.seed or 0, progress=not args.no_progress)
+        return
+    if not args.domes and not args.data:
+        raise SystemExit("stage1 reads sky domes: give --domes DIR (python -m model.synth domes) and/or --data DIR "
+                         "(the samples' domes)")
+    packed = pack(_one_data(args, "stage1")) if args.data else None
+    domes = DomeSource(Path(args.domes).expanduser() if args.domes else None, packed)
+    if preset.name == "sun-energy":
+        _needs(m, "stage1 --preset sun-energy", "stage1")
+        m.eval()
+        for p in m.parameters():
+            p.requires_grad_(False)
+        mod = S.Stage1SunDecoder(m, cfg)
+        mod.sun_decoder.requires_grad_(True)
+        extra = {"config": to_dict(cfg), "domes": len(domes), "generator_domes": domes.n_generator,
+                 "dome_dir": args.domes, "data": _data_seeds(packed) if packed is not None else None}
+        groups = [{"params": list(mod.sun_decoder.parameters())}]
+        batch_fn = lambda g: S.sun_energy_batch(domes, cfg, g)  # noqa: E731
+    else:
+        info = build_info_encoders(m.cfg)
+        mod = S.Stage1(m, info, cfg)
+        for p in mod.parameters():
+            p.requires_grad_(True)
+        main_params = [p for n, p in mod.named_parameters() if not n.startswith(("sky_info", "sun_info"))]
+        info_params = [p for n, p in mod.named_parameters() if n.startswith(("sky_info", "sun_info"))]
+        groups = [{"params": main_params}, {"params": info_params, "lr": cfg.lr * cfg.info_lr_mult}]
+
+        def batch_fn(g):
+            idx = torch.randint(len(domes), (cfg.batch,), generator=g).numpy()
+            return S.stage1_batch(domes.batch(idx), cfg, g)
+
+        extra = {"config": to_dict(cfg), "domes": len(domes), "dome_dir": args.domes}
+    _train(args, m, run, record, mod, groups, batch_fn, cfg, extra)
+
+
+def _train(args, m, run, record, mod, groups, batch_fn, cfg, extra) -> None:
+    extra = {"preset": args.preset_name, "stage": args.cmd, **extra}
+    summary = train_loop(record, mod, groups, batch_fn, cfg, run, args.device,
+                         on_checkpoint=lambda step, s: _save_run_model(m, run, record, s, extra),
+                         max_minutes=args.max_minutes, progress=not args.no_progress)
+    _save_run_model(m, run, record, summary, {**extra, "done": True})
+
+
+# --------------------------------------------------------------------------------------------- stages 2 and 3
+
+
+def _codes(m: LightingModel, run: Path, data, local: bool = True) -> dict:
+    """Code labels for ``data``, cached per (stage-2 weights, dataset); without ``local`` only z_sky and z_sun
+    (the global heads: z_local of every probe is most of the cost)."""
     key = f"{data.names[0]}-{data.names[-1]}-{len(data)}"
     path = run / f"codes_{key}.pt"
-    stamp = json.dumps(m.meta.get("stages", {}).get(stage, {}).get("steps"))
+    stamp = json.dumps([m.meta.get("stages", {}).get(r, {}).get("steps") for r in ("stage1", "stage2")])
     want_local = local and "stage2" in m.meta.get("stages", {})
     if path.exists():
         c = torch.load(path, weights_only=True)
         if c.get("stamp") == stamp and (not want_local or "z_local" in c):
             return c
-    sky_clip = m.meta.get("stages", {}).get("stage1", {}).get("config", {}).get("sky_clip", 50.0)
-    c = S.extract_global_codes(m, data, sky_clip=sky_clip)
+    c = S.extract_global_codes(m, data, sky_clip=_sky_clip(m))
     if want_local:
-        local_clip = m.meta["stages"]["stage2"].get("config", {}).get("local_clip", 4.0)
-        c["z_local"] = S.extract_local_codes(m, data, local_clip=local_clip)
+        c["z_local"] = S.extract_local_codes(m, data, local_clip=_local_clip(m))
     c["stamp"] = stamp
     if is_main():
         torch.save(c, path)
     return c
 
 
-def cmd_stage2(args, m: LightingModel, run: Path) -> None:
-    if "stage1" not in m.meta.get("stages", {}):
-        raise SystemExit("stage2 needs the stage-1 networks: run stage1 first")
-    cfg = stage_config("stage2", **_overrides(args))
-    data = pack(Path(args.data))
+def _stage2(args, m: LightingModel, run: Path, preset: Preset, cfg, record: str) -> None:
+    _needs(m, "stage2", "stage1")
+    data = pack(_one_data(args, "stage2"))
     groups = data.pair_groups()
     if not groups:
-        raise SystemExit(f"{args.data}: no scene rendered under two lightings (pairs needed for stage 2)")
-    sky_clip = m.meta["stages"]["stage1"].get("config", {}).get("sky_clip", 50.0)
-    mod = S.Stage2(m, cfg, sky_clip=sky_clip)
+        raise SystemExit(f"{data.root}: no scene rendered under two lightings (pairs needed for stage 2)")
+    mod = S.Stage2(m, cfg, sky_clip=_sky_clip(m))
     for p in mod.parameters():
         p.requires_grad_(True)
     extra = {"config": to_dict(cfg), "data": _data_seeds(data), "pairs": len(groups)}
-    summary = train_loop("stage2", mod, [{"params": list(mod.parameters())}],
-                         lambda g: S.stage2_batch(data, groups, cfg, g), cfg, run, args.device,
-                         on_checkpoint=lambda step, s: _save_run_model(m, run, "stage2", s, extra),
-                         max_minutes=args.max_minutes)
-    _save_run_model(m, run, "stage2", summary, {**extra, "done": True})
+    _train(args, m, run, record, mod, [{"params": list(mod.parameters())}],
+           lambda g: S.stage2_batch(data, groups, cfg, g), cfg, extra)
 
 
-def cmd_stage3(args, m: LightingModel, run: Path, trunk: bool = False) -> None:
-    """The full stage 3; with ``trunk`` (stage 3t) a frozen pretrained trunk is fine-tuned too, at a lower rate."""
-    stage = "stage3t" if trunk else "stage3"
-    if "stage2" not in m.meta.get("stages", {}):
-        raise SystemExit(f"{stage} needs the stage-1 and stage-2 networks: run stage1 and stage2 first")
+def _stage3(args, m: LightingModel, run: Path, preset: Preset, cfg, record: str) -> None:
+    """Stage 3's losses on full samples; with "trunk" among what the preset trains, a frozen pretrained trunk is
+    fine-tuned too, at ``trunk_lr_mult`` of the rate."""
+    trunk = "trunk" in preset.trains
+    what = f"finetune --preset {preset.name}" if preset.stage == "finetune" else "stage3"
+    _needs(m, what, "stage2")
     est_cfg = m.cfg.estimator
     if trunk and (est_cfg.backbone != "effnet_lite0" or not est_cfg.freeze_backbone):
-        raise SystemExit("stage3t fine-tunes a frozen pretrained trunk (--backbone effnet_lite0); this model's "
-                         f"backbone ({est_cfg.backbone}, freeze_backbone={est_cfg.freeze_backbone}) trains in stage3")
-    cfg = stage_config(stage, **_overrides(args))
-    data = pack(Path(args.data))
-    codes = _codes(m, run, data, "stage2")
+        raise SystemExit(f"{what} fine-tunes a frozen pretrained trunk (estimator backbone effnet_lite0); this "
+                         f"model's backbone ({est_cfg.backbone}, freeze_backbone={est_cfg.freeze_backbone}) trains "
+                         "in stage3")
+    data = pack(_one_data(args, what))
+    if data.local.shape[1] == 0:
+        raise SystemExit(f"{data.root}: photo-only samples; {what} needs full samples (probes and their panoramas)")
+    codes = _codes(m, run, data)
     irradiance = None
-    if cfg.w_irradiance and est_cfg.sun_irradiance_head:
+    use_irr = bool(cfg.w_irradiance and est_cfg.sun_irradiance_head)
+    if use_irr:
         targets = S.sun_irradiance_targets(data, cfg.irradiance_eps)
         irradiance = (targets, S.irradiance_usable(data, targets, cfg.min_irradiance, cfg.irradiance_eps))
-    st = m.meta["stages"]
-    mod = S.Stage3(m, cfg, sky_clip=st["stage1"].get("config", {}).get("sky_clip", 50.0),
-                   local_clip=st["stage2"].get("config", {}).get("local_clip", 4.0))
+    mod = S.Stage3(m, cfg, sky_clip=_sky_clip(m), local_clip=_local_clip(m))
     for p in mod.parameters():
         p.requires_grad_(True)
     if trunk:
         m.estimator.backbone.unfreeze_trunk()
     mod.train()  # a frozen pretrained trunk switches its parameters off again here
+    if est_cfg.sun_irradiance_head and not use_irr:  # no loss reaches it: frozen (and out of DDP's reduction)
+        m.estimator.sun_irradiance_head.requires_grad_(False)
     trunk_ids = {id(p) for p in m.estimator.backbone.trunk.parameters()} if trunk else set()
     params = [p for p in mod.parameters() if p.requires_grad and id(p) not in trunk_ids]
     groups = [{"params": params}]
@@ -226,29 +284,10 @@ def cmd_stage3(args, m: LightingModel, run: Path, trunk: bool = False) -> None:
         groups.append({"params": list(m.estimator.backbone.trunk.parameters()), "lr": cfg.lr * cfg.trunk_lr_mult})
     extra = {"config": to_dict(cfg), "data": _data_seeds(data),
              "trainable_params": sum(p.numel() for grp in groups for p in grp["params"])}
-    summary = train_loop(stage, mod, groups,
-                         lambda g: S.stage3_batch(data, codes, cfg, g, irradiance), cfg, run, args.device,
-                         on_checkpoint=lambda step, s: _save_run_model(m, run, stage, s, extra),
-                         max_minutes=args.max_minutes)
-    _save_run_model(m, run, stage, summary, {**extra, "done": True})
+    _train(args, m, run, record, mod, groups, lambda g: S.stage3_batch(data, codes, cfg, g, irradiance), cfg, extra)
 
 
-def _set_estimator_cfg(m: LightingModel, **changes):
-    """Change fields of the model's estimator config (on the model and on its estimator); returns the new config."""
-    import dataclasses
-
-    est_cfg = dataclasses.replace(m.cfg.estimator, **changes)
-    m.cfg = dataclasses.replace(m.cfg, estimator=est_cfg)
-    m.estimator.cfg = est_cfg
-    return est_cfg
-
-
-def _check_cached_trunk(m: LightingModel, stage: str) -> None:
-    """The cached-feature stages need the stage-1/2 networks and a frozen pretrained trunk."""
-    if "stage2" not in m.meta.get("stages", {}):
-        raise SystemExit(f"{stage} needs the stage-1 and stage-2 networks: run stage1 and stage2 first")
-    if not m.cfg.estimator.freeze_backbone or m.cfg.estimator.backbone != "effnet_lite0":
-        raise SystemExit(f"{stage} needs a frozen pretrained trunk (--backbone effnet_lite0 with freeze_backbone)")
+# -------------------------------------------------------------------------------------- cached-feature presets
 
 
 def _feature_cache(m: LightingModel, data, n_shift: int, fused: bool):
@@ -256,112 +295,152 @@ def _feature_cache(m: LightingModel, data, n_shift: int, fused: bool):
     resumed, and with ``fused`` its F_global cache; returns (cache, seconds it took)."""
     from model.train.trunk_cache import build_fused_cache, build_trunk_cache, default_variants
 
-    sky_clip = m.meta["stages"]["stage1"].get("config", {}).get("sky_clip", 50.0)
     t0 = time.time()
-    cache = build_trunk_cache(m, data, default_variants(n_shift), sky_clip=sky_clip)
+    cache = build_trunk_cache(m, data, default_variants(n_shift), sky_clip=_sky_clip(m))
     if fused:
         cache = build_fused_cache(m, cache)
     return cache, round(time.time() - t0, 1)
 
 
-def set_sun_head(m: LightingModel, kind: str) -> None:
-    """Replace the model's sun-position head by a freshly initialised one of ``kind`` (recorded in its config)."""
-    from model.nets.estimator_net import SUN_POSITION_HEADS
-
-    est_cfg = _set_estimator_cfg(m, sun_head=kind)
-    est = m.estimator
-    p = next(est.sun_position_head.parameters())
-    est.sun_position_head = SUN_POSITION_HEADS[kind](est_cfg, est.backbone.out_channels, device=p.device,
-                                                     dtype=p.dtype)
+GLOBAL_HEADS = frozenset({"sky_code_head", "sun_code_head", "sun_position_head"})
 
 
-def cmd_stage3g(args, m: LightingModel, run: Path, heads_only: bool = False, part: str = "global") -> None:
-    """The global heads and the fusion on cached frozen-trunk features (before the full stage 3); with
-    ``heads_only`` (stage 3h, after it) the fusion is frozen too and its output is cached, so only the global heads
-    train, several times faster per sample. ``part`` "sun" (stage 3s) or "vis" (stage 3v) trains that one head
-    alone on the cached F_global; "suncode" (stage 3e) the sun-code head alone, with the sun-energy term."""
-    stage = {"sun": "stage3s", "vis": "stage3v", "suncode": "stage3e"}.get(part) or ("stage3h" if heads_only else "stage3g")
-    heads_only = heads_only or part != "global"
-
-    _check_cached_trunk(m, stage)
-    cfg = stage_config(stage, **_overrides(args))
-    data = pack(Path(args.data))
-    codes = _codes(m, run, data, "stage2", local=False) if part in ("global", "suncode") else None
-    sky_clip = m.meta["stages"]["stage1"].get("config", {}).get("sky_clip", 50.0)
-    cache, cache_s = _feature_cache(m, data, cfg.n_shift, fused=heads_only)
-    if part == "sun" and cfg.new_head and m.cfg.estimator.sun_head != cfg.new_head:
-        set_sun_head(m, cfg.new_head)  # a fresh head of that kind (a resumed run already has it)
-    if part == "vis":
+def _cached(args, m: LightingModel, run: Path, preset: Preset, cfg, record: str) -> None:
+    """A preset that reads cached trunk features or cached F_global: the networks it trains get gradients, every
+    other network of the model stays as it is."""
+    what = f"finetune --preset {preset.name}"
+    _needs(m, what, "stage2")
+    if not m.cfg.estimator.freeze_backbone or m.cfg.estimator.backbone != "effnet_lite0":
+        raise SystemExit(f"{what} reads cached features of a frozen pretrained trunk: this model's estimator needs "
+                         "backbone effnet_lite0 with freeze_backbone (e.g. --model urbanlight-small)")
+    trains = set(preset.trains)
+    fused = preset.reads == "global-features"
+    data = pack(_one_data(args, what))
+    extra: dict = {}
+    if trains == {"visibility_head"}:
+        cache, cache_s = _feature_cache(m, data, cfg.n_shift, fused=True)
         mod = S.Stage3Vis(m, cfg)
         batch_fn = lambda g: S.stage3v_batch(data, cache, cfg, g)  # noqa: E731
-    else:
-        mod = S.Stage3Global(m, cfg, sky_clip=sky_clip, sun_only=part == "sun")
+    elif trains == {"sun_irradiance_head"}:
+        if not m.cfg.estimator.sun_irradiance_head:
+            raise SystemExit(f"{what}: this model has no sun-irradiance head (its architecture is fixed when it is "
+                             "built: use a model preset with one, e.g. urbanlight-small)")
+        targets = S.sun_irradiance_targets(data, cfg.eps)
+        pool = np.nonzero(S.irradiance_usable(data, targets, cfg.min_irradiance, cfg.eps).numpy())[0]
+        if not len(pool):
+            raise SystemExit(f"{data.root}: no sunny photo with a measurable sun to train the irradiance head on")
+        cache, cache_s = _feature_cache(m, data, cfg.n_shift, fused=True)
+        if cfg.init_from_sun_code and record not in m.meta.get("stages", {}) \
+                and not (run / f"{record}.state.pt").exists():
+            S.init_irradiance_head(m, float(targets[torch.from_numpy(pool)].mean()))
+        mod = S.Stage3Irradiance(m, cfg)
+        batch_fn = lambda g: S.stage3i_batch(pool, targets, cache, cfg, g)  # noqa: E731
+        extra["sunny_photos"] = int(len(pool))
+    elif trains <= GLOBAL_HEADS | {"fusion"} and not (fused and "fusion" in trains):
+        sun_only = trains == {"sun_position_head"}
+        codes = None if sun_only else _codes(m, run, data, local=False)
+        cache, cache_s = _feature_cache(m, data, cfg.n_shift, fused=fused)
+        mod = S.Stage3Global(m, cfg, sky_clip=_sky_clip(m), sun_only=sun_only)
         batch_fn = lambda g: S.stage3g_batch(data, cache, codes, cfg, g)  # noqa: E731
+    else:
+        raise SystemExit(f"{what}: training {sorted(trains)} on {preset.reads} is not implemented")
     for p in mod.parameters():
-        p.requires_grad_(part == "global")
-    if part == "sun":
-        mod.sun_position_head.requires_grad_(True)
-    if part == "suncode":
-        mod.sun_code_head.requires_grad_(True)
-    if part == "vis":
-        mod.visibility_head.requires_grad_(True)
-    if heads_only and part == "global":
-        mod.fusion.requires_grad_(False)
+        p.requires_grad_(False)
+    for name in trains:
+        getattr(mod, name).requires_grad_(True)
     params = [p for p in mod.parameters() if p.requires_grad]
-    extra = {"config": to_dict(cfg), "data": _data_seeds(data), "variants": len(cache.variants),
-             "trunk_cache": str(cache.path), "trunk_cache_s": cache_s,
-             "trainable_params": sum(p.numel() for p in params)}
-    summary = train_loop(stage, mod, [{"params": params}], batch_fn, cfg, run, args.device,
-                         on_checkpoint=lambda step, s: _save_run_model(m, run, stage, s, extra),
-                         max_minutes=args.max_minutes)
-    _save_run_model(m, run, stage, summary, {**extra, "done": True})
+    extra.update({"config": to_dict(cfg), "data": _data_seeds(data), "variants": len(cache.variants),
+                  "trunk_cache": str(cache.path), "trunk_cache_s": cache_s,
+                  "trainable_params": sum(p.numel() for p in params)})
+    _train(args, m, run, record, mod, [{"params": params}], batch_fn, cfg, extra)
 
 
-def add_irradiance_head(m: LightingModel, mean_log: float) -> None:
-    """Give the model a sun-irradiance head (recorded in its config): the sun-code head's layers copied, a new output
-    layer (small weights, bias ``mean_log``, the training set's mean target)."""
-    from model.nets.estimator_net import CodeHead
+def _sh_head(args, m: LightingModel, run: Path, preset: Preset, cfg, record: str) -> None:
+    """The SH add-on on the frozen estimator's F_local patches, written to ``{run}/model-sh.pt``."""
+    from model.addons import features_digest, save_sh_head
+    from model.data.paths import home
+    from model.train.sh_head import extract_sh_data, train_sh_head
 
-    est_cfg = _set_estimator_cfg(m, sun_irradiance_head=True)
-    est = m.estimator
-    p = next(est.sun_code_head.parameters())
-    head = CodeHead(est_cfg, est.backbone.out_channels, 1, device=p.device, dtype=p.dtype)
-    head.load_state_dict({k: v for k, v in est.sun_code_head.state_dict().items() if not k.startswith("layers.conv6.")},
-                         strict=False)
-    with torch.no_grad():
-        head.layers.conv6.conv.weight.mul_(0.1)
-        head.layers.conv6.conv.bias.fill_(float(mean_log))
-    est.sun_irradiance_head = head
+    _needs(m, "finetune --preset sh-head", "stage3")
+    data = pack(_one_data(args, "finetune --preset sh-head"))
+    if data.local.shape[1] == 0:
+        raise SystemExit(f"{data.root}: photo-only samples; the SH head trains on probes (full samples)")
+    cache = home() / "cache" / f"sh_features_{features_digest(m)[:12]}_{len(data)}.pt"
+    t0 = time.perf_counter()
+    d = extract_sh_data(m, data, batch=cfg.extract_batch, progress=not args.no_progress, cache=cache)
+    t_extract = time.perf_counter() - t0
+    head, hist = train_sh_head(m, d, cfg, progress=not args.no_progress)
+    out = run / SH_ADDON_NAME
+    rec = {"preset": "sh-head", "stage": "finetune", "config": to_dict(cfg), "data": _data_seeds(data),
+           "steps": cfg.steps, "wall_s": round(t_extract + hist["wall_s"], 1), "extract_s": round(t_extract, 1),
+           "train_s": round(hist["wall_s"], 1), "val_mse_first": hist["val_first"], "val_mse_last": hist["val_last"],
+           "best_step": hist.get("best_step"), "n_train_probes": hist["n_train"], "n_val_probes": hist["n_val"],
+           "train_loss": hist["train"][-1][1], "threads": torch.get_num_threads(), "file": out.name}
+    if is_main():
+        save_sh_head(out, head, m, redact_meta({"name": "model-sh", **rec}))
+    _save_run_model(m, run, record, {}, {**rec, "done": True})
 
 
-def cmd_stage3i(args, m: LightingModel, run: Path) -> None:
-    """The explicit sun-irradiance head alone on the cached F_global of sunny photos (a fresh head on first run)."""
-    _check_cached_trunk(m, "stage3i")
-    cfg = stage_config("stage3i", **_overrides(args))
-    data = pack(Path(args.data))
-    targets = S.sun_irradiance_targets(data, cfg.eps)
-    pool = np.nonzero(S.irradiance_usable(data, targets, cfg.min_irradiance, cfg.eps).numpy())[0]
-    if not len(pool):
-        raise SystemExit(f"{args.data}: no sunny photo with a measurable sun to train the irradiance head on")
-    cache, cache_s = _feature_cache(m, data, cfg.n_shift, fused=True)
-    if not m.cfg.estimator.sun_irradiance_head:  # a resumed run already has its head
-        add_irradiance_head(m, float(targets[torch.from_numpy(pool)].mean()))
-    mod = S.Stage3Irradiance(m, cfg)
-    for p in mod.parameters():
-        p.requires_grad_(True)
-    params = list(mod.parameters())
-    extra = {"config": to_dict(cfg), "data": _data_seeds(data), "variants": len(cache.variants),
-             "sunny_photos": int(len(pool)), "trunk_cache": str(cache.path), "trunk_cache_s": cache_s,
-             "trainable_params": sum(p.numel() for p in params)}
-    summary = train_loop("stage3i", mod, [{"params": params}], lambda g: S.stage3i_batch(pool, targets, cache, cfg, g),
-                         cfg, run, args.device, max_minutes=args.max_minutes,
-                         on_checkpoint=lambda step, s: _save_run_model(m, run, "stage3i", s, extra))
-    _save_run_model(m, run, "stage3i", summary, {**extra, "done": True})
+def _trunk_sun(args, m: LightingModel, run: Path, preset: Preset, cfg, record: str) -> None:
+    """The coordinator's trunk fine-tune (:func:`model.train.trunk_sun.train_trunk_sun`) on photo-only samples."""
+    from model.train import trunk_sun
+
+    _needs(m, "finetune --preset trunk-sun", "stage2")
+    dirs = [Path(d).expanduser() for d in (args.data or [])]
+    if not dirs:
+        raise SystemExit("finetune --preset trunk-sun reads photos: give --data DIR (repeatable)")
+    for d in dirs:
+        if not d.is_dir():
+            raise SystemExit(f"--data {d}: no such directory")
+    val = [Path(args.val).expanduser()] if args.val else None
+    rec = trunk_sun.train_trunk_sun(m, dirs, run, cfg, val_dirs=val, max_minutes=args.max_minutes, log=print)
+    cfg_d = to_dict(cfg) if dataclasses.is_dataclass(cfg) else {}
+    _save_run_model(m, run, record, {}, {"preset": preset.name, "stage": "finetune", "config": cfg_d,
+                                         **dict(rec or {}), "done": True})
+
+
+RUNNERS = {"domes": _stage1, "samples": None, "photos": _trunk_sun, "trunk-features": _cached,
+           "global-features": _cached, "local-features": _sh_head}
+"""The implementation of a preset, by what it reads ("samples": stage 2's pairs or stage 3's losses)."""
+
+
+def run_stage(args, run: Path, m: LightingModel | None = None) -> tuple[str, LightingModel]:
+    """Run one stage preset in ``run`` (parsed ``args`` of a stage command) on the run's model (``m``: that model,
+    already in memory); returns its record name and the trained model (saved as the run's ``model.pt``)."""
+    try:
+        preset = get_preset(args.cmd, args.preset)
+        cfg = stage_config(args.cmd, preset.name, **_overrides(args))
+    except ValueError as e:
+        raise SystemExit(str(e)) from None
+    args.preset_name = preset.name
+    record = args.record or preset.record
+    if m is None:
+        m = _load_run_model(run, args.model, args.seed or 0, args.start_from)
+    m.eval()
+    for p in m.parameters():  # as loaded: each runner switches on what its preset trains
+        p.requires_grad_(False)
+    if is_main():
+        run.mkdir(parents=True, exist_ok=True)  # a run given as a path: code caches are written before any stage
+    if preset.reads == "samples":
+        runner = _stage2 if preset.stage == "stage2" else _stage3
+    else:
+        runner = RUNNERS[preset.reads]
+    runner(args, m, run, preset, cfg, record)
+    m.eval()
+    for p in m.parameters():
+        p.requires_grad_(False)
+    return record, m
+
+
+# ------------------------------------------------------------------------------------------ export, calibrate
 
 
 def cmd_export(args, run: Path) -> None:
+    if not (run / "model.pt").is_file():
+        raise SystemExit(f"{run}: no model.pt to export (train a stage first)")
     m = LightingModel.load(run / "model.pt")
     out = Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
     m.meta["exported_at"] = time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())
     m.meta = redact_meta(m.meta)  # shipped files name no folder, user or CPU of this machine (model/redact.py)
     fp16 = tuple(p for p in (args.fp16 or "").split(",") if p)
@@ -385,6 +464,8 @@ def cmd_export(args, run: Path) -> None:
         "samples_per_s": {stage: st.get("samples_per_s") for stage, st in stages.items()},
         "machine": m.meta.get("machine"), "stages": stages,
     }
+    if m.meta.get("recipe"):
+        card["recipe"] = m.meta["recipe"]
     if fp16:
         card["stored_fp16"] = {"networks": list(fp16), "note": "stored as float16 to fit the 25 MB file limit, "
                                "loaded into float32; the held-out metrics were measured on the float32 weights"}
@@ -397,7 +478,13 @@ def cmd_export(args, run: Path) -> None:
     for path in args.extra or []:  # more measured results (e.g. a backbone comparison), merged as given
         card.update(json.loads(Path(path).read_text()))
     out.with_suffix(".json").write_text(json.dumps(redact_meta(card), indent=2) + "\n")
-    print(f"wrote {out} ({out.stat().st_size / 1e6:.1f} MB) and {out.with_suffix('.json')}")
+    sh = run / SH_ADDON_NAME
+    if sh.is_file():  # the run's SH add-on goes beside the exported weights (NAME-sh.pt), where modes look for it
+        from model.addons import sh_addon_path
+
+        shutil.copyfile(sh, sh_addon_path(out))
+    print(f"wrote {out} ({out.stat().st_size / 1e6:.1f} MB) and {out.with_suffix('.json')}"
+          + (f" and {sh_addon_path(out).name}" if sh.is_file() else ""))
 
 
 def cmd_calibrate(args) -> None:
@@ -405,7 +492,7 @@ def cmd_calibrate(args) -> None:
 
     if args.threads:
         torch.set_num_threads(args.threads)
-    m = LightingModel.load(None if args.weights in (None, "default") else args.weights)
+    m = LightingModel.load(None if args.weights in (None, "shipped") else args.weights)
     biases = tuple(float(x) for x in args.biases.split(",")) if args.biases else DEFAULT_BIASES
     rec = calibrate_visibility(m, [Path(d) for d in args.data], biases=biases, camera_shift=args.camera_shift,
                                limit=args.limit, progress=not args.no_progress,
@@ -423,13 +510,81 @@ def cmd_calibrate(args) -> None:
           f"-> {out}")
 
 
-def main(argv: list[str] | None = None) -> int:
+# ------------------------------------------------------------------------------------------------------ parser
+
+_STAGE_HELP = {
+    "stage1": "the sky/sun autoencoder on domes (paper stage 1)",
+    "stage2": "the local autoencoder on probe pairs (paper stage 2)",
+    "stage3": "the estimator (paper stage 3)",
+    "finetune": "some networks of the run's model: what trains and what it reads is the preset's",
+}
+
+
+def _presets_text(stage: str) -> str:
+    rows = [f"  {p.name:<16} trains {', '.join(p.trains)}; reads {p.reads}\n  {'':<16} {p.summary}"
+            for p in STAGE_PRESETS[stage].values()]
+    reads = sorted({p.reads for p in STAGE_PRESETS[stage].values()})
+    return ("presets (--preset NAME; --set KEY=VALUE changes one of its settings):\n" + "\n".join(rows)
+            + "\n\nreads:\n" + "\n".join(f"  {r:<16} {READS[r]}" for r in reads))
+
+
+def _add_stage_args(p: argparse.ArgumentParser, stage: str) -> None:
+    p.add_argument("--run", "--name", dest="run", required=True,
+                   help="run name under $URBANLIGHT_HOME/runs, or a path (--name: the same, for torchrun)")
+    p.add_argument("--preset", required=stage == "finetune", choices=list(STAGE_PRESETS[stage]),
+                   help="stage preset (below)" + ("" if stage == "finetune" else "; default: default"))
+    p.add_argument("--as", dest="record", metavar="RECORD",
+                   help="name of the stage's record in meta.stages and of its files (default: the preset's)")
+    p.add_argument("--model", help=f"model preset a new run builds (default {DEFAULT_MODEL}, the shipped "
+                                   "architecture; python -m model info lists them)")
+    p.add_argument("--from", dest="start_from", metavar="WEIGHTS",
+                   help="a new run starts from this checkpoint ('shipped' = the shipped weights) instead of "
+                        "building --model; ignored when the run exists")
+    p.add_argument("--data", action="append", help="sample dataset directory (SPEC §3)" +
+                   ("; repeatable" if stage == "finetune" else ""))
+    if stage == "stage1":
+        p.add_argument("--domes", help="directory of sky-dome npz shards (python -m model.synth domes)")
+    if stage in ("stage1", "finetune"):
+        p.add_argument("--val", help="validation directory (stage1 --preset plateau: dome shards; trunk-sun: photos)")
+    p.add_argument("--steps", type=int)
+    p.add_argument("--batch", type=int)
+    p.add_argument("--lr", type=float)
+    p.add_argument("--seed", type=int)
+    p.add_argument("--precision", choices=["auto", "fp32", "bf16"])
+    p.add_argument("--ckpt-minutes", type=float, dest="ckpt_minutes")
+    p.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
+    p.add_argument("--threads", type=int, help="torch threads (default: all cores)")
+    p.add_argument("--max-minutes", type=float, dest="max_minutes",
+                   help="time budget of this invocation: the step count (and lr schedule) is cut to fit it")
+    p.add_argument("--set", action="append", help="stage setting KEY=JSON_VALUE, e.g. --set w_pos=2.0")
+    p.add_argument("--dry-run", action="store_true", help="2 steps, to check a single pass")
+    p.add_argument("--no-progress", action="store_true", dest="no_progress")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    from model.train import recipe
+
     ap = argparse.ArgumentParser(prog="python -m model.train", description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
-    sub = ap.add_subparsers(dest="cmd", required=True)
+    sub = ap.add_subparsers(dest="cmd", required=True, metavar="{" + ",".join([*STAGES, "recipe", "export",
+                                                                                 "calibrate"]) + "}")
+    for stage in STAGES:
+        p = sub.add_parser(stage, help=_STAGE_HELP[stage], description=_STAGE_HELP[stage],
+                           epilog=_presets_text(stage), formatter_class=argparse.RawDescriptionHelpFormatter)
+        _add_stage_args(p, stage)
+    recipe.add_parser(sub)
+    p = sub.add_parser("export", help="write a run's model as a shipped checkpoint and its JSON card")
+    p.add_argument("--run", "--name", dest="run", required=True, help="run name under $URBANLIGHT_HOME/runs, or a path")
+    p.add_argument("--out", required=True)
+    p.add_argument("--metrics", help="held-out metrics JSON (python -m model.eval) for the model card")
+    p.add_argument("--notes", help="free text for the model card (limitations, what to do next)")
+    p.add_argument("--extra", action="append",
+                   help="JSON file of more card entries (e.g. a backbone comparison); repeatable")
+    p.add_argument("--fp16", help="comma-separated networks stored as float16 (to fit the 25 MB limit), "
+                                  "e.g. visibility_head,sun_position_head")
     p = sub.add_parser("calibrate", help="fit the visibility head's logit bias on a validation split "
                                          "(model.train.calibrate) and write the calibrated weights")
-    p.add_argument("--weights", default="default", help="checkpoint to calibrate ('default' = the shipped weights)")
+    p.add_argument("--weights", default="shipped", help="checkpoint to calibrate ('shipped' = the shipped weights)")
     p.add_argument("--data", action="append", required=True,
                    help="validation dataset (scenes no network trained on); repeatable")
     p.add_argument("--out", required=True, help="calibrated checkpoint to write")
@@ -442,45 +597,24 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--json", help="also write the sweep as JSON here")
     p.add_argument("--threads", type=int)
     p.add_argument("--no-progress", action="store_true", dest="no_progress")
-    for name in ("stage1", "stage1d", "stage2", "stage3g", "stage3", "stage3t", "stage3h", "stage3s", "stage3e", "stage3v",
-                 "stage3i", "all", "export"):
-        p = sub.add_parser(name)
-        p.add_argument("--run", "--name", dest="run", required=True,
-                       help="run name under $URBANLIGHT_HOME/runs, or a path (--name: the same, for torchrun)")
-        if name == "export":
-            p.add_argument("--out", required=True)
-            p.add_argument("--metrics", help="held-out metrics JSON (python -m model.eval) for the model card")
-            p.add_argument("--notes", help="free text for the model card (limitations, what to do next)")
-            p.add_argument("--extra", action="append",
-                           help="JSON file of more card entries (e.g. a backbone comparison); repeatable")
-            p.add_argument("--fp16", help="comma-separated networks stored as float16 (to fit the 25 MB limit), "
-                                          "e.g. visibility_head,sun_position_head")
-            continue
-        p.add_argument("--preset", help="model preset (needed when the run is new, unless --from)")
-        p.add_argument("--from", dest="start_from", metavar="WEIGHTS",
-                       help="a new run starts from this checkpoint ('default' = the shipped weights) instead of "
-                            "random weights; ignored when the run exists")
-        p.add_argument("--backbone", choices=["sold", "effnet_lite0"],
-                       help="estimator backbone when the run is new (default: the preset's, sold)")
-        p.add_argument("--data", help="scene dataset directory (sample layout of SPEC §3)")
-        p.add_argument("--domes", help="directory of sky-dome npz shards (stage 1)")
-        p.add_argument("--steps", type=int)
-        p.add_argument("--batch", type=int)
-        p.add_argument("--lr", type=float)
-        p.add_argument("--seed", type=int)
-        p.add_argument("--precision", choices=["auto", "fp32", "bf16"])
-        p.add_argument("--ckpt-minutes", type=float, dest="ckpt_minutes")
-        p.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
-        p.add_argument("--threads", type=int, help="torch threads (default: all cores)")
-        p.add_argument("--max-minutes", type=float, dest="max_minutes",
-                       help="time budget of this invocation: the step count (and lr schedule) is cut to fit it")
-        p.add_argument("--set", action="append", help="stage setting KEY=JSON_VALUE, e.g. --set w_pos=2.0")
-        p.add_argument("--dry-run", action="store_true", help="2 steps, to check a single pass")
-    args = ap.parse_args(argv)
+    return ap
+
+
+def run_path(name: str) -> Path:
+    """A run given by name (under $URBANLIGHT_HOME/runs) or as a path."""
+    return Path(name).expanduser() if ("/" in name) else runs_dir(name)
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
     if args.cmd == "calibrate":
         cmd_calibrate(args)
         return 0
-    run = Path(args.run) if ("/" in args.run) else runs_dir(args.run)
+    if args.cmd == "recipe":
+        from model.train.recipe import cmd_recipe
+
+        return cmd_recipe(args)
+    run = run_path(args.run)
     if args.cmd == "export":
         cmd_export(args, run)
         return 0
@@ -488,30 +622,10 @@ def main(argv: list[str] | None = None) -> int:
         torch.set_num_threads(args.threads)
     dist_setup(args.device)
     try:
-        return _run_stages(args, run)
+        run_stage(args, run)
+        return 0
     finally:
         dist_teardown()
-
-
-def _run_stages(args, run: Path) -> int:
-    m = _load_run_model(run, args.preset, args.seed or 0, args.backbone, args.start_from)
-    if is_main():
-        run.mkdir(parents=True, exist_ok=True)  # a run given as a path: code caches are written before any stage
-    todo = ["stage1", "stage2", "stage3"] if args.cmd == "all" else [args.cmd]
-    if args.cmd == "all" and m.cfg.estimator.freeze_backbone and m.cfg.estimator.backbone == "effnet_lite0":
-        todo.insert(2, "stage3g")
-    for stage in todo:
-        if args.cmd == "all" and _stage_done(m, stage, stage_config(stage, **_overrides(args)).steps):
-            continue
-        {"stage1": cmd_stage1, "stage1d": cmd_stage1d, "stage2": cmd_stage2, "stage3g": cmd_stage3g, "stage3": cmd_stage3,
-         "stage3t": lambda a, mm, r: cmd_stage3(a, mm, r, trunk=True),
-         "stage3h": lambda a, mm, r: cmd_stage3g(a, mm, r, heads_only=True),
-         "stage3s": lambda a, mm, r: cmd_stage3g(a, mm, r, part="sun"),
-         "stage3v": lambda a, mm, r: cmd_stage3g(a, mm, r, part="vis"),
-         "stage3e": lambda a, mm, r: cmd_stage3g(a, mm, r, part="suncode"),
-         "stage3i": cmd_stage3i}[stage](argparse.Namespace(**{**vars(args), "cmd": stage}), m, run)
-        m = LightingModel.load(run / "model.pt") if (run / "model.pt").exists() else m
-    return 0
 
 
 if __name__ == "__main__":

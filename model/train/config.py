@@ -1,11 +1,21 @@
-"""Training-stage configs: steps, optimiser and loss coefficients (defaults: reference notes §4, re-derived
-for SPEC §2.5's units where they depended on the original's x4 scale and [0, 2000] clamp)."""
+"""Training-stage configs and the stage presets of ``python -m model.train``.
+
+Four stages: ``stage1`` (the sky/sun autoencoder on domes), ``stage2`` (the local autoencoder), ``stage3`` (the
+estimator), ``finetune`` (some networks of a built model, configured by what trains, what it reads and named loss
+weights). Each stage has named presets (:data:`STAGE_PRESETS`); a preset's config holds its steps, optimiser and
+loss weights (defaults: reference notes §4, re-derived for SPEC §2.5's units where they depended on the original's
+x4 scale and [0, 2000] clamp); ``--set KEY=VALUE`` changes one. The architecture is the built model's: no preset
+adds, removes or replaces a network."""
 
 from __future__ import annotations
 
+import importlib
 from dataclasses import asdict, dataclass, fields, replace
 
-__all__ = ["Stage1Config", "Stage1SunDecoderConfig", "Stage2Config", "Stage3Config", "Stage3TrunkConfig", "STAGE_CONFIGS", "stage_config"]
+__all__ = ["Stage1Config", "Stage1PlateauConfig", "Stage1SunDecoderConfig", "Stage2Config", "Stage3Config",
+           "Stage3TrunkConfig", "Stage3GlobalConfig", "Stage3SunConfig", "Stage3SunCodeConfig", "Stage3VisConfig",
+           "Stage3IrradianceConfig", "SHHeadConfig", "Preset", "STAGES", "STAGE_PRESETS", "READS", "get_preset",
+           "stage_config", "to_dict"]
 
 
 @dataclass(frozen=True)
@@ -55,7 +65,7 @@ class Stage1Config(_Common):
 
 @dataclass(frozen=True)
 class Stage1SunDecoderConfig(_Common):
-    """Stage 1d: D_sun alone refitted on sky domes, every other network frozen (E_sun's codes keep their meaning, so
+    """Stage 1, preset ``sun-energy``: D_sun alone refitted on sky domes, every other network frozen (E_sun's codes keep their meaning, so
     the estimator's code heads and the appearance renderer that take z_sun stay valid).
 
     Stage 1's energy term compares the sun mask's raw sum with the decoder's; the evaluation (and a user) measures
@@ -66,7 +76,7 @@ class Stage1SunDecoderConfig(_Common):
 
     steps: int = 1200
     batch: int = 16
-    """v5's D_sun: 1,200 x 16 (640 s on a 2-core AMD EPYC, 30 samples/s)."""
+    """The shipped D_sun: 1,200 x 16 (640 s on a 2-core AMD EPYC, 30 samples/s)."""
     lr: float = 2e-4
     distort_p: float = 0.5
     sky_clip: float = 50.0
@@ -78,10 +88,6 @@ class Stage1SunDecoderConfig(_Common):
     w_sun: float = 10.0
     w_hdr: float = 10.0
     w_sun_out: float = 1.0
-    solid_angle_norm: bool = False
-    """Switch the model's D_sun to the solid-angle-normalised patch (GlobalAEConfig.sun_solid_angle_norm) before
-    refitting it: the decoded sun's energy then no longer falls with the elevation it is decoded at, so an
-    elevation error (or a user moving the sun) does not change the sun's irradiance."""
 
 
 @dataclass(frozen=True)
@@ -132,21 +138,22 @@ class Stage3Config(_Common):
     photo_aug_p: float = 0.8
     """Probability of a camera-pipeline perturbation of the input photo (tone curve, WB, noise, JPEG-like blur)."""
     w_sun_cos: float = 0.0
-    """Weight of the expected-direction cosine term on the sun-position head (as stage 3s; 0 = the paper's loss)."""
+    """Weight of the expected-direction cosine term on the sun-position head (as finetune ``sun-position``; 0 = the
+    paper's loss)."""
     w_irradiance: float = 0.0
     """Weight of L1 on ln(E + irradiance_eps) for the explicit sun-irradiance head, where the model has one (as
-    stage 3i: sunny photos whose measured sun is at least min_irradiance)."""
+    finetune ``irradiance``: sunny photos whose measured sun is at least min_irradiance); 0 leaves the head frozen."""
     irradiance_eps: float = 1e-3
     min_irradiance: float = 1e-2
 
 
 @dataclass(frozen=True)
 class Stage3TrunkConfig(Stage3Config):
-    """Stage 3t: the full stage 3 with the frozen pretrained trunk fine-tuned too (its BN statistics kept), from a
+    """Finetune ``estimator-trunk``: stage 3's losses with the frozen pretrained trunk fine-tuned too (its BN statistics kept), from a
     trained model (e.g. the shipped one): every estimator network trains at once, so the fusion and heads follow the
     trunk. Defaults fit a fine-tune of a model whose heads came from the cached-feature stages: a lower learning
-    rate, the trunk at a tenth of it, and the sun-position and irradiance losses those stages trained with
-    (stage 3s's wide soft target and cosine term, stage 3i's L1). Meant for a GPU: a step of 16 photos costs
+    rate, the trunk at a tenth of it, and the sun-position and irradiance losses those presets train with
+    (``sun-position``'s wide soft target and cosine term, ``irradiance``'s L1). Meant for a GPU: a step of 16 photos costs
     several seconds on a 2-core CPU."""
 
     steps: int = 20000
@@ -161,9 +168,10 @@ class Stage3TrunkConfig(Stage3Config):
 
 @dataclass(frozen=True)
 class Stage3GlobalConfig(_Common):
-    """Stage 3g: the global heads (sky code, sun code, sun position) and the trunk fusion on cached features.
+    """Finetune ``global-heads`` (and ``heads``): the global heads (sky code, sun code, sun position) and, reading
+    cached trunk features, the trunk fusion.
 
-    Runs before the full stage 3 when the backbone is a frozen pretrained trunk (model.train.trunk_cache): the
+    ``global-heads`` runs before stage 3 when the backbone is a frozen pretrained trunk (model.train.trunk_cache): the
     trunk's features of every photo variant (clean / camera-shifted, each also mirrored) are computed once, so a
     step costs only the fusion and the global heads, and many more epochs fit the same budget.
     """
@@ -184,41 +192,27 @@ class Stage3GlobalConfig(_Common):
     """Weight of 1 − cos(angle) between the true sun and the probability-weighted mean of the cell centres (sunny
     samples): a dense signal that neighbouring cells share, beside the cross-entropy."""
     w_sun_energy: float = 0.0
-    """Weight of the sun-energy term: |ln((E_pred + eps)/(E_true + eps))| per channel, E the sun's energy in the dome
-    decoded from the predicted codes at the true sun, measured as the evaluation does (0: not computed)."""
+    """Weight of the sun-energy term: |ln((E_pred + eps)/(E_true + eps))| per channel, E_pred the sun's energy in the
+    dome decoded from the predicted codes where the model's own, frozen sun-position head puts the sun (as the
+    evaluation and every user see it: D_sun's patch depends on the position), E_true the true dome's at the true sun,
+    both measured as the evaluation does (0: not computed)."""
     energy_eps: float = 1e-2
-    energy_dir: str = "true"
-    """Where the energy term decodes and measures the predicted sun: "true" (the true sun) or "reported" (where the
-    model's own, frozen sun-position head puts it, as the evaluation and every user see it: D_sun's patch depends on
-    the position, and a code learnt at the true sun comes out weaker at the hedged, higher reported one)."""
-
-    def __post_init__(self) -> None:  # refused when the stage is configured, before any feature cache is built
-        if self.energy_dir not in ("true", "reported"):
-            raise ValueError(f"energy_dir must be 'true' or 'reported', got {self.energy_dir!r}")
-
-
 @dataclass(frozen=True)
 class Stage3SunConfig(Stage3GlobalConfig):
-    """Stage 3s: only the sun-position head, on cached F_global (after stage 3 or 3h; everything else frozen).
-
-    With ``new_head``, a model whose head is of another kind gets a freshly initialised one of that kind first
-    (``sun_head`` of the estimator config, e.g. "compact", recorded in the model's config); a head of that kind
-    already is fine-tuned. Defaults are those that measured
-    best on held-out seeds (wide soft target, the cosine term, a larger batch: the head is cheap).
-    """
+    """Finetune ``sun-position``: only the sun-position head (whatever its kind), on cached F_global (after stage
+    3; everything else frozen). Defaults are those that measured best on held-out seeds (wide soft target, the cosine
+    term, a larger batch: the head is cheap)."""
 
     steps: int = 2000
     batch: int = 64
     lr: float = 1e-3
     sun_sigma_deg: float = 15.0
     w_sun_cos: float = 1.0
-    new_head: str = "compact"
-    """"" keeps the model's current sun-position head, whatever its kind, and fine-tunes it."""
 
 
 @dataclass(frozen=True)
 class Stage3SunCodeConfig(Stage3GlobalConfig):
-    """Stage 3e: only the sun-code head, on cached F_global, with the measured sun energy as a loss beside the code
+    """Finetune ``sun-code``: only the sun-code head, on cached F_global, with the measured sun energy as a loss beside the code
     and patch terms (the code's 45 numbers weigh alike in L2, the sun's energy hangs on a few of them)."""
 
     steps: int = 600
@@ -228,14 +222,10 @@ class Stage3SunCodeConfig(Stage3GlobalConfig):
     w_sky_code: float = 0.0
     w_pano_sky: float = 0.0
     w_sun_energy: float = 1.0
-    energy_dir: str = "reported"
-    """v7's setting: on val_s5 + val_std it beat "true" on the sun's energy in all four conditions (clean and
-    camera-shifted; card sun_energy_study_v7)."""
-
-
 @dataclass(frozen=True)
 class Stage3VisConfig(_Common):
-    """Stage 3v: only the sun-visibility head M_vis, on cached F_global (after stage 3; everything else frozen).
+    """Finetune ``visibility``: only the sun-visibility head M_vis, on cached F_global (after stage 3; everything
+    else frozen).
 
     The full stage 3 sees each photo a few times at most on a CPU; with F_global cached (clean and camera-shifted
     photos, each mirrored with its mirrored visibility map) the head alone gets many more passes. Same L2 loss as
@@ -247,16 +237,19 @@ class Stage3VisConfig(_Common):
     lr: float = 2e-4
     w_vis: float = 2.0
     n_shift: int = 2
-    """Camera-shifted variants per photo in the cache (as stage 3g/3h: the same cache is reused)."""
+    """Camera-shifted variants per photo in the cache (as the other cached-feature presets: the same cache is
+    reused)."""
 
 
 @dataclass(frozen=True)
 class Stage3IrradianceConfig(_Common):
-    """Stage 3i: the explicit sun-irradiance head alone, on cached F_global (sunny photos; everything else frozen).
+    """Finetune ``irradiance``: the explicit sun-irradiance head alone, on cached F_global (sunny photos; everything
+    else frozen).
 
     Target: ln(E + eps), E the sun's irradiance in the true dome as the evaluation measures it (the 9x9 window's
-    excess over the ring around it, mean RGB; :func:`model.eval.metrics.sun_energy`); L1. A fresh head starts from
-    the sun-code head's layers (the same layout; they already read the sun from F_global), with a new output layer.
+    excess over the ring around it, mean RGB; :func:`model.eval.metrics.sun_energy`); L1. With
+    ``init_from_sun_code``, a run's first step starts the head from the sun-code head's layers (the same layout;
+    they already read the sun from F_global), with a small output layer whose bias is the mean target.
     """
 
     steps: int = 1500
@@ -266,22 +259,178 @@ class Stage3IrradianceConfig(_Common):
     min_irradiance: float = 1e-2
     """Sunny photos whose measured sun is below this (a sun at the horizon behind haze) are left out."""
     n_shift: int = 2
-    """Camera-shifted variants per photo in the cache (as stages 3g/3h/3s/3e/3v: the same cache is reused)."""
+    """Camera-shifted variants per photo in the cache (as the other cached-feature presets: the same cache is
+    reused)."""
+    init_from_sun_code: bool = True
 
 
-STAGE_CONFIGS = {"stage1": Stage1Config, "stage1d": Stage1SunDecoderConfig, "stage2": Stage2Config, "stage3": Stage3Config, "stage3t": Stage3TrunkConfig,
-                 "stage3g": Stage3GlobalConfig, "stage3h": Stage3GlobalConfig, "stage3s": Stage3SunConfig, "stage3e": Stage3SunCodeConfig, "stage3v": Stage3VisConfig,
-                 "stage3i": Stage3IrradianceConfig}
 
 
-def stage_config(stage: str, **overrides) -> _Common:
-    cls = STAGE_CONFIGS[stage]
+@dataclass(frozen=True)
+class Stage1PlateauConfig(Stage1Config):
+    """Stage 1, preset ``plateau``: :class:`Stage1Config`'s loss weights, then validation domes, a plateau schedule,
+    a stop rule and a time cap (:func:`model.train.stage1_domes.train_stage1`)."""
+
+    steps: int = 1_000_000
+    """Upper bound only: the stop rule or ``max_hours`` ends the run."""
+    batch: int = 16
+    lr: float = 5e-4
+    lr_factor: float = 0.5
+    """ReduceLROnPlateau: the learning rate is multiplied by this when the validation figure stalls."""
+    lr_patience: int = 1
+    """... for more than this many evaluations."""
+    lr_min: float = 1e-5
+    eval_every: int = 300
+    val_n: int = 256
+    stop_window: int = 3
+    stop_rel: float = 0.01
+    max_hours: float = 6.0
+    """Cap on the training time in hours of the whole machine's ``threads`` cores: the process CPU time divided by
+    the torch thread count (on a shared machine the wall time also counts the waits for the CPU); both are logged."""
+    rotate_p: float = 1.0
+    """Share of batches rotated in azimuth by a random whole number of columns."""
+    ckpt_minutes: float = 5.0
+    log_every: int = 20
+
+
+@dataclass(frozen=True)
+class SHHeadConfig:
+    """Finetune ``sh-head``: the SH add-on head on cached F_local patches of the frozen estimator."""
+
+    steps: int = 4000
+    """Optimiser steps."""
+    batch: int = 256
+    """Probes per step."""
+    lr: float = 1e-3
+    """Adam learning rate, cosine-decayed to lr_final_frac * lr."""
+    lr_final_frac: float = 0.05
+    weight_decay: float = 1e-3
+    """Adam's L2 penalty; with 400 training samples 1e-3 cut the validation MSE 18 % below the mean predictor where
+    1e-5 overfitted above it."""
+    hidden: tuple[int, ...] = (256, 256)
+    """Hidden widths of the MLP."""
+    val_frac: float = 0.05
+    """Fraction of scenes held out for validation (split by scene id, so both lightings of a scene stay together)."""
+    extract_batch: int = 8
+    """Images per forward pass when extracting the frozen features."""
+    log_every: int = 100
+    """Training loss logged and validation MSE evaluated every this many steps; the head with the best validation
+    MSE is kept (early stopping), the last one when there is no validation split."""
+    seed: int = 0
+
+
+STAGES = ("stage1", "stage2", "stage3", "finetune")
+"""The training stages of ``python -m model.train``."""
+
+READS = {
+    "domes": "sky domes (--domes; stage 1)",
+    "samples": "full samples: photos with their probes' panoramas and code labels (--data)",
+    "photos": "photos and their domes and visibility maps (--data: full or photo-only samples)",
+    "trunk-features": "cached features of the frozen pretrained trunk for each photo variant (from --data)",
+    "global-features": "cached F_global (trunk + fusion) for each photo variant (from --data)",
+    "local-features": "cached F_local patches at the probes (from --data: full samples)",
+}
+"""What a preset reads."""
+
+
+@dataclass(frozen=True)
+class Preset:
+    """A named configuration of one stage: what it trains, what it reads, its config (steps, optimiser, named loss
+    weights), and the name of its record in the run's ``meta.stages`` (and of its files in the run directory)."""
+
+    stage: str
+    name: str
+    config: type | str
+    """Config dataclass, or "module:Class" imported when the preset is used."""
+    trains: tuple[str, ...]
+    reads: str
+    summary: str
+    record: str
+
+    def config_class(self) -> type:
+        if isinstance(self.config, str):
+            mod, _, cls = self.config.partition(":")
+            try:
+                return getattr(importlib.import_module(mod), cls)
+            except (ImportError, AttributeError) as e:
+                raise SystemExit(f"{self.stage} --preset {self.name}: {self.config} is not available ({e})") from None
+        return self.config
+
+
+_GLOBAL_HEADS = ("sky_code_head", "sun_code_head", "sun_position_head")
+_P = Preset
+STAGE_PRESETS: dict[str, dict[str, Preset]] = {
+    "stage1": {
+        "default": _P("stage1", "default", Stage1Config, ("sky_encoder", "sun_encoder", "sky_decoder", "sun_decoder"),
+                      "domes", "the sky/sun autoencoder (and the info encoders), a fixed number of steps", "stage1"),
+        "plateau": _P("stage1", "plateau", Stage1PlateauConfig,
+                      ("sky_encoder", "sun_encoder", "sky_decoder", "sun_decoder"), "domes",
+                      "the same until it reconstructs: validation domes (--val), plateau schedule, stop rule, "
+                      "time cap", "stage1"),
+        "sun-energy": _P("stage1", "sun-energy", Stage1SunDecoderConfig, ("sun_decoder",), "domes",
+                         "D_sun alone, for the sun's energy as the evaluation measures it (domes and, with --data, "
+                         "the samples' domes)", "sun-energy"),
+    },
+    "stage2": {
+        "default": _P("stage2", "default", Stage2Config, ("local_encoder", "silhouette_decoder", "appearance_renderer"),
+                      "samples", "the local autoencoder on probe pairs (two lightings of a scene)", "stage2"),
+    },
+    "stage3": {
+        "default": _P("stage3", "default", Stage3Config, ("estimator",), "samples",
+                      "the estimator (a frozen pretrained trunk stays frozen) on code labels and through the "
+                      "frozen decoders", "stage3"),
+    },
+    "finetune": {
+        "global-heads": _P("finetune", "global-heads", Stage3GlobalConfig, ("fusion", *_GLOBAL_HEADS),
+                           "trunk-features", "the trunk fusion and the global heads (before stage 3)", "global-heads"),
+        "heads": _P("finetune", "heads", Stage3GlobalConfig, _GLOBAL_HEADS, "global-features",
+                    "the global heads (after stage 3)", "heads"),
+        "sun-position": _P("finetune", "sun-position", Stage3SunConfig, ("sun_position_head",), "global-features",
+                           "the sun-position head, soft target and cosine term", "sun-position"),
+        "sun-code": _P("finetune", "sun-code", Stage3SunCodeConfig, ("sun_code_head",), "global-features",
+                       "the sun-code head with the sun-energy term at the reported sun", "sun-code"),
+        "irradiance": _P("finetune", "irradiance", Stage3IrradianceConfig, ("sun_irradiance_head",),
+                         "global-features", "the sun-irradiance head (sunny photos)", "irradiance"),
+        "visibility": _P("finetune", "visibility", Stage3VisConfig, ("visibility_head",), "global-features",
+                         "the sun-visibility head", "visibility"),
+        "estimator-trunk": _P("finetune", "estimator-trunk", Stage3TrunkConfig, ("estimator", "trunk"), "samples",
+                              "stage 3 with the pretrained trunk fine-tuned too (sized for a GPU)", "estimator-trunk"),
+        "trunk-sun": _P("finetune", "trunk-sun", "model.train.trunk_sun:TrunkSunConfig",
+                        ("trunk (upper stages)", "fusion", *_GLOBAL_HEADS, "sun_irradiance_head", "visibility_head"),
+                        "photos", "the upper trunk stages, fusion, global heads and visibility on photos (early "
+                        "trunk stages cached; model.train.trunk_sun)", "trunk-sun"),
+        "sh-head": _P("finetune", "sh-head", SHHeadConfig, ("sh_head (add-on file)",), "local-features",
+                      "the SH add-on head, written beside the run's model as model-sh.pt", "sh-head"),
+    },
+}
+"""Every stage's presets; ``default`` is the one a stage runs without ``--preset`` (finetune needs one)."""
+
+
+def get_preset(stage: str, name: str | None = None) -> Preset:
+    """The preset ``name`` of ``stage`` (``None``: its default); a clear error names the valid ones."""
+    if stage not in STAGE_PRESETS:
+        raise ValueError(f"unknown stage {stage!r}; valid: {', '.join(STAGES)}")
+    presets = STAGE_PRESETS[stage]
+    if name is None:
+        if "default" not in presets:
+            raise ValueError(f"{stage} needs --preset: one of {', '.join(presets)}")
+        name = "default"
+    if name not in presets:
+        raise ValueError(f"{stage}: unknown preset {name!r}; valid: {', '.join(presets)}")
+    return presets[name]
+
+
+def stage_config(stage: str, preset: str | None = None, /, **overrides):
+    """The config of ``stage``'s ``preset`` with ``overrides`` (unknown names are refused, naming the valid ones)."""
+    cls = get_preset(stage, preset).config_class()
     names = {f.name for f in fields(cls)}
     bad = sorted(set(overrides) - names)
     if bad:
-        raise ValueError(f"{stage}: unknown settings {bad}; valid: {sorted(names)}")
+        raise ValueError(f"{stage} {preset or 'default'}: unknown settings {bad}; valid: {sorted(names)}")
+    if "hidden" in overrides and isinstance(overrides["hidden"], list):
+        overrides = {**overrides, "hidden": tuple(overrides["hidden"])}
     return replace(cls(), **overrides)
 
 
 def to_dict(cfg) -> dict:
-    return asdict(cfg)
+    return {k: list(v) if isinstance(v, tuple) else v for k, v in asdict(cfg).items()}

@@ -6,64 +6,33 @@ at the probes' pixels, exactly what the local-code MLP sees. The estimator is fr
 once per sample (and cached under ``$URBANLIGHT_HOME/cache``) and a step costs only the small MLP. The result is
 written as an add-on file beside the main weights (``NAME-sh.pt`` + ``NAME-sh.json``), never into them.
 
-Example (the shipped model; ~20 min of feature extraction on one core for 15,000 samples, then minutes)::
+It is the ``finetune --preset sh-head`` of a run (about 20 min of feature extraction on one core for 15,000
+samples, then minutes)::
 
-    python -m model.train.sh_head --data ~/.cache/urbanlight/data/train \\
-        --weights model/weights/urbanlight-small.pt --out model/weights/urbanlight-small-sh.pt --threads 2
+    python -m model.train finetune --preset sh-head --run R --data ~/.cache/urbanlight/data/train
 """
 
 from __future__ import annotations
 
-import argparse
-import json
 import math
-import sys
 import time
-from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
 import torch
 from torch import Tensor
 
-from model.addons import local_patch_features, save_sh_head, sh_addon_path
+from model.addons import features_digest, local_patch_features
 from model.facade import LightingModel
 from model.lighting.sh_order import project_sh_order
 from model.lighting.tonemap import tonemap
 from model.nets.estimator_net import gather_patches
 from model.nets.sh_head import LOCAL_CLIP, SH_ORDER, SKY_CLIP, SHHead
-from model.redact import redact_meta
-from model.data.samples import PackedDataset, pack
-from model.data.paths import home
+from model.data.samples import PackedDataset
+from model.train.config import SHHeadConfig
 from model.lighting.tonemap import clip_local
 
-__all__ = ["SHHeadConfig", "sh_targets", "extract_sh_data", "train_sh_head", "main"]
-
-
-@dataclass(frozen=True)
-class SHHeadConfig:
-    """Training of the SH head on cached features."""
-
-    steps: int = 4000
-    """Optimiser steps."""
-    batch: int = 256
-    """Probes per step."""
-    lr: float = 1e-3
-    """Adam learning rate, cosine-decayed to lr_final_frac * lr."""
-    lr_final_frac: float = 0.05
-    weight_decay: float = 1e-3
-    """Adam's L2 penalty; with 400 training samples 1e-3 cut the validation MSE 18 % below the mean predictor where
-    1e-5 overfitted above it."""
-    hidden: tuple[int, ...] = (256, 256)
-    """Hidden widths of the MLP."""
-    val_frac: float = 0.05
-    """Fraction of scenes held out for validation (split by scene id, so both lightings of a scene stay together)."""
-    extract_batch: int = 8
-    """Images per forward pass when extracting the frozen features."""
-    log_every: int = 100
-    """Training loss logged and validation MSE evaluated every this many steps; the head with the best validation
-    MSE is kept (early stopping), the last one when there is no validation split."""
-    seed: int = 0
+__all__ = ["sh_targets", "extract_sh_data", "train_sh_head"]
 
 
 def sh_targets(L: Tensor, S: Tensor, order: int = SH_ORDER) -> Tensor:
@@ -88,7 +57,7 @@ def extract_sh_data(m: LightingModel, data: PackedDataset, batch: int = 8, progr
     """
     if cache is not None and Path(cache).is_file():
         d = torch.load(cache, weights_only=True)
-        if d.get("n") == len(data) and d.get("sha256") == m.sha256:
+        if d.get("n") == len(data) and d.get("features_sha256") == features_digest(m):
             return d
     est = m.estimator
     xs, ys, sc = [], [], []
@@ -111,7 +80,8 @@ def extract_sh_data(m: LightingModel, data: PackedDataset, batch: int = 8, progr
             bar.update(len(idx))
     if bar is not None:
         bar.close()
-    out = {"x": torch.cat(xs), "y": torch.cat(ys), "scene": torch.cat(sc), "n": len(data), "sha256": m.sha256}
+    out = {"x": torch.cat(xs), "y": torch.cat(ys), "scene": torch.cat(sc), "n": len(data),
+           "features_sha256": features_digest(m)}
     if cache is not None:
         Path(cache).parent.mkdir(parents=True, exist_ok=True)
         torch.save(out, cache)
@@ -206,65 +176,3 @@ def train_sh_head(m: LightingModel, sh_data: dict[str, Tensor], cfg: SHHeadConfi
     head.eval().requires_grad_(False)
     return head, hist
 
-
-def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="python -m model.train.sh_head", description="Train the Ours_SH add-on head on "
-                                "frozen estimator features and write it beside the main weights.",
-                                formatter_class=argparse.RawDescriptionHelpFormatter, epilog=__doc__)
-    p.add_argument("--data", type=Path, required=True, help="training dataset (SPEC §3 layout)")
-    p.add_argument("--weights", default=None, help="main checkpoint (default: the shipped weights); "
-                   "random:PRESET = a random model (tests)")
-    p.add_argument("--out", type=Path, default=None, help="add-on file (default: NAME-sh.pt beside --weights)")
-    p.add_argument("--limit", type=int, default=None, help="use only the first N samples")
-    p.add_argument("--steps", type=int, default=SHHeadConfig.steps)
-    p.add_argument("--batch", type=int, default=SHHeadConfig.batch)
-    p.add_argument("--lr", type=float, default=SHHeadConfig.lr)
-    p.add_argument("--threads", type=int, default=None)
-    p.add_argument("--pack-cache", type=Path, default=None, help="where the packed dataset goes (default: "
-                   "DATA/.packed, shared with model.train)")
-    p.add_argument("--no-cache", action="store_true", help="do not cache the extracted features")
-    p.add_argument("--no-progress", action="store_true")
-    return p
-
-
-def main(argv: list[str] | None = None) -> int:
-    a = build_parser().parse_args(argv)
-    if a.threads:
-        torch.set_num_threads(a.threads)
-    from model.eval.run import resolve_model
-
-    m = resolve_model(a.weights)
-    out = a.out or sh_addon_path(None if a.weights in (None, "default") else a.weights)
-    if out is None:
-        print("error: give --out for a random model", file=sys.stderr)
-        return 2
-    data = pack(a.data, cache=a.pack_cache, limit=a.limit, progress=not a.no_progress)
-    cache = None if a.no_cache else home() / "cache" / f"sh_features_{(m.sha256 or 'random')[:12]}_{len(data)}.pt"
-    t0 = time.perf_counter()
-    d = extract_sh_data(m, data, progress=not a.no_progress, cache=cache)
-    t_extract = time.perf_counter() - t0
-    cfg = SHHeadConfig(steps=a.steps, batch=a.batch, lr=a.lr)
-    head, hist = train_sh_head(m, d, cfg, progress=not a.no_progress)
-    meta = {"name": out.stem, "base_weights": str(a.weights or "default"), "base_sha256": m.sha256,
-            "data": {"dir": str(Path(a.data).resolve()), "n_samples": len(data), "first": data.names[0],
-                     "last": data.names[-1]},
-            "config": {k: list(v) if isinstance(v, tuple) else v for k, v in asdict(cfg).items()},
-            "extract_s": round(t_extract, 1), "train_s": round(hist["wall_s"], 1),
-            "val_mse_first": hist["val_first"], "val_mse_last": hist["val_last"], "best_step": hist.get("best_step"),
-            "n_train_probes": hist["n_train"], "n_val_probes": hist["n_val"],
-            "train_loss": hist["train"][-1][1], "threads": torch.get_num_threads()}
-    meta = redact_meta(meta)  # the file names no folder of this machine (model/redact.py)
-    save_sh_head(out, head, m, meta)
-    card = {**meta, "kind": "urbanlight SH add-on (Ours_SH, supplement §7.5)", "file": out.name,
-            "file_mb": round(out.stat().st_size / 1e6, 3),
-            "domain": f"order-{SH_ORDER} SH of tonemap(min(clip_local(P, M_sil, {LOCAL_CLIP}), {SKY_CLIP})), "
-                      "basis of model/lighting/sh_order.py; the decoded sun is added at inference",
-            "params": sum(p.numel() for p in head.parameters())}
-    out.with_suffix(".json").write_text(json.dumps(redact_meta(card), indent=2) + "\n")
-    print(json.dumps({k: card[k] for k in ("file", "file_mb", "val_mse_first", "val_mse_last", "extract_s",
-                                           "train_s")}, indent=2))
-    return 0
-
-
-if __name__ == "__main__":
-    raise SystemExit(main())

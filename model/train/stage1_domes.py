@@ -1,10 +1,11 @@
-"""Stage 1 on sky domes until it reconstructs: validation domes, a plateau schedule, a stop rule, a time cap.
+"""Stage 1, preset ``plateau``: on sky domes until it reconstructs (validation domes, a plateau schedule, a stop
+rule, a time cap).
 
-    python -m model.train.stage1_domes --run small-v2-s1 --preset small-v2 \\
-        --domes ~/.cache/urbanlight/data/domes --val ~/.cache/urbanlight/data/domes_val
+    python -m model.train stage1 --preset plateau --run R --domes ~/.cache/urbanlight/data/domes \
+        --val ~/.cache/urbanlight/data/domes_val
 
-The same command resumes a run (from ``{run}/stage1p.state.pt``, written atomically every ``ckpt_minutes``); the
-run directory is ``$URBANLIGHT_HOME/runs/RUN`` (or a path). What it does:
+The same command resumes a run (from ``{run}/stage1p.state.pt``, written atomically every ``ckpt_minutes``). What
+it does:
 
 - the loss is stage 1's (:class:`model.train.stages.Stage1`, info encoders included), on batches of the training
   shards rotated in azimuth by a random whole number of columns (the dome and its sun together) and through stage
@@ -26,16 +27,12 @@ run directory is ``$URBANLIGHT_HOME/runs/RUN`` (or a path). What it does:
 
 from __future__ import annotations
 
-import argparse
 import json
 import math
 import os
-import sys
 import time
-from dataclasses import dataclass, fields
 from pathlib import Path
 
-import numpy as np
 import torch
 
 from model.eval.autoencoders import global_figures, load_domes, reconstruct
@@ -45,40 +42,13 @@ from model.nets import build_info_encoders
 from model.runtime import cpu_info
 from model.train import stages as S
 from model.data.augment import rotate_dir_z
-from model.train.config import Stage1Config, to_dict
+from model.train.config import Stage1PlateauConfig, to_dict
 from model.data.samples import DomeSource
-from model.data.paths import runs_dir
 
-__all__ = ["STAGE", "Stage1PlateauConfig", "main", "rotated_batch", "stop_rule", "train_stage1"]
+__all__ = ["STAGE", "rotated_batch", "stop_rule", "train_stage1"]
 
 STAGE = "stage1p"
 """File stem of the run's state, log and curve."""
-
-
-@dataclass(frozen=True)
-class Stage1PlateauConfig(Stage1Config):
-    """Stage 1 with validation: :class:`Stage1Config`'s loss weights, then the schedule and the stop rule."""
-
-    steps: int = 1_000_000
-    """Upper bound only: the stop rule or ``max_hours`` ends the run."""
-    batch: int = 16
-    lr: float = 5e-4
-    lr_factor: float = 0.5
-    """ReduceLROnPlateau: the learning rate is multiplied by this when the validation figure stalls."""
-    lr_patience: int = 1
-    """... for more than this many evaluations."""
-    lr_min: float = 1e-5
-    eval_every: int = 300
-    val_n: int = 256
-    stop_window: int = 3
-    stop_rel: float = 0.01
-    max_hours: float = 6.0
-    """Cap on the training time in hours of the whole machine's ``threads`` cores: the process CPU time divided by
-    the torch thread count (on a shared machine the wall time also counts the waits for the CPU); both are logged."""
-    rotate_p: float = 1.0
-    """Share of batches rotated in azimuth by a random whole number of columns."""
-    ckpt_minutes: float = 5.0
-    log_every: int = 20
 
 
 def stop_rule(history: list[float], window: int = 3, rel: float = 0.01) -> bool:
@@ -135,22 +105,14 @@ def _plot(rows: list[dict], png: Path) -> None:
     plt.close(fig)
 
 
-def train_stage1(run: Path, preset: str | None, domes_dir: Path, val_dir: Path, cfg: Stage1PlateauConfig,
-                 seed: int = 0, progress: bool = True) -> dict:
-    """Train (or resume) stage 1 in ``run`` until the stop rule or the cap; returns the stage record."""
+def train_stage1(m: LightingModel, run: Path, domes_dir: Path, val_dir: Path, cfg: Stage1PlateauConfig,
+                 record: str = "stage1", seed: int = 0, progress: bool = True) -> dict:
+    """Train (or resume) stage 1 of the run's model ``m`` in ``run`` until the stop rule or the cap; the run's
+    ``model.pt`` keeps the best validation networks with the record ``meta.stages[record]``, which is returned."""
     run = Path(run)
     run.mkdir(parents=True, exist_ok=True)
     state_path, log_path, model_path = run / f"{STAGE}.state.pt", run / f"{STAGE}.jsonl", run / "model.pt"
     st = torch.load(state_path, map_location="cpu", weights_only=True) if state_path.exists() else None
-    if model_path.exists():
-        m = LightingModel.load(model_path)
-        if preset and m.preset != preset:
-            raise SystemExit(f"{model_path} holds preset {m.preset!r}, not {preset!r}; use another --run")
-    elif preset:
-        m = LightingModel.build(preset, seed=seed)
-        m.meta = {"name": f"urbanlight-{preset}", "preset": preset, "backbone": m.cfg.estimator.backbone, "stages": {}}
-    else:
-        raise SystemExit(f"{model_path} does not exist: start the run with --preset")
     torch.manual_seed(seed)
     mod = S.Stage1(m, build_info_encoders(m.cfg), cfg).train()
     main_p = [p for n, p in mod.named_parameters() if not n.startswith(("sky_info", "sun_info"))]
@@ -177,7 +139,7 @@ def train_stage1(run: Path, preset: str | None, domes_dir: Path, val_dir: Path, 
     n_shards = len(list(Path(domes_dir).glob("*.npz")))
     val = load_domes(val_dir, cfg.val_n)
     record_base = {"config": to_dict(cfg), "dome_dir": str(domes_dir), "val_dir": str(val_dir), "val_n": len(val["dome"]),
-                   "loss": "model.train.stages.Stage1", "command": "python -m model.train.stage1_domes"}
+                   "loss": "model.train.stages.Stage1", "stage": "stage1", "preset": "plateau"}
     print(f"{STAGE}: {len(domes)} training domes ({n_shards} shards), {len(val['dome'])} validation domes; "
           f"step {step}, {elapsed / 3600:.2f} h wall, {cpu_s / 3600:.2f} CPU h ({threads} threads), best validation "
           f"{best:.4f}", flush=True)
@@ -198,7 +160,7 @@ def train_stage1(run: Path, preset: str | None, domes_dir: Path, val_dir: Path, 
                "threads": threads, "batch": cfg.batch, "s_per_step": round(elapsed / max(step, 1), 3),
                "cpu_s_per_step": round(cpu_s / max(step, 1), 3), "domes": len(domes), "val_history": history,
                "best_val_log_mae": best, "machine": cpu_info()["model"], **extra}
-        m.meta.setdefault("stages", {})["stage1"] = rec
+        m.meta.setdefault("stages", {})[record] = rec
         m.meta["random_weights"] = False
         m.save(path)
 
@@ -264,43 +226,10 @@ def train_stage1(run: Path, preset: str | None, domes_dir: Path, val_dir: Path, 
     if not model_path.exists():  # stopped before any evaluation: keep what there is
         save_model({"best_step": None})
     m2 = LightingModel.load(model_path)
-    rec = m2.meta["stages"]["stage1"]
+    rec = m2.meta["stages"][record]
     rec.update(done=True, stop_reason=reason, steps_total=step, wall_s_total=round(elapsed, 1),
                cpu_s_total=round(cpu_s, 1), val_history=history, domes=len(domes))
     m2.save(model_path)
     print(f"{STAGE}: stopped at step {step} ({reason}); best validation log MAE {best:.4f} -> {model_path}", flush=True)
     return rec
 
-
-def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m model.train.stage1_domes", description=__doc__,
-                                 formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--run", required=True, help="run name under $URBANLIGHT_HOME/runs, or a path")
-    ap.add_argument("--preset", help="model preset (needed when the run is new)")
-    ap.add_argument("--domes", required=True, type=Path, help="training dome shards (python -m model.synth domes)")
-    ap.add_argument("--val", required=True, type=Path, help="validation dome shards (other seeds)")
-    ap.add_argument("--threads", type=int, default=None, help="torch threads (default: all cores)")
-    ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--set", action="append", default=[], help="config KEY=JSON_VALUE, e.g. --set batch=32")
-    ap.add_argument("--no-progress", action="store_true")
-    a = ap.parse_args(argv)
-    if a.threads:
-        torch.set_num_threads(a.threads)
-    names = {f.name for f in fields(Stage1PlateauConfig)}
-    over = {}
-    for kv in a.set:
-        k, _, v = kv.partition("=")
-        if k not in names:
-            raise SystemExit(f"--set {k}: unknown setting; valid: {sorted(names)}")
-        over[k] = json.loads(v)
-    cfg = Stage1PlateauConfig(**over)
-    run = Path(a.run) if "/" in a.run else runs_dir(a.run)
-    for d in (a.domes, a.val):
-        if not Path(d).expanduser().is_dir():
-            raise SystemExit(f"{d}: no such directory of dome shards")
-    train_stage1(run, a.preset, a.domes.expanduser(), a.val.expanduser(), cfg, seed=a.seed, progress=not a.no_progress)
-    return 0
-
-
-if __name__ == "__main__":
-    sys.exit(main())

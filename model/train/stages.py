@@ -24,7 +24,7 @@ from model.train.config import Stage1Config, Stage2Config, Stage3Config, Stage3G
 from model.data.samples import PackedDataset
 from model.train.losses import code_l2, log_energy_loss, masked_l1, masked_l2, sun_energy, sun_position_ce
 
-__all__ = ["Stage1", "Stage1SunDecoder", "measured_energy_loss", "stage1d_batch", "Stage2", "Stage3", "Stage3Global", "Stage3Vis", "stage3g_batch", "stage3v_batch", "Stage3Irradiance", "stage3i_batch", "sun_irradiance_targets", "soft_sun_targets", "expected_direction_loss", "extract_global_codes", "extract_local_codes"]
+__all__ = ["Stage1", "Stage1SunDecoder", "measured_energy_loss", "sun_energy_batch", "Stage2", "Stage3", "Stage3Global", "Stage3Vis", "stage3g_batch", "stage3v_batch", "Stage3Irradiance", "stage3i_batch", "init_irradiance_head", "sun_irradiance_targets", "soft_sun_targets", "expected_direction_loss", "extract_global_codes", "extract_local_codes"]
 
 
 class Stage1(nn.Module):
@@ -84,7 +84,7 @@ def measured_energy_loss(H_hat: Tensor, H: Tensor, sun_dir: Tensor, sunny: Tenso
 
 
 class Stage1SunDecoder(nn.Module):
-    """Stage 1d: D_sun refitted with the sun energy measured as the evaluation measures it; E_sky, E_sun, D_sky frozen.
+    """Stage 1 ``sun-energy``: D_sun refitted with the sun energy measured as the evaluation measures it; E_sky, E_sun, D_sky frozen.
 
     The decoded dome is composed as stage 1 composes it (P_sky (1 - M_sun) + P_sun, D_sun's patch drawn; inference
     draws a sub-pixel splat of the patch's energy instead), the sun's energy taken from it with
@@ -124,8 +124,8 @@ class Stage1SunDecoder(nn.Module):
         return losses
 
 
-def stage1d_batch(domes, cfg, g: torch.Generator) -> tuple[Tensor, Tensor, Tensor]:
-    """Domes for stage 1d: ``scene_fraction`` of the batch from the scene samples' sky domes (those after
+def sun_energy_batch(domes, cfg, g: torch.Generator) -> tuple[Tensor, Tensor, Tensor]:
+    """Domes for stage 1 ``sun-energy``: ``scene_fraction`` of the batch from the scene samples' sky domes (those after
     ``domes.n_generator``), the rest from the generator's shards (all from whichever kind is there alone); then as
     stage 1 (:func:`stage1_batch`)."""
     n_gen = domes.n_generator
@@ -306,10 +306,11 @@ def expected_direction_loss(logits: Tensor, sun_dir: Tensor, sunny: Tensor) -> T
 
 
 class Stage3Global(nn.Module):
-    """Stage 3g: trunk fusion + global heads on cached trunk features (see model.train.trunk_cache)."""
+    """Finetune ``global-heads`` / ``heads`` / ``sun-position`` / ``sun-code``: the global heads on cached F_global,
+    or with the trunk fusion on cached trunk features (see model.train.trunk_cache)."""
 
     def __init__(self, m: LightingModel, cfg: Stage3GlobalConfig, sky_clip: float = 50.0, sun_only: bool = False):
-        """``sun_only`` (stage 3s): only the sun-position head's losses are computed."""
+        """``sun_only``: only the sun-position head's losses are computed."""
         super().__init__()
         self.cfg, self.sky_clip, self.sun_only = cfg, sky_clip, sun_only
         est = m.estimator
@@ -320,7 +321,7 @@ class Stage3Global(nn.Module):
         self.sun_norm = m.cfg.global_ae.sun_solid_angle_norm
 
     def forward(self, *args) -> dict[str, Tensor]:
-        """``(f8, f16, f32, batch)``: trunk features through the fusion, or ``(F_global, batch)`` (stage 3h)."""
+        """``(f8, f16, f32, batch)``: trunk features through the fusion, or ``(F_global, batch)``."""
         c, fz = self.cfg, self._frozen
         *feats, b = args
         F_global = feats[0] if len(feats) == 1 else self.fusion(list(feats))
@@ -344,13 +345,10 @@ class Stage3Global(nn.Module):
             if c.w_pano_sky:
                 losses["pano_sky"] = c.w_pano_sky * masked_l1(s_sky, tonemap(G.clamp_max(self.sky_clip)), 1 - M)
             losses["pano_sun"] = c.w_pano_sun * masked_l1(u_sun, tonemap(sun_patch_target(G, sun_dir, self.sun_norm)), M)
-            if c.w_sun_energy:
-                if c.energy_dir == "reported":  # decoded and measured where the frozen position head puts the sun
-                    d_rep = mean_sun_direction(torch.softmax(logits.detach().float(), 1))
-                    M_rep = sun_mask(d_rep, present=sunny)
-                    term = self._energy_term(s_sky, fz["sun"](z_sun, M_rep), M_rep, G, sun_dir, sunny, d_rep)
-                else:
-                    term = self._energy_term(s_sky, u_sun, M, G, sun_dir, sunny)
+            if c.w_sun_energy:  # decoded and measured where the frozen position head puts the sun
+                d_rep = mean_sun_direction(torch.softmax(logits.detach().float(), 1))
+                M_rep = sun_mask(d_rep, present=sunny)
+                term = self._energy_term(s_sky, fz["sun"](z_sun, M_rep), M_rep, G, sun_dir, sunny, d_rep)
                 losses["sun_energy"] = c.w_sun_energy * term
         with torch.no_grad():  # logged, not optimised: top-1 class accuracy of the batch
             acc = (logits.argmax(1) == sun_class(sun_dir, sunny)).float().mean()
@@ -371,7 +369,7 @@ class Stage3Global(nn.Module):
 
 
 class Stage3Vis(nn.Module):
-    """Stage 3v: the visibility head alone on cached F_global (L2 to the true visibility map, as stage 3)."""
+    """Finetune ``visibility``: the visibility head alone on cached F_global (L2 to the true visibility map, as stage 3)."""
 
     def __init__(self, m: LightingModel, cfg):
         super().__init__()
@@ -421,7 +419,7 @@ def irradiance_usable(data: PackedDataset, targets: Tensor, min_irradiance: floa
 
 
 class Stage3Irradiance(nn.Module):
-    """Stage 3i: the explicit sun-irradiance head alone on cached F_global, L1 on ln(E + eps) (sunny photos)."""
+    """Finetune ``irradiance``: the explicit sun-irradiance head alone on cached F_global, L1 on ln(E + eps) (sunny photos)."""
 
     def __init__(self, m: LightingModel, cfg):
         super().__init__()
@@ -435,6 +433,21 @@ class Stage3Irradiance(nn.Module):
         with torch.no_grad():  # logged: the evaluation's statistic, median |log ratio| over the batch
             losses["abs_log_median"] = err.abs().median()
         return losses
+
+
+@torch.no_grad()
+def init_irradiance_head(m: LightingModel, mean_log: float) -> None:
+    """Start the model's sun-irradiance head from its sun-code head: the same layers copied (they already read the
+    sun from F_global), the output layer's weights small and its bias ``mean_log`` (the training set's mean
+    target). Weights only: the model's architecture is its config's."""
+    est = m.estimator
+    if not est.cfg.sun_irradiance_head:
+        raise ValueError("this model has no sun-irradiance head (its config's estimator.sun_irradiance_head is False)")
+    head = est.sun_irradiance_head
+    head.load_state_dict({k: v for k, v in est.sun_code_head.state_dict().items() if not k.startswith("layers.conv6.")},
+                         strict=False)
+    head.layers.conv6.conv.weight.mul_(0.1)
+    head.layers.conv6.conv.bias.fill_(float(mean_log))
 
 
 def stage3i_batch(pool: np.ndarray, targets: Tensor, cache, cfg, g: torch.Generator):
@@ -464,7 +477,7 @@ def stage3g_batch(data: PackedDataset, cache, codes: dict[str, Tensor], cfg: Sta
         "sun_dir": torch.where(fl, mirror_dir(sun_dir), sun_dir),
         "sunny": torch.from_numpy(np.ascontiguousarray(data.sunny[idx])).bool(),
     }
-    if codes is not None:  # (stage 3s trains the sun position only and needs no code labels)
+    if codes is not None:  # (sun-position trains the sun position only and needs no code labels)
         b["z_sky"] = torch.where(fl, cache.z_sky_flip[ii], codes["z_sky"][ii])
         b["z_sun"] = torch.where(fl, cache.z_sun_flip[ii], codes["z_sun"][ii])
     return (*feats, b)

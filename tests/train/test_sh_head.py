@@ -11,7 +11,9 @@ from model.errors import CheckpointError
 from model.modes import MODES
 from model.nets.sh_head import SHHead
 from model.data.samples import pack
-from model.train.sh_head import SHHeadConfig, extract_sh_data, main, sh_targets, train_sh_head
+from model.train.cli import main as train_main
+from model.train.config import SHHeadConfig
+from model.train.sh_head import extract_sh_data, sh_targets, train_sh_head
 from tests.train.fake_data import make_fake_dataset
 
 
@@ -128,9 +130,26 @@ class TestAddon:
         assert r.identity["local_decoder"] == "renderer" and "SH add-on not available" in r.identity["note"]
 
 
-def test_cli(fake, tmp_path, monkeypatch):
+def test_finetune_preset_writes_the_addon_and_export_ships_it(fake, tmp_path, monkeypatch):
+    from model.addons import sh_addon_path
+
     monkeypatch.setenv("URBANLIGHT_HOME", str(tmp_path / "home"))
-    out = tmp_path / "cli-sh.pt"
-    assert main(["--data", str(fake), "--weights", "random:tiny", "--out", str(out), "--steps", "5", "--batch", "8",
-                 "--no-progress"]) == 0
-    assert out.is_file() and out.with_suffix(".json").is_file()
+    run = tmp_path / "run"
+    common = ["--run", str(run), "--data", str(fake), "--batch", "2", "--steps", "1", "--no-progress"]
+    assert train_main(["stage1", "--model", "tiny", *common]) == 0
+    with pytest.raises(SystemExit, match="stage3"):  # the SH head reads the trained estimator's features
+        train_main(["finetune", "--preset", "sh-head", *common])
+    assert train_main(["stage2", *common]) == 0
+    assert train_main(["stage3", *common]) == 0
+    assert train_main(["finetune", "--preset", "sh-head", "--run", str(run), "--data", str(fake), "--no-progress",
+                       "--set", "steps=5", "--set", "batch=8"]) == 0
+    m = LightingModel.load(run / "model.pt")
+    rec = m.meta["stages"]["sh-head"]
+    assert rec["done"] and rec["steps"] == 5
+    assert rec["n_train_probes"] + rec["n_val_probes"] == 4 * len(pack(fake, progress=False))  # 4 probes a sample
+    head, _ = load_sh_head(run / "model-sh.pt", m)
+    out = tmp_path / "w" / "urbanlight-x.pt"
+    assert train_main(["export", "--run", str(run), "--out", str(out)]) == 0
+    shipped, _ = load_sh_head(sh_addon_path(out), LightingModel.load(out))
+    x = torch.randn(2, head.in_features)
+    torch.testing.assert_close(shipped(x), head(x))

@@ -12,7 +12,9 @@ from model.facade import LightingModel
 from model.lighting.panorama import roll_azimuth
 from model.lighting.sun import sun_mask
 from model.data.samples import DomeSource
-from model.train.stage1_domes import STAGE, Stage1PlateauConfig, main, rotated_batch, stop_rule
+from model.train.cli import main as train_main
+from model.train.config import Stage1PlateauConfig
+from model.train.stage1_domes import STAGE, rotated_batch, stop_rule
 
 
 def _shards(d, n, seed, per=8):
@@ -60,29 +62,31 @@ def test_rotated_batch_moves_the_sun_with_the_dome(tmp_path):
 def test_tiny_run_resumes_and_keeps_the_best(tmp_path):
     tr, va = _shards(tmp_path / "train", 16, 2), _shards(tmp_path / "val", 8, 3)
     run = tmp_path / "run"
-    common = ["--run", str(run), "--domes", str(tr), "--val", str(va), "--no-progress", "--threads", "1",
+    common = ["stage1", "--preset", "plateau", "--run", str(run), "--domes", str(tr), "--val", str(va),
+              "--no-progress", "--threads", "1",
               "--set", "batch=2", "--set", "eval_every=2", "--set", "val_n=8", "--set", "log_every=1"]
-    assert main([*common, "--preset", "small-v2", "--set", "steps=4"]) == 0
+    assert train_main([*common, "--model", "small-v2", "--set", "steps=4"]) == 0
     m = LightingModel.load(run / "model.pt")
     rec = m.meta["stages"]["stage1"]
     assert m.preset == "small-v2" and rec["done"] and rec["steps_total"] == 4 and len(rec["val_history"]) == 2
     assert rec["best_val_log_mae"] == min(rec["val_history"])
     assert LightingModel.load(run / "latest.pt").meta["stages"]["stage1"]["steps"] == 4
-    assert main([*common, "--set", "steps=6"]) == 0  # resumes at step 4
+    assert train_main([*common, "--set", "steps=6"]) == 0  # resumes at step 4
     rows = [json.loads(r) for r in (run / f"{STAGE}.jsonl").read_text().splitlines()]
     steps = [r["step"] for r in rows if "loss/total" in r]
     assert steps == [1, 2, 3, 4, 5, 6]
     rec = LightingModel.load(run / "model.pt").meta["stages"]["stage1"]
     assert rec["steps_total"] == 6 and len(rec["val_history"]) == 3
     with pytest.raises(SystemExit, match="unknown setting"):
-        main([*common, "--set", "stepz=1"])
+        train_main([*common, "--set", "stepz=1"])
 
 
 @pytest.mark.slow
 def test_time_cap_in_core_hours_stops_the_run(tmp_path):
     tr, va = _shards(tmp_path / "train", 8, 4), _shards(tmp_path / "val", 4, 5)
     run = tmp_path / "run"
-    assert main(["--run", str(run), "--preset", "tiny", "--domes", str(tr), "--val", str(va), "--no-progress",
+    assert train_main(["stage1", "--preset", "plateau", "--run", str(run), "--model", "tiny", "--domes", str(tr),
+                       "--val", str(va), "--no-progress",
                  "--threads", "1", "--set", "batch=2", "--set", "max_hours=1e-9", "--set", "eval_every=100"]) == 0
     rec = LightingModel.load(run / "model.pt").meta["stages"]["stage1"]
     assert rec["steps_total"] == 1 and rec["stop_reason"].startswith("time cap") and rec["cpu_s_total"] > 0

@@ -47,7 +47,7 @@ class TestStage1SunDecoder:
         m.eval()
         for p in m.parameters():
             p.requires_grad_(False)
-        cfg = stage_config("stage1d", batch=8, lr=2e-3, w_sun=0.0, w_hdr=0.0, w_sun_out=0.0)
+        cfg = stage_config("stage1", "sun-energy", batch=8, lr=2e-3, w_sun=0.0, w_hdr=0.0, w_sun_out=0.0)
         mod = S.Stage1SunDecoder(m, cfg)
         mod.sun_decoder.requires_grad_(True)
         mod.train()
@@ -77,7 +77,7 @@ class TestStage1SunDecoder:
 
     def test_energy_term_zero_for_a_perfect_decoder_and_ignores_sunless(self):
         m = LightingModel.build("tiny", seed=0).eval()
-        cfg = stage_config("stage1d", w_sun=0.0, w_hdr=0.0, w_sun_out=0.0)
+        cfg = stage_config("stage1", "sun-energy", w_sun=0.0, w_hdr=0.0, w_sun_out=0.0)
         mod = S.Stage1SunDecoder(m, cfg)
         H, d, s = _domes(4)
         out_sunny = float(mod(H, d, s)["energy"])
@@ -92,52 +92,48 @@ class TestStage1SunDecoder:
         np.savez(shards / "domes_0_10.npz", dome=H.numpy(), sun_dir=d.numpy(), sunny=s.numpy())
         domes = DomeSource(shards, packed)
         assert domes.n_generator == 10 and len(domes) == 10 + len(packed)
-        cfg = stage_config("stage1d", batch=8, scene_fraction=0.25, distort_p=0.0)
-        Hb, db, sb = S.stage1d_batch(domes, cfg, torch.Generator().manual_seed(0))
+        cfg = stage_config("stage1", "sun-energy", batch=8, scene_fraction=0.25, distort_p=0.0)
+        Hb, db, sb = S.sun_energy_batch(domes, cfg, torch.Generator().manual_seed(0))
         # 6 generator domes (the one-pixel suns above), 2 scene domes
         gen = torch.from_numpy(domes.dome[:10].astype(np.float32))
         is_gen = [(Hb[i][None] == gen).flatten(1).all(1).any().item() for i in range(8)]
         assert is_gen == [True] * 6 + [False] * 2
         only_scene = DomeSource(None, packed)
-        Hs, _, _ = S.stage1d_batch(only_scene, cfg, torch.Generator().manual_seed(0))
+        Hs, _, _ = S.sun_energy_batch(only_scene, cfg, torch.Generator().manual_seed(0))
         assert only_scene.n_generator == 0 and Hs.shape[0] == 8
 
 
-class TestStage1dCli:
+class TestSunEnergyCli:
     def test_needs_stage1(self, fake, home):
         with pytest.raises(SystemExit, match="stage1"):
-            train_main(["stage1d", "--run", "x1d", "--preset", "tiny", "--data", str(fake), "--dry-run"])
+            train_main(["stage1", "--preset", "sun-energy", "--run", "x1d", "--model", "tiny", "--data", str(fake),
+                        "--dry-run"])
 
     def test_runs_after_stage1_and_keeps_codes(self, fake, home):
         common = ["--run", "t1d", "--data", str(fake), "--batch", "2", "--steps", "2"]
-        assert train_main(["stage1", "--preset", "tiny", *common]) == 0
+        assert train_main(["stage1", "--model", "tiny", *common]) == 0
         run = home / "runs" / "t1d"
         m0 = LightingModel.load(run / "model.pt")
-        assert train_main(["stage1d", *common]) == 0
+        assert train_main(["stage1", "--preset", "sun-energy", *common]) == 0
         m1 = LightingModel.load(run / "model.pt")
-        st = m1.meta["stages"]["stage1d"]
+        st = m1.meta["stages"]["sun-energy"]
         assert st["done"] and st["steps"] == 2 and st["generator_domes"] == 0 and st["data"]["n"] == 4
         assert st["data"]["scenes"] == [[0, 1]]  # the scene ids it trained on, for model.eval's overlap check
         sd0, sd1 = m0.state_dict(), m1.state_dict()
         diff = {k.split(".")[0] for k in sd1 if not torch.equal(sd0[k], sd1[k])}
         assert diff == {"sun_decoder"}
-        log = [json.loads(x) for x in (run / "stage1d.jsonl").read_text().splitlines()]
+        log = [json.loads(x) for x in (run / "sun-energy.jsonl").read_text().splitlines()]
         assert log[-1]["step"] == 2 and np.isfinite(log[-1]["loss/energy"])
-        assert not m1.cfg.global_ae.sun_solid_angle_norm
-        # the solid-angle-normalised patch: the setting switches the model's decoder convention, saved with it
-        assert train_main(["stage1d", "--run", "t1d", "--data", str(fake), "--batch", "2", "--steps", "3",
-                           "--set", "solid_angle_norm=true"]) == 0
-        m2 = LightingModel.load(run / "model.pt")
-        assert m2.cfg.global_ae.sun_solid_angle_norm and m2.meta["stages"]["stage1d"]["config"]["solid_angle_norm"]
+        assert m1.cfg == m0.cfg  # the architecture stays the built one
 
 
 def test_stage3_energy_term_is_the_measured_log_ratio():
-    """Stage 3e's term: 0 when the true dome is the decoded one, ln 2 when the true sun carries twice the energy."""
+    """The sun-code preset's term: 0 when the true dome is the decoded one, ln 2 when the true sun carries twice the energy."""
     from model.lighting.sun import sun_mask
     from model.lighting.tonemap import inverse_tonemap
 
     m = LightingModel.build("tiny", seed=0, estimator={"backbone": "effnet_lite0"}).eval()
-    cfg = stage_config("stage3e", energy_eps=0.0)
+    cfg = stage_config("finetune", "sun-code", energy_eps=0.0)
     mod = S.Stage3Global(m, cfg)
     H, d, s = _domes(4, seed=3)
     with torch.no_grad():
@@ -157,7 +153,7 @@ def test_stage3_energy_term_is_the_measured_log_ratio():
 
 
 def test_stage3_energy_term_at_the_reported_sun():
-    """energy_dir="reported": the predicted dome's sun is measured where the model reports it, the true one at the
+    """The predicted dome's sun is measured where the model reports it, the true one at the
     true sun; a sun of the right energy in the wrong place scores 0 only that way."""
     m = LightingModel.build("tiny", seed=0, estimator={"backbone": "effnet_lite0"}).eval()
     H, d, s = _domes(4, seed=5)
@@ -172,13 +168,10 @@ def test_stage3_energy_term_at_the_reported_sun():
     assert torch.allclose(E_pred.float(), E, rtol=2e-3) and float(loss_rep) < 2e-3
     loss_true = S.measured_energy_loss(H_moved, H, d, s, 1e-2)[0]  # measured at the true sun: no sun there
     assert float(loss_true) > 1.0
-    with pytest.raises(ValueError, match="energy_dir"):
-        S.Stage3Global(m, stage_config("stage3e", energy_dir="where"))
 
 
-def test_stage3e_reported_direction_forward_differs_and_is_finite():
-    """The forward with the energy at the reported sun: finite, other than at the true sun (the tiny model's head
-    reports another direction), and the sun-code head gets its gradient."""
+def test_sun_code_forward_is_finite_and_reaches_the_sun_code_head():
+    """The forward with the energy at the reported sun: finite, and the sun-code head gets its gradient."""
     m = LightingModel.build("tiny", seed=0, estimator={"backbone": "effnet_lite0"}).eval()
     H, d, s = _domes(4, seed=7)
     with torch.no_grad():
@@ -188,13 +181,9 @@ def test_stage3e_reported_direction_forward_differs_and_is_finite():
          "z_sun": z_sun}
     for p in m.estimator.sun_code_head.parameters():
         p.requires_grad_(True)
-    out = {}
-    for where in ("true", "reported"):
-        mod = S.Stage3Global(m, stage_config("stage3e", energy_dir=where))
-        m.zero_grad()
-        loss = mod(F_global, b)
-        loss["sun_energy"].backward()
-        g = sum(float(p.grad.abs().sum()) for p in m.estimator.sun_code_head.parameters() if p.grad is not None)
-        assert np.isfinite(float(loss["sun_energy"])) and g > 0
-        out[where] = float(loss["sun_energy"])
-    assert abs(out["true"] - out["reported"]) > 1e-4
+    mod = S.Stage3Global(m, stage_config("finetune", "sun-code"))
+    m.zero_grad()
+    loss = mod(F_global, b)
+    loss["sun_energy"].backward()
+    g = sum(float(p.grad.abs().sum()) for p in m.estimator.sun_code_head.parameters() if p.grad is not None)
+    assert np.isfinite(float(loss["sun_energy"])) and float(loss["sun_energy"]) > 0 and g > 0

@@ -76,94 +76,101 @@ class TestSoftTargets:
         assert t.sum() == 1.0 and t[0, sun_class(d, torch.tensor([True]))[0]] == 1.0
 
 
-def _effnet_tiny_run(fake, run_name):
+def _effnet_tiny_run(fake, home, run_name):
+    """A tiny model with the shipped estimator's parts (frozen pretrained trunk, compact sun head, irradiance head),
+    built before any stage and given to the run with --from; stages 1 and 2 run on it."""
+    src = home / f"{run_name}-init.pt"
+    LightingModel.build("tiny", seed=0, estimator={"backbone": "effnet_lite0", "sun_head": "compact",
+                                                   "sun_irradiance_head": True}).save(src)
     common = ["--run", run_name, "--data", str(fake), "--batch", "2", "--steps", "1"]
-    assert train_main(["stage1", "--preset", "tiny", "--backbone", "effnet_lite0", *common]) == 0
+    assert train_main(["stage1", "--from", str(src), *common]) == 0
     assert train_main(["stage2", *common]) == 0
 
 
+def _finetune(run, fake, preset, batch=4, *extra):
+    return train_main(["finetune", "--preset", preset, "--run", run, "--data", str(fake), "--batch", str(batch),
+                       "--steps", "2", "--set", "n_shift=1", "--no-progress", *extra])
+
+
+def _changed(a, b) -> set[str]:
+    sa, sb = a.state_dict(), b.state_dict()
+    return {".".join(k.split(".")[:2]) for k in sa if not torch.equal(sa[k], sb[k])}
+
+
 @pytest.mark.slow
-def test_stage3g_pipeline(fake, home):
-    _effnet_tiny_run(fake, "g")
+def test_cached_feature_presets(fake, home):
+    _effnet_tiny_run(fake, home, "g")
     run = home / "runs" / "g"
     before = LightingModel.load(run / "model.pt")
-    assert train_main(["stage3g", "--run", "g", "--data", str(fake), "--batch", "4", "--steps", "2",
-                       "--set", "n_shift=1"]) == 0
-    log = [json.loads(x) for x in (run / "stage3g.jsonl").read_text().splitlines()]
+    assert _finetune("g", fake, "global-heads") == 0
+    log = [json.loads(x) for x in (run / "global-heads.jsonl").read_text().splitlines()]
     assert log[-1]["step"] == 2 and math.isfinite(log[-1]["loss/total"]) and 0 <= log[-1]["loss/acc_top1"] <= 1
     after = LightingModel.load(run / "model.pt")
-    assert "stage3g" in after.meta["stages"]
-    pos_b = next(iter(before.estimator.sun_position_head.parameters()))
-    pos_a = next(iter(after.estimator.sun_position_head.parameters()))
-    assert not torch.equal(pos_a, pos_b)  # the sun-position head trained
+    rec = after.meta["stages"]["global-heads"]
+    assert rec["preset"] == "global-heads" and rec["stage"] == "finetune" and rec["done"]
+    # what trains is what the preset names: the fusion and the global heads, nothing else
+    assert _changed(before, after) == {"estimator.backbone", "estimator.sky_code_head", "estimator.sun_code_head",
+                                       "estimator.sun_position_head"}
     trunk_b, trunk_a = before.estimator.backbone.trunk.state_dict(), after.estimator.backbone.trunk.state_dict()
     assert all(torch.equal(trunk_a[k], trunk_b[k]) for k in trunk_b)  # the trunk stayed frozen
-    assert torch.equal(next(iter(after.estimator.visibility_head.parameters())),
-                       next(iter(before.estimator.visibility_head.parameters())))  # not a stage-3g network
     # the full stage 3 continues from there
     assert train_main(["stage3", "--run", "g", "--data", str(fake), "--batch", "2", "--steps", "1"]) == 0
     mid = LightingModel.load(run / "model.pt")
-    assert set(mid.meta["stages"]) >= {"stage1", "stage2", "stage3g", "stage3"}
-    # stage 3h: the global heads only, on cached F_global; the fusion stays as stage 3 left it
-    assert train_main(["stage3h", "--run", "g", "--data", str(fake), "--batch", "4", "--steps", "2",
-                       "--set", "n_shift=1"]) == 0
+    assert set(mid.meta["stages"]) >= {"stage1", "stage2", "global-heads", "stage3"}
+    assert torch.equal(mid.estimator.sun_irradiance_head.state_dict()["layers.conv6.conv.bias"],
+                       after.estimator.sun_irradiance_head.state_dict()["layers.conv6.conv.bias"])  # no loss: frozen
+    # heads: the global heads only, on cached F_global; the fusion stays as stage 3 left it
+    assert _finetune("g", fake, "heads") == 0
     end = LightingModel.load(run / "model.pt")
-    fu_m, fu_e = mid.estimator.backbone.fusion.state_dict(), end.estimator.backbone.fusion.state_dict()
-    assert all(torch.equal(fu_m[k], fu_e[k]) for k in fu_m)
-    assert not torch.equal(next(iter(end.estimator.sky_code_head.parameters())),
-                           next(iter(mid.estimator.sky_code_head.parameters())))
-    assert end.meta["stages"]["stage3h"]["steps"] == 2
-    # stage 3s: a fresh compact sun-position head alone; everything else stays as 3h left it
-    assert train_main(["stage3s", "--run", "g", "--data", str(fake), "--batch", "4", "--steps", "2",
-                       "--set", "n_shift=1"]) == 0
+    assert _changed(mid, end) == {"estimator.sky_code_head", "estimator.sun_code_head", "estimator.sun_position_head"}
+    assert end.meta["stages"]["heads"]["steps"] == 2
+    # sun-position: the model's own head (the architecture is the built one) alone
+    assert _finetune("g", fake, "sun-position") == 0
     s3 = LightingModel.load(run / "model.pt")
-    assert s3.cfg.estimator.sun_head == "compact"
-    assert type(s3.estimator.sun_position_head).__name__ == "CompactSunPositionHead"
-    sd_e, sd_s = end.estimator.state_dict(), s3.estimator.state_dict()
-    assert all(torch.equal(sd_e[k], sd_s[k]) for k in sd_e if not k.startswith("sun_position_head."))
-    log = [json.loads(x) for x in (run / "stage3s.jsonl").read_text().splitlines()]
+    assert s3.cfg == end.cfg and _changed(end, s3) == {"estimator.sun_position_head"}
+    log = [json.loads(x) for x in (run / "sun-position.jsonl").read_text().splitlines()]
     assert "loss/sun_cos" in log[-1] and "loss/sky_code" not in log[-1] and math.isfinite(log[-1]["loss/total"])
-    with torch.no_grad():  # the saved model runs end to end with the new head
-        out = s3.estimator(torch.rand(1, 3, 240, 320))
-    assert out.sun_logits.shape == (1, 257) and torch.isfinite(out.sun_logits).all()
-    # stage 3v: the visibility head alone, on the same cached F_global
-    assert train_main(["stage3v", "--run", "g", "--data", str(fake), "--batch", "2", "--steps", "2",
-                       "--set", "n_shift=1"]) == 0
+    # visibility: the visibility head alone, on the same cached F_global; a second round under its own record
+    assert _finetune("g", fake, "visibility", 2) == 0
     v3 = LightingModel.load(run / "model.pt")
-    sd_v = v3.estimator.state_dict()
-    changed = {k.split(".")[0] for k in sd_s if not torch.equal(sd_s[k], sd_v[k])}
-    assert changed == {"visibility_head"}, changed
-    log = [json.loads(x) for x in (run / "stage3v.jsonl").read_text().splitlines()]
+    assert _changed(s3, v3) == {"estimator.visibility_head"}
+    log = [json.loads(x) for x in (run / "visibility.jsonl").read_text().splitlines()]
     assert math.isfinite(log[-1]["loss/vis"]) and 0 <= log[-1]["loss/acc_sunny"] <= 1
-    # stage 3e: the sun-code head alone, with the measured sun-energy term; nothing else moves
-    assert train_main(["stage3e", "--run", "g", "--data", str(fake), "--batch", "4", "--steps", "2",
-                       "--set", "n_shift=1"]) == 0
+    assert _finetune("g", fake, "visibility", 2, "--as", "visibility-2") == 0
+    assert {"visibility", "visibility-2"} <= set(LightingModel.load(run / "model.pt").meta["stages"])
+    v3 = LightingModel.load(run / "model.pt")
+    # sun-code: the sun-code head alone, with the measured sun-energy term; nothing else moves
+    assert _finetune("g", fake, "sun-code") == 0
     e3 = LightingModel.load(run / "model.pt")
-    sd_e3 = e3.state_dict()
-    sd_all = v3.state_dict()
-    changed = {".".join(k.split(".")[:2]) for k in sd_all if not torch.equal(sd_all[k], sd_e3[k])}
-    assert changed == {"estimator.sun_code_head"}, changed
-    log = [json.loads(x) for x in (run / "stage3e.jsonl").read_text().splitlines()]
+    assert _changed(v3, e3) == {"estimator.sun_code_head"}
+    log = [json.loads(x) for x in (run / "sun-code.jsonl").read_text().splitlines()]
     assert "loss/sun_energy" in log[-1] and "loss/pano_sky" not in log[-1] and math.isfinite(log[-1]["loss/sun_energy"])
-    # stage 3i: a new sun-irradiance head, started from the sun-code head's layers; nothing else moves
-    assert train_main(["stage3i", "--run", "g", "--data", str(fake), "--batch", "4", "--steps", "2",
-                       "--set", "n_shift=1"]) == 0
+    # irradiance: the model's irradiance head, started from the sun-code head's layers; nothing else moves
+    assert _finetune("g", fake, "irradiance") == 0
     i3 = LightingModel.load(run / "model.pt")
-    assert i3.cfg.estimator.sun_irradiance_head and not e3.cfg.estimator.sun_irradiance_head
-    sd_i3 = i3.state_dict()
-    assert set(sd_i3) - set(sd_e3) == {k for k in sd_i3 if k.startswith("estimator.sun_irradiance_head.")}
-    assert all(torch.equal(sd_e3[k], sd_i3[k]) for k in sd_e3)
+    assert i3.cfg == e3.cfg and _changed(e3, i3) == {"estimator.sun_irradiance_head"}
     head, code = i3.estimator.sun_irradiance_head.state_dict(), i3.estimator.sun_code_head.state_dict()
     assert head["layers.conv6.conv.weight"].shape[0] == 1
     assert not torch.equal(head["layers.conv1.conv.weight"], code["layers.conv1.conv.weight"])  # it trained
     torch.testing.assert_close(head["layers.conv1.conv.weight"], code["layers.conv1.conv.weight"], atol=0.05, rtol=0)
-    st = i3.meta["stages"]["stage3i"]
+    st = i3.meta["stages"]["irradiance"]
     assert st["steps"] == 2 and st["sunny_photos"] == int(np.asarray(pack(fake).sunny).sum())
-    log = [json.loads(x) for x in (run / "stage3i.jsonl").read_text().splitlines()]
+    log = [json.loads(x) for x in (run / "irradiance.jsonl").read_text().splitlines()]
     assert math.isfinite(log[-1]["loss/irradiance"]) and math.isfinite(log[-1]["loss/abs_log_median"])
     with torch.no_grad():
         g = i3.global_lighting(i3.encode(torch.rand(1, 3, 240, 320)))
     assert g.sun_irradiance is not None and torch.isfinite(g.sun_irradiance).all()
+
+
+def test_cached_presets_refuse_a_model_without_the_frozen_trunk(fake, home, capsys):
+    common = ["--run", "nofrozen", "--data", str(fake), "--batch", "2", "--steps", "1", "--no-progress"]
+    assert train_main(["stage1", "--model", "tiny", *common]) == 0
+    assert train_main(["stage2", *common]) == 0
+    with pytest.raises(SystemExit, match="frozen pretrained trunk"):
+        train_main(["finetune", "--preset", "visibility", *common])
+    with pytest.raises(SystemExit):
+        train_main(["finetune", *common])
+    assert "required: --preset" in capsys.readouterr().err
 
 
 @pytest.mark.slow

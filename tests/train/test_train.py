@@ -65,7 +65,7 @@ class TestPack:
 class TestStages:
     def test_pipeline_resume_export(self, fake, home, tmp_path):
         common = ["--run", "t", "--data", str(fake), "--batch", "2", "--steps", "2"]
-        assert train_main(["stage1", "--preset", "tiny", *common]) == 0
+        assert train_main(["stage1", "--model", "tiny", *common]) == 0
         run = home / "runs" / "t"
         log = [json.loads(x) for x in (run / "stage1.jsonl").read_text().splitlines()]
         assert [r["step"] for r in log][-1] == 2 and all(torch.isfinite(torch.tensor(r["loss/total"])) for r in log)
@@ -104,11 +104,13 @@ class TestStages:
 
     def test_stage2_needs_stage1(self, fake, home):
         with pytest.raises(SystemExit, match="stage1"):
-            train_main(["stage2", "--run", "x", "--preset", "tiny", "--data", str(fake), "--dry-run"])
+            train_main(["stage2", "--run", "x", "--model", "tiny", "--data", str(fake), "--dry-run"])
 
     def test_unknown_setting(self):
         with pytest.raises(ValueError, match="unknown settings"):
-            stage_config("stage1", not_a_setting=1)
+            stage_config("stage1", None, not_a_setting=1)
+        with pytest.raises(SystemExit, match="unknown settings"):
+            train_main(["finetune", "--run", "x", "--preset", "visibility", "--set", "w_vis=1", "--set", "w_viz=1"])
 
 
 @pytest.mark.slow
@@ -116,7 +118,7 @@ def test_torchrun_two_processes(fake, tmp_path):
     """DDP over gloo with 2 processes: both ranks step, rank 0 writes, weights stay identical across ranks."""
     env = {**os.environ, "URBANLIGHT_HOME": str(tmp_path / "home"), "OMP_NUM_THREADS": "1"}
     cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node=2", "-m", "model.train",
-           "stage1", "--name", "ddp", "--preset", "tiny", "--data", str(fake), "--batch", "2", "--steps", "2",
+           "stage1", "--name", "ddp", "--model", "tiny", "--data", str(fake), "--batch", "2", "--steps", "2",
            "--threads", "1"]
     r = subprocess.run(cmd, cwd=ROOT, env=env, capture_output=True, text=True, timeout=300)
     assert r.returncode == 0, r.stderr[-3000:]
@@ -143,7 +145,7 @@ def test_time_budget_cuts_steps(fake, home, monkeypatch):
     import model.train.loop as loop
 
     monkeypatch.setattr(loop, "time", _FakeClock())  # the budget is in the loop's clock, not the machine's load
-    assert train_main(["stage1", "--run", "budget", "--preset", "tiny", "--data", str(fake), "--batch", "2",
+    assert train_main(["stage1", "--run", "budget", "--model", "tiny", "--data", str(fake), "--batch", "2",
                        "--steps", "100000", "--max-minutes", "0.2"]) == 0
     run = home / "runs" / "budget"
     log = [json.loads(x) for x in (run / "stage1.jsonl").read_text().splitlines()]

@@ -1,0 +1,354 @@
+"""Recipes: every step that makes a shipped checkpoint, in order, resumable; ``--tiny`` runs one on generated data.
+
+    python -m model.train recipe urbanlight-small --data ~/.cache/urbanlight/data/train \\
+        [--data ~/.cache/urbanlight/data/train_photo] --domes ~/.cache/urbanlight/data/domes \\
+        [--out model/weights/urbanlight-small.pt] [--from-shipped STEP]
+    python -m model.train recipe urbanlight-small --tiny
+
+A recipe builds its model preset (random weights and the ImageNet-pretrained trunk; the architecture is fixed from
+then on) in one run directory (default ``$URBANLIGHT_HOME/runs/recipe-NAME``) and runs its steps there, each a
+stage preset of ``python -m model.train`` with the recipe's settings. The run's ``meta.recipe`` records every step
+(stage, preset, settings, data, status, wall time); a rerun skips the steps it finished and resumes the one it was
+in. ``--from-shipped STEP`` starts a new run from the shipped weights instead (their architecture must be the
+recipe's model) and runs STEP and the steps after it; the earlier steps are recorded as taken from the shipped
+weights. ``--out`` exports the result (the recipe goes into the checkpoint's meta and its card).
+
+Data: ``--data`` is repeatable: one directory of full samples (probes; stage 2, stage 3, the SH head) and at most
+one of photo-only samples, which the photo steps read instead when given. ``--domes`` holds the dome shards.
+
+``--tiny`` renders a handful of samples and domes with the generator's fastest settings (under ``RUN/tiny-data``),
+runs every step for a few iterations on them, exports, evaluates the export on a rendered held-out scene and sends
+one request to the HTTP service started on it (``python -m service``): the recipe's plumbing end to end.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import socket
+import subprocess
+import sys
+import time
+from dataclasses import dataclass, field, fields
+from pathlib import Path
+
+__all__ = ["Step", "Recipe", "RECIPES", "TINY_SETTINGS", "add_parser", "cmd_recipe", "make_tiny_data"]
+
+
+@dataclass(frozen=True)
+class Step:
+    """One step of a recipe: a stage preset with settings, recorded in ``meta.stages`` under ``name``."""
+
+    name: str
+    stage: str
+    preset: str
+    reads: str
+    """Which of the recipe's inputs it reads: "domes", "domes+samples", "samples" (full samples) or "photos" (the
+    photo-only directory when given, else the full samples)."""
+    settings: dict = field(default_factory=dict)
+    """Config settings over the preset's defaults (``--set KEY=VALUE``)."""
+
+
+@dataclass(frozen=True)
+class Recipe:
+    name: str
+    model: str
+    """Model preset the recipe builds."""
+    steps: tuple[Step, ...]
+    summary: str
+
+
+RECIPES: dict[str, Recipe] = {
+    "urbanlight-small": Recipe(
+        name="urbanlight-small", model="urbanlight-small",
+        summary="the shipped model/weights/urbanlight-small.pt and its SH add-on; settings are those of the shipped "
+                "file's stage records (whose step counts were cut to the CPU time there was)",
+        steps=(
+            Step("stage1", "stage1", "default", "domes", {"steps": 2000, "lr": 5e-4}),
+            Step("sun-energy", "stage1", "sun-energy", "domes+samples", {"steps": 1200}),
+            Step("stage2", "stage2", "default", "samples", {"steps": 4000, "batch": 8, "lr": 5e-4}),
+            Step("global-heads", "finetune", "global-heads", "photos", {"steps": 4000}),
+            Step("stage3", "stage3", "default", "samples", {"steps": 2000, "lr": 2e-4, "sun_sigma_deg": 6.0}),
+            Step("heads", "finetune", "heads", "photos", {"steps": 1000}),
+            Step("sun-position", "finetune", "sun-position", "photos", {"steps": 1500, "lr": 3e-4}),
+            Step("sun-code", "finetune", "sun-code", "photos", {"steps": 600}),
+            Step("irradiance", "finetune", "irradiance", "photos", {"steps": 1500}),
+            Step("visibility", "finetune", "visibility", "photos", {"steps": 1500, "lr": 1.5e-4}),
+            Step("sh-head", "finetune", "sh-head", "samples", {"steps": 4000}),
+        )),
+}
+"""Named recipes."""
+
+TINY_SETTINGS = {"steps": 2, "batch": 2, "precision": "fp32", "log_every": 1, "n_shift": 1, "eval_every": 1,
+                 "val_n": 4, "extract_batch": 4}
+"""What ``--tiny`` sets in every step (where the step's config has the setting): a few iterations of each."""
+TINY_SH_BATCH = 16
+"""The SH head's batch under ``--tiny`` (probes, not photos)."""
+
+
+# ------------------------------------------------------------------------------------------------------ data
+
+
+def make_tiny_data(root: Path, threads: int | None = None) -> dict[str, Path]:
+    """Render (or reuse) the tiny data under ``root``: 3 scenes x 2 lightings of full samples, 2 photo-only samples,
+    one shard of 32 domes, and one held-out scene for the evaluation; the generator's ``test`` quality (Mitsuba's
+    fastest settings; scalar_rgb where libLLVM 19 is missing)."""
+    from model.synth.cli import main as synth
+
+    root = Path(root)
+    out = {"train": root / "train", "photos": root / "train_photo", "domes": root / "domes",
+           "heldout": root / "heldout"}
+    t = ["--threads", str(threads)] if threads else []
+    q = ["--quality", "test"]
+    jobs = [
+        (out["train"], ["generate", "--out", str(out["train"]), "--seeds", "0:3", "--lightings", "2", *q, *t], 6),
+        (out["photos"], ["generate", "--out", str(out["photos"]), "--seeds", "20000:20002", "--photo-only",
+                         "--lightings", "1", *q, *t], 2),
+        (out["heldout"], ["generate", "--out", str(out["heldout"]), "--seeds", "1000000:1000001", "--lightings",
+                          "1", *q, *t], 1),
+    ]
+    for d, argv, n in jobs:
+        if len([p for p in d.glob("*") if (p / "meta.json").is_file()]) < n:
+            if synth(argv) != 0:
+                raise SystemExit(f"rendering the tiny data failed: python -m model.synth {' '.join(argv)}")
+    if not list(out["domes"].glob("*.npz")):
+        if synth(["domes", "--out", str(out["domes"]), "--seeds", "0:32", "--per-shard", "32", *t]) != 0:
+            raise SystemExit("rendering the tiny domes failed")
+    return out
+
+
+def _kind(d: Path) -> str:
+    """"photos" for a directory of photo-only samples, "samples" for full ones (from its first sample's meta)."""
+    for p in sorted(Path(d).iterdir()):
+        meta = p / "meta.json"
+        if meta.is_file():
+            m = json.loads(meta.read_text())
+            return "photos" if m.get("kind") == "photo" or not m.get("pixels") else "samples"
+    raise SystemExit(f"--data {d}: no samples (no */meta.json)")
+
+
+def _inputs(args) -> dict[str, Path]:
+    dirs = [Path(d).expanduser() for d in (args.data or [])]
+    by: dict[str, list[Path]] = {"samples": [], "photos": []}
+    for d in dirs:
+        if not d.is_dir():
+            raise SystemExit(f"--data {d}: no such directory")
+        by[_kind(d)].append(d)
+    if len(by["samples"]) != 1 or len(by["photos"]) > 1:
+        raise SystemExit(f"recipe --data: give one directory of full samples and at most one of photo-only samples "
+                         f"(got {len(by['samples'])} and {len(by['photos'])})")
+    if not args.domes or not Path(args.domes).expanduser().is_dir():
+        raise SystemExit("recipe: give --domes DIR (dome shards: python -m model.synth domes)")
+    ins = {"samples": by["samples"][0], "domes": Path(args.domes).expanduser()}
+    ins["photos"] = by["photos"][0] if by["photos"] else ins["samples"]
+    return ins
+
+
+# ----------------------------------------------------------------------------------------------------- steps
+
+
+def step_settings(step: Step, tiny: bool) -> dict:
+    """The settings a step runs with: the recipe's, and under ``tiny`` those of :data:`TINY_SETTINGS` its config
+    has."""
+    from model.train.config import get_preset
+
+    s = dict(step.settings)
+    if tiny:
+        names = {f.name for f in fields(get_preset(step.stage, step.preset).config_class())}
+        s.update({k: v for k, v in TINY_SETTINGS.items() if k in names})
+        if step.preset == "sh-head":
+            s["batch"] = TINY_SH_BATCH
+    return s
+
+
+def step_argv(step: Step, run: Path, ins: dict[str, Path], settings: dict) -> list[str]:
+    argv = [step.stage, "--run", str(run), "--preset", step.preset, "--as", step.name, "--no-progress"]
+    if "domes" in step.reads:
+        argv += ["--domes", str(ins["domes"])]
+    if "samples" in step.reads:
+        argv += ["--data", str(ins["samples"])]
+    elif step.reads == "photos":
+        argv += ["--data", str(ins["photos"])]
+    for k, v in settings.items():
+        argv += ["--set", f"{k}={json.dumps(v)}"]
+    return argv
+
+
+def _start(run: Path, recipe: Recipe, args, names: list[str]) -> dict:
+    """The run's recipe record: read from its model.pt, or a new run made (the model built, or the shipped weights
+    with ``--from-shipped``)."""
+    from model.config import get_config
+    from model.facade import LightingModel
+    from model.train.cli import same_architecture
+
+    path = run / "model.pt"
+    if path.exists():
+        rec = LightingModel.load(path).meta.get("recipe")
+        if not rec or rec.get("name") != recipe.name:
+            raise SystemExit(f"{path} is not a run of recipe {recipe.name!r}: use another --run")
+        if args.from_shipped and rec.get("from_shipped") != args.from_shipped:
+            raise SystemExit(f"{run} was started {'from the shipped weights at ' + rec['from_shipped'] if rec.get('from_shipped') else 'from scratch'}; "
+                             "--from-shipped applies to a new run only")
+        return rec
+    rec = {"name": recipe.name, "model": recipe.model, "tiny": bool(args.tiny), "from_shipped": args.from_shipped,
+           "order": names, "steps": {}, "started_at": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}
+    if args.from_shipped:
+        if args.from_shipped not in names:
+            raise SystemExit(f"--from-shipped {args.from_shipped}: not a step of {recipe.name} ({', '.join(names)})")
+        m = LightingModel.load(None)
+        if not same_architecture(m.cfg, get_config(recipe.model)):
+            raise SystemExit(f"the shipped weights are not a {recipe.model!r} model: --from-shipped cannot be used")
+        m.meta.setdefault("stages", {})
+        m.meta["started_from"] = "the shipped weights"
+        for n in names[:names.index(args.from_shipped)]:
+            rec["steps"][n] = {"status": "from shipped"}
+    else:
+        m = LightingModel.build(recipe.model, seed=args.seed)
+        m.meta = {"name": recipe.name, "preset": recipe.model, "backbone": m.cfg.estimator.backbone, "stages": {},
+                  "random_weights": True}
+    m.meta["recipe"] = rec
+    run.mkdir(parents=True, exist_ok=True)
+    m.save(path)
+    return rec
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def serve_and_ask(weights: Path, photo: Path, timeout_s: float = 120.0) -> dict:
+    """Start ``python -m service`` on ``weights`` on a free loopback port, send one ``POST /v1/estimate`` with
+    ``photo`` and two pixels, stop the server; returns {status, seconds to start, seconds of the request, keys}."""
+    import httpx
+
+    port = _free_port()
+    env = {**os.environ, "URBANLIGHT_WEIGHTS": str(weights)}
+    t0 = time.perf_counter()
+    proc = subprocess.Popen([sys.executable, "-m", "service", "--port", str(port), "--weights", str(weights),
+                             "--log-level", "warning"], env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
+    url = f"http://127.0.0.1:{port}"
+    try:
+        while True:
+            if proc.poll() is not None:
+                raise SystemExit(f"the service on {weights} exited during start-up:\n"
+                                 f"{proc.stdout.read().decode(errors='replace')[-3000:]}")
+            try:
+                if httpx.get(f"{url}/healthz", timeout=2.0).status_code == 200:
+                    break
+            except httpx.HTTPError:
+                pass
+            if time.perf_counter() - t0 > timeout_s:
+                raise SystemExit(f"the service on {weights} did not answer /healthz within {timeout_s:.0f} s")
+            time.sleep(0.2)
+        t_start = time.perf_counter() - t0
+        t1 = time.perf_counter()
+        r = httpx.post(f"{url}/v1/estimate", files={"image": (photo.name, photo.read_bytes(), "image/png")},
+                       data={"pixels": "[[160, 200], [40, 220]]", "outputs": "global,local,visibility"},
+                       timeout=timeout_s)
+        out = {"status": r.status_code, "start_s": round(t_start, 1), "request_s": round(time.perf_counter() - t1, 2)}
+        if r.status_code != 200:
+            raise SystemExit(f"POST /v1/estimate on the recipe's weights answered {r.status_code}: {r.text[:500]}")
+        body = r.json()
+        out["keys"] = sorted(body)
+        out["sun_probability"] = (body.get("global") or {}).get("sun_probability")
+        return out
+    finally:
+        proc.terminate()
+        try:
+            proc.wait(timeout=20)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait()
+
+
+def cmd_recipe(args) -> int:
+    from model.facade import LightingModel
+    from model.train.cli import build_parser, cmd_export, run_path, run_stage
+
+    recipe = RECIPES[args.name]
+    t_all = time.perf_counter()
+    if args.threads:
+        import torch
+
+        torch.set_num_threads(args.threads)
+    run = run_path(args.run or f"recipe-{recipe.name}{'-tiny' if args.tiny else ''}")
+    timing: dict[str, float] = {}
+    if args.tiny:
+        t0 = time.perf_counter()
+        tiny = make_tiny_data(run / "tiny-data", threads=args.threads)
+        timing["render_s"] = round(time.perf_counter() - t0, 1)
+        args.data, args.domes = [str(tiny["train"]), str(tiny["photos"])], str(tiny["domes"])
+    ins = _inputs(args)
+    names = [s.name for s in recipe.steps]
+    rec = _start(run, recipe, args, names)
+    rec["data"] = {k: str(v) for k, v in ins.items()}
+    m = LightingModel.load(run / "model.pt")  # held in memory from step to step
+    for step in recipe.steps:
+        st = rec["steps"].get(step.name, {})
+        if st.get("status") in ("done", "from shipped"):
+            print(f"recipe {recipe.name}: {step.name} {st['status']}, skipped", flush=True)
+            continue
+        settings = step_settings(step, rec.get("tiny", False))
+        argv = step_argv(step, run, ins, settings)
+        print(f"recipe {recipe.name}: {step.name}: python -m model.train {' '.join(argv)}", flush=True)
+        t0 = time.perf_counter()
+        _, m = run_stage(build_parser().parse_args(argv), run, m)
+        rec["steps"][step.name] = {"stage": step.stage, "preset": step.preset, "reads": step.reads,
+                                   "settings": settings, "status": "done",
+                                   "wall_s": round(time.perf_counter() - t0, 1)}
+        rec["finished_at"] = time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())
+        m.meta["recipe"] = rec
+        m.save(run / "model.pt")
+    out = Path(args.out) if args.out else (run / "export" / f"{recipe.name}.pt" if args.tiny else None)
+    result = {"run": str(run), "steps": {n: rec["steps"][n].get("wall_s") for n in names}}
+    if out is not None:
+        t0 = time.perf_counter()
+        cmd_export(argparse.Namespace(out=str(out), fp16=args.fp16, metrics=None, notes=None, extra=None), run)
+        timing["export_s"] = round(time.perf_counter() - t0, 1)
+        result["weights"] = str(out)
+    if args.tiny:
+        from model.eval.run import main as eval_main
+
+        t0 = time.perf_counter()
+        ev = run / "export" / "eval.json"
+        if eval_main(["--data", str(tiny["heldout"]), "--weights", str(out), "--baseline-data", str(tiny["train"]),
+                      "--out", str(ev), "--no-progress"]) != 0:
+            raise SystemExit("recipe --tiny: the evaluation of the exported weights failed")
+        timing["eval_s"] = round(time.perf_counter() - t0, 1)
+        result["eval"] = str(ev)
+        t0 = time.perf_counter()
+        photo = sorted(tiny["heldout"].glob("*/image.png"))[0]
+        result["http"] = serve_and_ask(out, photo)
+        timing["http_s"] = round(time.perf_counter() - t0, 1)
+    timing["total_s"] = round(time.perf_counter() - t_all, 1)
+    result["timing"] = timing
+    (run / "recipe_result.json").write_text(json.dumps(result, indent=1) + "\n")
+    print(json.dumps(result, indent=1))
+    return 0
+
+
+def add_parser(sub) -> None:
+    """The ``recipe`` command of ``python -m model.train``."""
+    lines = []
+    for r in RECIPES.values():
+        lines.append(f"{r.name} (model preset {r.model}): {r.summary}")
+        lines += [f"  {i + 1:>2}. {s.name:<13} {s.stage} --preset {s.preset:<13} reads {s.reads:<13} "
+                  f"{json.dumps(s.settings)}" for i, s in enumerate(r.steps)]
+    p = sub.add_parser("recipe", help="run every step that makes a shipped checkpoint (resumable); --tiny on "
+                                      "generated data", description=__doc__, epilog="\n".join(lines),
+                       formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("name", choices=list(RECIPES), help="recipe")
+    p.add_argument("--data", action="append", help="full samples, and optionally photo-only samples; repeatable")
+    p.add_argument("--domes", help="directory of dome shards")
+    p.add_argument("--run", help="run name or path (default: recipe-NAME, recipe-NAME-tiny with --tiny)")
+    p.add_argument("--out", help="export the result here (NAME.pt, its card NAME.json and NAME-sh.pt)")
+    p.add_argument("--fp16", help="networks stored as float16 by the export (see export --help)")
+    p.add_argument("--from-shipped", dest="from_shipped", metavar="STEP",
+                   help="a new run starts from the shipped weights and runs STEP and the steps after it")
+    p.add_argument("--tiny", action="store_true",
+                   help="tiny generated data, a few iterations per step, export, evaluation, one HTTP request")
+    p.add_argument("--seed", type=int, default=0, help="seed of the built model's random weights")
+    p.add_argument("--threads", type=int, help="torch threads (default: all cores)")

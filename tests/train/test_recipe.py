@@ -1,0 +1,215 @@
+"""The training CLI's shape (at most five stages, the recipe, export, calibrate), the recipe's bookkeeping, the
+trunk-sun preset's wiring, and ``recipe --tiny`` end to end (render, every step, export, eval, one HTTP request)."""
+
+from __future__ import annotations
+
+import json
+import sys
+import types
+
+import pytest
+import torch
+
+from model import LightingModel
+from model.train import recipe as R
+from model.train.cli import build_parser, main as train_main
+from model.train.config import STAGE_PRESETS, STAGES, get_preset, stage_config
+from tests.train.fake_data import make_fake_dataset
+
+
+def _commands() -> list[str]:
+    ap = build_parser()
+    sub = next(a for a in ap._actions if a.dest == "cmd")
+    return list(sub.choices)
+
+
+def test_help_lists_at_most_five_stages_and_recipe_export_calibrate(capsys):
+    cmds = _commands()
+    assert set(cmds) - set(STAGES) == {"recipe", "export", "calibrate"} and len(STAGES) <= 5
+    with pytest.raises(SystemExit):
+        train_main(["--help"])
+    out = capsys.readouterr().out
+    for gone in ("stage1d", "stage3g", "stage3t", "stage3h", "stage3s", "stage3e", "stage3v", "stage3i"):
+        assert gone not in out and gone not in cmds
+    with pytest.raises(SystemExit):
+        train_main(["stage3g", "--run", "x"])  # the old names are gone, not aliased
+
+
+def test_every_preset_has_a_config_and_the_recipe_steps_exist():
+    for stage, presets in STAGE_PRESETS.items():
+        for name, p in presets.items():
+            assert p.stage == stage and p.name == name and p.trains and p.reads
+            if not isinstance(p.config, str):
+                stage_config(stage, name)
+    with pytest.raises(ValueError, match="needs --preset"):
+        get_preset("finetune")
+    with pytest.raises(ValueError, match="unknown preset 'stage3v'"):
+        get_preset("finetune", "stage3v")
+    for recipe in R.RECIPES.values():
+        names = [s.name for s in recipe.steps]
+        assert len(set(names)) == len(names)
+        for step in recipe.steps:
+            cfg = stage_config(step.stage, step.preset, **R.step_settings(step, tiny=False))
+            assert all(getattr(cfg, k) == v for k, v in step.settings.items())
+            tiny = stage_config(step.stage, step.preset, **R.step_settings(step, tiny=True))
+            assert tiny.steps == 2 and tiny.steps < cfg.steps
+
+
+def test_recipe_argv_reads_the_right_inputs(tmp_path):
+    ins = {"samples": tmp_path / "s", "photos": tmp_path / "p", "domes": tmp_path / "d"}
+    steps = {s.name: s for s in R.RECIPES["urbanlight-small"].steps}
+    a = R.step_argv(steps["sun-energy"], tmp_path / "run", ins, {"steps": 3})
+    assert a[:2] == ["stage1", "--run"] and a[a.index("--domes") + 1] == str(ins["domes"])
+    assert a[a.index("--data") + 1] == str(ins["samples"]) and a[-2:] == ["--set", "steps=3"]
+    a = R.step_argv(steps["visibility"], tmp_path / "run", ins, {})
+    assert a[a.index("--data") + 1] == str(ins["photos"]) and "--domes" not in a
+    assert a[a.index("--as") + 1] == "visibility" and a[a.index("--preset") + 1] == "visibility"
+
+
+def test_recipe_refuses_bad_inputs(tmp_path):
+    full = make_fake_dataset(tmp_path / "full", scenes=1, lightings=1, probes=4)
+    with pytest.raises(SystemExit, match="--domes"):
+        train_main(["recipe", "urbanlight-small", "--run", str(tmp_path / "r"), "--data", str(full)])
+    with pytest.raises(SystemExit, match="one directory of full samples"):
+        train_main(["recipe", "urbanlight-small", "--run", str(tmp_path / "r"), "--data", str(full), "--data",
+                    str(full), "--domes", str(tmp_path)])
+    with pytest.raises(SystemExit, match="not a step"):
+        train_main(["recipe", "urbanlight-small", "--run", str(tmp_path / "r"), "--data", str(full), "--domes",
+                    str(tmp_path), "--from-shipped", "stage3v"])
+
+
+def test_trunk_sun_preset_calls_the_coordinators_function(tmp_path, monkeypatch, home):
+    """finetune --preset trunk-sun imports model.train.trunk_sun when used and records what it returns (a stand-in
+    module here: the wiring, not the training)."""
+    from dataclasses import dataclass
+
+    calls = {}
+
+    @dataclass(frozen=True)
+    class TrunkSunConfig:
+        steps: int = 10
+        batch: int = 4
+
+    def train_trunk_sun(m, data_dirs, run_dir, cfg, *, val_dirs=None, max_minutes=None, log=print):
+        calls.update(data=data_dirs, run=run_dir, cfg=cfg, val=val_dirs, max_minutes=max_minutes)
+        return {"steps": cfg.steps, "wall_s": 1.5, "photos_per_s": 2.0}
+
+    stand_in = types.ModuleType("model.train.trunk_sun")
+    stand_in.TrunkSunConfig, stand_in.train_trunk_sun = TrunkSunConfig, train_trunk_sun
+    monkeypatch.setitem(sys.modules, "model.train.trunk_sun", stand_in)
+    import model.train as pkg
+
+    monkeypatch.setattr(pkg, "trunk_sun", stand_in, raising=False)
+    run = tmp_path / "run"
+    run.mkdir()
+    m = LightingModel.build("tiny", seed=0)
+    m.meta = {"stages": {"stage1": {"done": True}, "stage2": {"done": True}}}
+    m.save(run / "model.pt")
+    photos = make_fake_dataset(tmp_path / "photos", scenes=1, lightings=1, probes=4)
+    assert train_main(["finetune", "--preset", "trunk-sun", "--run", str(run), "--data", str(photos), "--data",
+                       str(photos), "--val", str(photos), "--set", "steps=3", "--max-minutes", "7"]) == 0
+    assert calls["data"] == [photos, photos] and calls["val"] == [photos] and calls["max_minutes"] == 7
+    assert calls["cfg"] == TrunkSunConfig(steps=3)
+    rec = LightingModel.load(run / "model.pt").meta["stages"]["trunk-sun"]
+    assert rec["done"] and rec["steps"] == 3 and rec["photos_per_s"] == 2.0 and rec["config"]["steps"] == 3
+    with pytest.raises(SystemExit, match="unknown settings"):
+        train_main(["finetune", "--preset", "trunk-sun", "--run", str(run), "--data", str(photos), "--set", "x=1"])
+
+
+def test_trunk_sun_preset_says_when_the_module_is_missing(tmp_path, monkeypatch):
+    monkeypatch.setitem(sys.modules, "model.train.trunk_sun", None)  # import fails
+    with pytest.raises(SystemExit, match="trunk_sun"):
+        stage_config("finetune", "trunk-sun")
+
+
+class _Interrupt(Exception):
+    pass
+
+
+def _stub_steps(monkeypatch, fail_at: str | None = None) -> list[str]:
+    """run_stage replaced by one that records the step it was given (and stops the recipe at ``fail_at``)."""
+    import model.train.cli as cli
+
+    ran: list[str] = []
+
+    def run_stage(args, run, m=None):
+        if args.record == fail_at:
+            raise _Interrupt(args.record)
+        ran.append(args.record)
+        m.meta.setdefault("stages", {})[args.record] = {"done": True, "steps": 2}
+        return args.record, m
+
+    monkeypatch.setattr(cli, "run_stage", run_stage)
+    return ran
+
+
+def _tiny_recipe(monkeypatch):
+    steps = R.RECIPES["urbanlight-small"].steps
+    monkeypatch.setitem(R.RECIPES, "urbanlight-small", R.Recipe("urbanlight-small", "tiny", steps, "test"))
+
+
+def test_recipe_resumes_after_the_steps_it_finished(tmp_path, monkeypatch):
+    _tiny_recipe(monkeypatch)
+    full = make_fake_dataset(tmp_path / "full", scenes=1, lightings=1, probes=4)
+    (tmp_path / "domes").mkdir()
+    argv = ["recipe", "urbanlight-small", "--run", str(tmp_path / "r"), "--data", str(full), "--domes",
+            str(tmp_path / "domes")]
+    ran = _stub_steps(monkeypatch, fail_at="heads")
+    with pytest.raises(_Interrupt):
+        train_main(argv)
+    names = [s.name for s in R.RECIPES["urbanlight-small"].steps]
+    assert ran == names[:names.index("heads")]
+    rec = LightingModel.load(tmp_path / "r" / "model.pt").meta["recipe"]
+    assert [n for n in names if rec["steps"].get(n, {}).get("status") == "done"] == ran
+    ran2 = _stub_steps(monkeypatch)
+    assert train_main(argv) == 0
+    assert ran2 == names[names.index("heads"):]  # the finished steps were skipped
+    rec = LightingModel.load(tmp_path / "r" / "model.pt").meta["recipe"]
+    assert all(rec["steps"][n]["status"] == "done" for n in names)
+    assert rec["steps"]["stage2"]["settings"] == {"steps": 4000, "batch": 8, "lr": 5e-4}
+
+
+def test_recipe_from_shipped_starts_at_a_step(tmp_path, monkeypatch):
+    full = make_fake_dataset(tmp_path / "full", scenes=1, lightings=1, probes=4)
+    (tmp_path / "domes").mkdir()
+    ran = _stub_steps(monkeypatch)
+    assert train_main(["recipe", "urbanlight-small", "--run", str(tmp_path / "r"), "--data", str(full), "--domes",
+                       str(tmp_path / "domes"), "--from-shipped", "visibility"]) == 0
+    assert ran == ["visibility", "sh-head"]
+    m = LightingModel.load(tmp_path / "r" / "model.pt")
+    rec = m.meta["recipe"]
+    assert rec["from_shipped"] == "visibility" and rec["steps"]["stage3"]["status"] == "from shipped"
+    assert m.meta["started_from"] == "the shipped weights" and "stage3v" in m.meta["stages"]  # the shipped records
+    with pytest.raises(SystemExit, match="new run only"):
+        train_main(["recipe", "urbanlight-small", "--run", str(tmp_path / "r"), "--data", str(full), "--domes",
+                    str(tmp_path / "domes"), "--from-shipped", "heads"])
+
+
+@pytest.mark.slow
+def test_recipe_tiny_end_to_end(tmp_path, monkeypatch):
+    """recipe --tiny: renders its data, runs every step of the recipe, exports (the recipe and each step's wall time
+    in the checkpoint's meta and card), evaluates and answers one HTTP request to a service on the result."""
+    pytest.importorskip("mitsuba")
+    monkeypatch.setenv("URBANLIGHT_HOME", str(tmp_path / "home"))
+    run = tmp_path / "run"
+    assert train_main(["recipe", "urbanlight-small", "--tiny", "--run", str(run), "--threads", "2"]) == 0
+    res = json.loads((run / "recipe_result.json").read_text())
+    names = [s.name for s in R.RECIPES["urbanlight-small"].steps]
+    assert list(res["steps"]) == names and all(res["steps"][n] > 0 for n in names)
+    assert res["http"]["status"] == 200 and {"global", "pixels"} <= set(res["http"]["keys"])
+    ev = json.loads((run / "export" / "eval.json").read_text())
+    assert ev["data"]["n_samples"] == 1 and ev["model"]["preset"] == "urbanlight-small" and ev["metrics"]["model"]
+    out = run / "export" / "urbanlight-small.pt"
+    m = LightingModel.load(out)
+    rec = m.meta["recipe"]
+    assert rec["name"] == "urbanlight-small" and rec["tiny"] and rec["order"] == names
+    assert all(rec["steps"][n]["status"] == "done" and rec["steps"][n]["wall_s"] > 0 for n in names)
+    assert rec["steps"]["stage3"]["settings"]["steps"] == 2 and rec["steps"]["stage2"]["settings"]["batch"] == 2
+    assert set(names) <= set(m.meta["stages"]) and m.meta["random_weights"] is False
+    card = json.loads(out.with_suffix(".json").read_text())
+    assert card["recipe"]["steps"]["visibility"]["wall_s"] == rec["steps"]["visibility"]["wall_s"]
+    assert (run / "export" / "urbanlight-small-sh.pt").is_file()
+    built = LightingModel.build("urbanlight-small")
+    assert m.cfg.estimator == built.cfg.estimator and m.cfg.global_ae == built.cfg.global_ae
+    trained = {k: v for k, v in m.state_dict().items() if k.startswith("estimator.sun_code_head")}
+    assert any(not torch.equal(v, built.state_dict()[k]) for k, v in trained.items())
