@@ -124,22 +124,6 @@ def _data_seeds(data) -> dict:
             "scenes": scene_ranges(data.scene_id.tolist())}
 
 
-def _sky_clip(m: LightingModel) -> float:
-    """The sky clip E_sky was trained with: the global autoencoder config's, else stage 1's record, else 50."""
-    v = getattr(m.cfg.global_ae, "sky_clip", None)
-    if v is not None:
-        return float(v)
-    return float(m.meta.get("stages", {}).get("stage1", {}).get("config", {}).get("sky_clip", 50.0))
-
-
-def _local_clip(m: LightingModel) -> float:
-    """The local clip E_local was trained with: the local autoencoder config's, else stage 2's record, else 4."""
-    v = getattr(m.cfg.local_ae, "local_clip", None)
-    if v is not None:
-        return float(v)
-    return float(m.meta.get("stages", {}).get("stage2", {}).get("config", {}).get("local_clip", 4.0))
-
-
 def _needs(m: LightingModel, what: str, *records: str) -> None:
     stages = m.meta.get("stages", {})
     if not any(r in stages for r in records):
@@ -226,9 +210,9 @@ def _codes(m: LightingModel, run: Path, data, local: bool = True) -> dict:
         c = torch.load(path, weights_only=True)
         if c.get("stamp") == stamp and (not want_local or "z_local" in c):
             return c
-    c = S.extract_global_codes(m, data, sky_clip=_sky_clip(m))
+    c = S.extract_global_codes(m, data)
     if want_local:
-        c["z_local"] = S.extract_local_codes(m, data, local_clip=_local_clip(m))
+        c["z_local"] = S.extract_local_codes(m, data)
     c["stamp"] = stamp
     if is_main():
         torch.save(c, path)
@@ -241,7 +225,7 @@ def _stage2(args, m: LightingModel, run: Path, preset: Preset, cfg, record: str)
     groups = data.pair_groups()
     if not groups:
         raise SystemExit(f"{data.root}: no scene rendered under two lightings (pairs needed for stage 2)")
-    mod = S.Stage2(m, cfg, sky_clip=_sky_clip(m))
+    mod = S.Stage2(m, cfg)
     for p in mod.parameters():
         p.requires_grad_(True)
     extra = {"config": to_dict(cfg), "data": _data_seeds(data), "pairs": len(groups)}
@@ -269,7 +253,7 @@ def _stage3(args, m: LightingModel, run: Path, preset: Preset, cfg, record: str)
     if use_irr:
         targets = S.sun_irradiance_targets(data, cfg.irradiance_eps)
         irradiance = (targets, S.irradiance_usable(data, targets, cfg.min_irradiance, cfg.irradiance_eps))
-    mod = S.Stage3(m, cfg, sky_clip=_sky_clip(m), local_clip=_local_clip(m))
+    mod = S.Stage3(m, cfg)
     for p in mod.parameters():
         p.requires_grad_(True)
     if trunk:
@@ -296,7 +280,7 @@ def _feature_cache(m: LightingModel, data, n_shift: int, fused: bool):
     from model.train.trunk_cache import build_fused_cache, build_trunk_cache, default_variants
 
     t0 = time.time()
-    cache = build_trunk_cache(m, data, default_variants(n_shift), sky_clip=_sky_clip(m))
+    cache = build_trunk_cache(m, data, default_variants(n_shift), sky_clip=m.cfg.global_ae.sky_clip)
     if fused:
         cache = build_fused_cache(m, cache)
     return cache, round(time.time() - t0, 1)
@@ -340,7 +324,7 @@ def _cached(args, m: LightingModel, run: Path, preset: Preset, cfg, record: str)
         sun_only = trains == {"sun_position_head"}
         codes = None if sun_only else _codes(m, run, data, local=False)
         cache, cache_s = _feature_cache(m, data, cfg.n_shift, fused=fused)
-        mod = S.Stage3Global(m, cfg, sky_clip=_sky_clip(m), sun_only=sun_only)
+        mod = S.Stage3Global(m, cfg, sun_only=sun_only)
         batch_fn = lambda g: S.stage3g_batch(data, cache, codes, cfg, g)  # noqa: E731
     else:
         raise SystemExit(f"{what}: training {sorted(trains)} on {preset.reads} is not implemented")

@@ -39,16 +39,13 @@ class _Common:
 
 @dataclass(frozen=True)
 class Stage1Config(_Common):
-    """Global autoencoder on sky domes (reference notes §4.1)."""
+    """Global autoencoder on sky domes (reference notes §4.1); the sky clip is the model's
+    (``GlobalAEConfig.sky_clip``)."""
 
     lr: float = 2e-4
     info_lr_mult: float = 5.0
     """The info encoders E'_sky, E'_sun train at lr x 5 (original)."""
     distort_p: float = 0.5
-    sky_clip: float = 50.0
-    """E_sky sees and D_sky reconstructs min(H, sky_clip): the sky with the sun clipped off. The original's 1.0 was
-    in its x4 units; in ours (1 = the photo's white point) overcast skies are 1-4 and the splatted sun 10^3-10^4,
-    so 50 removes the sun but keeps every sky (measured on 60 held-out domes: 90th pct of the 20th-brightest pixel 13)."""
     w_sky: float = 10.0
     """L1 in log space between D_sky and the clipped sky, outside the sun mask."""
     w_sun: float = 10.0
@@ -79,7 +76,6 @@ class Stage1SunDecoderConfig(_Common):
     """The shipped D_sun: 1,200 x 16 (640 s on a 2-core AMD EPYC, 30 samples/s)."""
     lr: float = 2e-4
     distort_p: float = 0.5
-    sky_clip: float = 50.0
     scene_fraction: float = 0.5
     """Share of each batch drawn from the scene samples' sky domes (when --data is given)."""
     w_energy: float = 1.0
@@ -92,7 +88,8 @@ class Stage1SunDecoderConfig(_Common):
 
 @dataclass(frozen=True)
 class Stage2Config(_Common):
-    """Local autoencoder on probe pairs (reference notes §4.2)."""
+    """Local autoencoder on probe pairs (reference notes §4.2); the local clip is the model's
+    (``LocalAEConfig.local_clip``)."""
 
     steps: int = 8000
     batch: int = 16
@@ -101,8 +98,6 @@ class Stage2Config(_Common):
     rotate_p: float = 0.6
     """Probability of a random azimuth roll of the batch (paper 0.6, original command 0.8)."""
     distort_p: float = 0.5
-    local_clip: float = 4.0
-    """Local content (silhouette pixels) is clipped to this before the log map, for the encoder and the target."""
     w_app: float = 1.0
     w_app_l2: float = 1.0
     w_sil: float = 0.05

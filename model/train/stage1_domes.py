@@ -167,7 +167,7 @@ def train_stage1(m: LightingModel, run: Path, domes_dir: Path, val_dir: Path, cf
     def evaluate() -> dict:
         was = mod.training
         mod.eval()
-        H_hat = reconstruct(m, val["dome"], val["sun_dir"], val["sunny"], cfg.sky_clip)
+        H_hat = reconstruct(m, val["dome"], val["sun_dir"], val["sunny"])
         mod.train(was)
         return global_figures(H_hat, val["dome"], val["sun_dir"], val["sunny"])
 

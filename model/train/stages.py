@@ -37,12 +37,13 @@ class Stage1(nn.Module):
         self.sky_decoder, self.sun_decoder = m.sky_decoder, m.sun_decoder
         self.sky_info, self.sun_info = info["sky_info_encoder"], info["sun_info_encoder"]
         self.sun_norm = m.cfg.global_ae.sun_solid_angle_norm
+        self.sky_clip = m.cfg.global_ae.sky_clip
 
     def forward(self, H: Tensor, sun_dir: Tensor, sunny: Tensor) -> dict[str, Tensor]:
         c = self.cfg
         M = sun_mask(sun_dir, present=sunny)
         T = tonemap(H)
-        T_sky = tonemap(H.clamp_max(c.sky_clip))
+        T_sky = tonemap(H.clamp_max(self.sky_clip))
         z_sky, z_sun = self.sky_encoder(T_sky), self.sun_encoder(T)
         s, u = self.sky_decoder(z_sky), self.sun_decoder(z_sun, M)
         P_sky, P_sun = inverse_tonemap(s), sun_radiance(u, sun_dir, self.sun_norm).to(s.dtype)
@@ -98,6 +99,7 @@ class Stage1SunDecoder(nn.Module):
         self.cfg = cfg
         self.sun_decoder = m.sun_decoder
         self.sun_norm = m.cfg.global_ae.sun_solid_angle_norm
+        self.sky_clip = m.cfg.global_ae.sky_clip
         self._frozen = {"sky_encoder": m.sky_encoder, "sun_encoder": m.sun_encoder, "sky_decoder": m.sky_decoder}
 
     def forward(self, H: Tensor, sun_dir: Tensor, sunny: Tensor) -> dict[str, Tensor]:
@@ -105,7 +107,7 @@ class Stage1SunDecoder(nn.Module):
         M = sun_mask(sun_dir, present=sunny)
         T = tonemap(H)
         with torch.no_grad():
-            z_sky = fz["sky_encoder"](tonemap(H.clamp_max(c.sky_clip)))
+            z_sky = fz["sky_encoder"](tonemap(H.clamp_max(self.sky_clip)))
             z_sun = fz["sun_encoder"](T)
             P_sky = inverse_tonemap(fz["sky_decoder"](z_sky).float())
         u = self.sun_decoder(z_sun, M)
@@ -142,9 +144,9 @@ def sun_energy_batch(domes, cfg, g: torch.Generator) -> tuple[Tensor, Tensor, Te
 class Stage2(nn.Module):
     """Local autoencoder: E_local, D_sil, R_app, with frozen E_sky, E_sun."""
 
-    def __init__(self, m: LightingModel, cfg: Stage2Config, sky_clip: float = 50.0):
+    def __init__(self, m: LightingModel, cfg: Stage2Config):
         super().__init__()
-        self.cfg, self.sky_clip = cfg, sky_clip
+        self.cfg, self.sky_clip, self.local_clip = cfg, m.cfg.global_ae.sky_clip, m.cfg.local_ae.local_clip
         self.local_encoder, self.silhouette_decoder, self.appearance_renderer = (
             m.local_encoder, m.silhouette_decoder, m.appearance_renderer)
         self._frozen = [m.sky_encoder, m.sun_encoder]  # a list: not registered as submodules (not trained, not synced)
@@ -156,7 +158,7 @@ class Stage2(nn.Module):
             z_sky = self._frozen[0](tonemap(G.clamp_max(self.sky_clip)))
             z_sun = self._frozen[1](tonemap(G))
         M_cos = cos_mask(sun_dir, present=sunny)
-        T_L = tonemap(clip_local(L, S, c.local_clip))
+        T_L = tonemap(clip_local(L, S, self.local_clip))
         z_l = self.local_encoder(T_L)
         A = self.appearance_renderer(z_l, z_sky, z_sun, M_cos)
         S_hat = self.silhouette_decoder(z_l)
@@ -198,9 +200,9 @@ def stage2_batch(data: PackedDataset, groups: list[list[int]], cfg: Stage2Config
 class Stage3(nn.Module):
     """The estimator: backbone and heads, trained on code labels and through the frozen decoders."""
 
-    def __init__(self, m: LightingModel, cfg: Stage3Config, sky_clip: float = 50.0, local_clip: float = 4.0):
+    def __init__(self, m: LightingModel, cfg: Stage3Config):
         super().__init__()
-        self.cfg, self.sky_clip, self.local_clip = cfg, sky_clip, local_clip
+        self.cfg, self.sky_clip, self.local_clip = cfg, m.cfg.global_ae.sky_clip, m.cfg.local_ae.local_clip
         self.estimator = m.estimator
         self._frozen = {"sky": m.sky_decoder, "sun": m.sun_decoder, "app": m.appearance_renderer,
                         "sil": m.silhouette_decoder}
@@ -309,10 +311,10 @@ class Stage3Global(nn.Module):
     """Finetune ``global-heads`` / ``heads`` / ``sun-position`` / ``sun-code``: the global heads on cached F_global,
     or with the trunk fusion on cached trunk features (see model.train.trunk_cache)."""
 
-    def __init__(self, m: LightingModel, cfg: Stage3GlobalConfig, sky_clip: float = 50.0, sun_only: bool = False):
+    def __init__(self, m: LightingModel, cfg: Stage3GlobalConfig, sun_only: bool = False):
         """``sun_only``: only the sun-position head's losses are computed."""
         super().__init__()
-        self.cfg, self.sky_clip, self.sun_only = cfg, sky_clip, sun_only
+        self.cfg, self.sky_clip, self.sun_only = cfg, m.cfg.global_ae.sky_clip, sun_only
         est = m.estimator
         self.fusion = est.backbone.fusion
         self.sky_code_head, self.sun_code_head = est.sky_code_head, est.sun_code_head
@@ -484,8 +486,10 @@ def stage3g_batch(data: PackedDataset, cache, codes: dict[str, Tensor], cfg: Sta
 
 
 @torch.no_grad()
-def extract_global_codes(m: LightingModel, data: PackedDataset, sky_clip: float = 50.0, batch: int = 64) -> dict:
-    """z_sky, z_sun of every sample's ground-truth dome (no augmentation)."""
+def extract_global_codes(m: LightingModel, data: PackedDataset, batch: int = 64, sky_clip: float | None = None) -> dict:
+    """z_sky, z_sun of every sample's ground-truth dome (no augmentation; the sky clipped at ``sky_clip``, None =
+    the model's ``global_ae.sky_clip``)."""
+    sky_clip = m.cfg.global_ae.sky_clip if sky_clip is None else sky_clip
     zs, zu = [], []
     for i in range(0, len(data), batch):
         G = data.batch(np.arange(i, min(len(data), i + batch)))["sky"]
@@ -495,8 +499,9 @@ def extract_global_codes(m: LightingModel, data: PackedDataset, sky_clip: float 
 
 
 @torch.no_grad()
-def extract_local_codes(m: LightingModel, data: PackedDataset, local_clip: float = 4.0, batch: int = 16) -> Tensor:
-    """z_local (N, P, 64) of every probe of every sample."""
+def extract_local_codes(m: LightingModel, data: PackedDataset, batch: int = 16) -> Tensor:
+    """z_local (N, P, 64) of every probe of every sample (clipped at the model's ``local_ae.local_clip``)."""
+    local_clip = m.cfg.local_ae.local_clip
     out = []
     for i in range(0, len(data), batch):
         b = data.batch(np.arange(i, min(len(data), i + batch)))
