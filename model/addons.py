@@ -72,10 +72,10 @@ def load_sh_head(path: str | Path, m: LightingModel) -> tuple[SHHead, dict]:
     if base.get("features_sha256"):
         if base["features_sha256"] != features_digest(m):
             raise CheckpointError(f"{path}: trained on other backbone / local-feature weights than the model's "
-                                  f"(retrain it: python -m model.train.sh_head)")
+                                  f"(retrain it: python -m model.train finetune --preset sh-head)")
     elif base.get("sha256") and m.sha256 and base["sha256"] != m.sha256:
         raise CheckpointError(f"{path}: trained on the features of checkpoint {base['sha256'][:12]}…, but the model "
-                              f"is {m.sha256[:12]}… (retrain it: python -m model.train.sh_head)")
+                              f"is {m.sha256[:12]}… (retrain it: python -m model.train finetune --preset sh-head)")
     try:
         head = SHHead(**cfg["head"])
     except Exception as e:
