@@ -35,7 +35,7 @@ from model.facade import LightingModel
 from model.imaging import NET_H, NET_W, load_image_tensor
 from model.provenance import scene_ranges, training_overlap
 from model.splits import HELDOUT_SCENES
-from model.data.augment import camera_shift
+from model.data.augment import camera_shift, unseen_camera
 from model.data.samples import list_samples, read_meta, sun_dir_from_meta
 from model.data.paths import data_dir, home
 
@@ -58,6 +58,30 @@ EVAL_FORMAT = "urbanlight-eval"
 EVAL_FORMAT_VERSION = 1
 CAMERA_SHIFT_SEED = 20_240_601
 """Sample k of a dataset is perturbed with ``torch.Generator().manual_seed(CAMERA_SHIFT_SEED + k)``."""
+
+
+UNSEEN_CAMERA_SEED = 20_261_219
+"""Sample k of a dataset is perturbed by ``unseen_camera`` with ``torch.Generator().manual_seed(UNSEEN_CAMERA_SEED + k)``."""
+
+
+def unseen_camera_photos(image: Tensor, start: int) -> Tensor:
+    """Photos (B, 3, H, W) of samples ``start`` .. ``start + B - 1`` through a camera pipeline training never uses
+    (:func:`model.data.augment.unseen_camera`: another tone curve, sensor noise, JPEG 30-70), fixed seeds."""
+    return torch.cat([unseen_camera(image[i:i + 1], torch.Generator().manual_seed(UNSEEN_CAMERA_SEED + start + i))
+                      for i in range(image.shape[0])])
+
+
+def invariance(metrics: dict, key: str) -> dict:
+    """How far the sun's figures move between the clean photos (``metrics["model"]``) and a perturbed run
+    (``metrics[key]``): change in mean / median E_ang and in no-sun accuracy and recall (perturbed − clean)."""
+    a, b = metrics["model"], metrics[key]
+    out = {}
+    for k in ("mean", "median"):
+        out[f"E_ang_{k}_change"] = b["sun_direction"]["E_ang"][k] - a["sun_direction"]["E_ang"][k]
+    for k, name in (("accuracy", "no_sun_accuracy_change"), ("no_sun_recall", "no_sun_recall_change")):
+        x, y = a["no_sun"].get(k), b["no_sun"].get(k)
+        out[name] = None if x is None or y is None else y - x
+    return out
 
 
 def camera_shifted(image: Tensor, start: int) -> Tensor:
@@ -283,7 +307,8 @@ def _targets(res: dict) -> dict:
 
 
 def evaluate(data: Path, model: LightingModel, baseline: MeanLighting | None = None, shift: bool = False,
-             limit: int | None = None, batch_size: int = 8, sheet_rows: int = 0, progress: bool = True) -> dict:
+             limit: int | None = None, batch_size: int = 8, sheet_rows: int = 0, progress: bool = True,
+             unseen: bool = False) -> dict:
     """Run the protocol; returns the result dict (``metrics`` per predictor) and, under ``_sheet``, contact-sheet
     rows (removed by :func:`main` before the JSON is written)."""
     data = Path(data)
@@ -297,6 +322,8 @@ def evaluate(data: Path, model: LightingModel, baseline: MeanLighting | None = N
     scorers = {"model": Scorer()}
     if shift:
         scorers["model_camera_shift"] = Scorer()
+    if unseen:
+        scorers["model_unseen_camera"] = Scorer()
     if baseline is not None:
         scorers["baseline"] = Scorer()
     seeds, scenes, n_probes, n_sunny, sheet = [], [], 0, 0, []
@@ -321,6 +348,8 @@ def evaluate(data: Path, model: LightingModel, baseline: MeanLighting | None = N
         t_model += time.perf_counter() - t
         if shift:
             preds["model_camera_shift"] = predict_model(model, camera_shifted(b["image"], start), b["xy_net"])
+        if unseen:
+            preds["model_unseen_camera"] = predict_model(model, unseen_camera_photos(b["image"], start), b["xy_net"])
         if baseline is not None:
             preds["baseline"] = baseline.predict(B, N)
         for k, p in preds.items():
@@ -346,6 +375,7 @@ def evaluate(data: Path, model: LightingModel, baseline: MeanLighting | None = N
                  "seeds": scene_ranges(seeds), "scene_ids": scene_ranges(scenes), "limit": limit},
         "baseline": baseline.info if baseline is not None else None,
         "settings": {"camera_shift": shift, "camera_shift_seed": CAMERA_SHIFT_SEED if shift else None,
+                     "unseen_camera": unseen, "unseen_camera_seed": UNSEEN_CAMERA_SEED if unseen else None,
                      "batch": batch_size, "device": str(model.device), "sphere_size": M.SPHERE_SIZE,
                      "diffuse_albedo": M.DIFFUSE_ALBEDO, "glossy_exponent": M.GLOSSY_EXPONENT,
                      "exclude_window": 2 * M.EXCLUDE_RADIUS + 1, "energy_window": 2 * M.ENERGY_RADIUS + 1},
@@ -353,6 +383,8 @@ def evaluate(data: Path, model: LightingModel, baseline: MeanLighting | None = N
         "metrics": {k: s.result() for k, s in scorers.items()},
         "timing": {"wall_s": wall, "model_s_per_image": t_model / n},
     }
+    if unseen:
+        res["invariance"] = {"unseen_camera": invariance(res["metrics"], "model_unseen_camera")}
     if baseline is not None and Path(baseline.info.get("source", "")).resolve() == data.resolve():
         res.setdefault("warnings", []).append("the baseline was computed on the evaluation data itself (optimistic)")
     ov = training_overlap(model.meta.get("stages", {}), scenes)
@@ -489,6 +521,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-baseline", action="store_true", help="skip the baseline")
     p.add_argument("--camera-shift", action="store_true",
                    help="also evaluate on photos passed through the camera-pipeline perturbation (fixed seeds)")
+    p.add_argument("--unseen-camera", action="store_true",
+                   help="also evaluate on photos through a camera pipeline training never uses (fixed seeds) and "
+                        "report how far the sun's figures move (JSON 'invariance')")
     p.add_argument("--limit", type=int, default=None, help="evaluate only the first N samples")
     p.add_argument("--out", type=Path, default=None,
                    help="output JSON (default: $URBANLIGHT_HOME/eval/MODEL_DATA.json)")
@@ -601,7 +636,8 @@ def main(argv: list[str] | None = None) -> int:
         else:
             baseline = load_mean_lighting(src, limit=args.baseline_limit, progress=not args.no_progress)
     res = evaluate(data, model, baseline, shift=args.camera_shift, limit=args.limit, batch_size=args.batch,
-                   sheet_rows=args.sheet_rows if args.contact_sheet else 0, progress=not args.no_progress)
+                   sheet_rows=args.sheet_rows if args.contact_sheet else 0, progress=not args.no_progress,
+                   unseen=args.unseen_camera)
     sheet = res.pop("_sheet")
     res["command"] = ["python", "-m", "model.eval", *(sys.argv[1:] if argv is None else argv)]
     for w in (note, warn):

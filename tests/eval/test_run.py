@@ -132,6 +132,22 @@ class TestCommand:
         res = json.loads(out.read_text())
         assert res["training_overlap"]["stages"] == {} and "warnings" not in res
 
+    def test_unseen_camera_reports_how_far_the_sun_moves(self, datasets, tiny_checkpoint, home, tmp_path):
+        ev, _ = datasets
+        out = tmp_path / "unseen.json"
+        rc = main(["--data", str(ev), "--weights", str(tiny_checkpoint), "--no-baseline", "--unseen-camera",
+                   "--out", str(out), "--batch", "2", "--no-progress"])
+        assert rc == 0
+        res = json.loads(out.read_text())
+        assert list(res["metrics"]) == ["model", "model_unseen_camera"] and res["settings"]["unseen_camera"] is True
+        a, b = res["metrics"]["model"], res["metrics"]["model_unseen_camera"]
+        assert b != a  # the perturbed photos change the predictions
+        inv = res["invariance"]["unseen_camera"]
+        assert inv["E_ang_mean_change"] == pytest.approx(b["sun_direction"]["E_ang"]["mean"]
+                                                         - a["sun_direction"]["E_ang"]["mean"])
+        assert inv["no_sun_recall_change"] == pytest.approx(b["no_sun"]["no_sun_recall"]
+                                                                   - a["no_sun"]["no_sun_recall"])
+
     def test_resolve_random(self):
         m = resolve_model("random:tiny:3")
         assert m.identity["random_weights"] and m.preset == "tiny"
