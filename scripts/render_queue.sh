@@ -2,8 +2,8 @@
 # Render the clean data sets in order, resumably (each `generate` skips finished samples), into $URBANLIGHT_HOME/data.
 #   nohup nice -n 5 bash scripts/render_queue.sh > "$URBANLIGHT_HOME/logs/render_queue.log" 2>&1 &
 # Evaluation sets first (val_ood, heldout_v2, test_ood), the first training chunks, the in-domain validation set
-# val_v4, then training data in alternating chunks of photo-only samples (one lighting per scene) and full samples
-# (two lightings per scene, for the pair losses).
+# val_v4, then training data in alternating chunks of full samples (two lightings per scene, for the pair losses, the
+# SH add-on and the baseline) and photo-only samples (one lighting per scene).
 # DRY_RUN=1 prints the commands instead of running them.
 set -uo pipefail
 cd "$(dirname "$0")/.."
@@ -21,7 +21,7 @@ run val_ood 2000000:2000300 1
 run heldout_v2 1000000:1000500 1
 run test_ood 2000300:2000600 1
 for i in $(seq 0 19); do
-  run train_photo_v4 $((100000 + 2000 * i)):$((102000 + 2000 * i)) 1 --photo-only
   run train_full_v4 $((250 * i)):$((250 * i + 250)) 2
+  run train_photo_v4 $((100000 + 2000 * i)):$((102000 + 2000 * i)) 1 --photo-only
   if [ "$i" = 0 ]; then run val_v4 1576:1826 1; fi
 done
