@@ -269,7 +269,7 @@ def cmd_recipe(args) -> int:
     from model.train.cli import build_parser, cmd_export, run_path, run_stage
 
     recipe = RECIPES[args.name]
-    t_all = time.perf_counter()
+    t_all, c_all = time.perf_counter(), time.process_time()
     if args.threads:
         import torch
 
@@ -294,16 +294,18 @@ def cmd_recipe(args) -> int:
         settings = step_settings(step, rec.get("tiny", False))
         argv = step_argv(step, run, ins, settings)
         print(f"recipe {recipe.name}: {step.name}: python -m model.train {' '.join(argv)}", flush=True)
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         _, m = run_stage(build_parser().parse_args(argv), run, m)
         rec["steps"][step.name] = {"stage": step.stage, "preset": step.preset, "reads": step.reads,
                                    "settings": settings, "status": "done",
-                                   "wall_s": round(time.perf_counter() - t0, 1)}
+                                   "wall_s": round(time.perf_counter() - t0, 1),
+                                   "cpu_s": round(time.process_time() - c0, 1)}
         rec["finished_at"] = time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())
         m.meta["recipe"] = rec
         m.save(run / "model.pt")
     out = Path(args.out) if args.out else (run / "export" / f"{recipe.name}.pt" if args.tiny else None)
-    result = {"run": str(run), "steps": {n: rec["steps"][n].get("wall_s") for n in names}}
+    result = {"run": str(run), "steps": {n: rec["steps"][n].get("wall_s") for n in names},
+              "steps_cpu_s": {n: rec["steps"][n].get("cpu_s") for n in names}}
     if out is not None:
         t0 = time.perf_counter()
         cmd_export(argparse.Namespace(out=str(out), fp16=args.fp16, metrics=None, notes=None, extra=None), run)
@@ -324,6 +326,7 @@ def cmd_recipe(args) -> int:
         result["http"] = serve_and_ask(out, photo)
         timing["http_s"] = round(time.perf_counter() - t0, 1)
     timing["total_s"] = round(time.perf_counter() - t_all, 1)
+    timing["cpu_s"] = round(time.process_time() - c_all, 1)  # this process (the service's is not counted)
     result["timing"] = timing
     (run / "recipe_result.json").write_text(json.dumps(result, indent=1) + "\n")
     print(json.dumps(result, indent=1))
@@ -335,7 +338,7 @@ def add_parser(sub) -> None:
     lines = []
     for r in RECIPES.values():
         lines.append(f"{r.name} (model preset {r.model}): {r.summary}")
-        lines += [f"  {i + 1:>2}. {s.name:<13} {s.stage} --preset {s.preset:<13} reads {s.reads:<13} "
+        lines += [f"  {i + 1:>2}. {s.name:<13} {s.stage + ' --preset ' + s.preset:<32} reads {s.reads:<13} "
                   f"{json.dumps(s.settings)}" for i, s in enumerate(r.steps)]
     p = sub.add_parser("recipe", help="run every step that makes a shipped checkpoint (resumable); --tiny on "
                                       "generated data", description=__doc__, epilog="\n".join(lines),
