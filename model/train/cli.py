@@ -49,14 +49,17 @@ SH_ADDON_NAME = "model-sh.pt"
 """The SH add-on a run's ``sh-head`` preset writes beside its ``model.pt`` (``export`` copies it beside its output)."""
 
 
-def _overrides(args) -> dict:
+def _overrides(args, names: set[str]) -> dict:
+    """Settings from the command line: the shortcuts, ``--dry-run``'s (those of them ``names``, the config's
+    fields, has) and every ``--set``."""
     o = {}
     for k in ("steps", "batch", "lr", "precision", "ckpt_minutes", "seed"):
         v = getattr(args, k, None)
         if v is not None:
             o[k] = v
     if args.dry_run:
-        o.update(steps=2, batch=min(o.get("batch", 4), 4), log_every=1)
+        o.update({k: v for k, v in {"steps": 2, "batch": min(o.get("batch", 4), 4), "log_every": 1}.items()
+                  if k in names})
     for kv in args.set or []:
         k, _, v = kv.partition("=")
         try:
@@ -109,12 +112,6 @@ def _save_run_model(m: LightingModel, run: Path, record: str, summary: dict, ext
     m.meta["random_weights"] = False
     m.meta["machine"] = cpu_info()["model"]
     m.save(run / "model.pt")
-
-
-def stage_done(m: LightingModel, record: str, steps: int | None = None) -> bool:
-    """Whether the run's record says the stage finished (with at least ``steps`` steps, where given)."""
-    st = m.meta.get("stages", {}).get(record, {})
-    return bool(st.get("done")) and (steps is None or st.get("steps", 0) >= steps)
 
 
 def _data_seeds(data) -> dict:
@@ -393,7 +390,8 @@ def run_stage(args, run: Path, m: LightingModel | None = None) -> tuple[str, Lig
     already in memory); returns its record name and the trained model (saved as the run's ``model.pt``)."""
     try:
         preset = get_preset(args.cmd, args.preset)
-        cfg = stage_config(args.cmd, preset.name, **_overrides(args))
+        names = {f.name for f in dataclasses.fields(preset.config_class())}
+        cfg = stage_config(args.cmd, preset.name, **_overrides(args, names))
     except ValueError as e:
         raise SystemExit(str(e)) from None
     args.preset_name = preset.name

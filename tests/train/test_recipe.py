@@ -86,9 +86,9 @@ def test_trunk_sun_preset_calls_the_coordinators_function(tmp_path, monkeypatch,
     calls = {}
 
     @dataclass(frozen=True)
-    class TrunkSunConfig:
+    class TrunkSunConfig:  # no log_every
         steps: int = 10
-        batch: int = 4
+        batch: int = 16
 
     def train_trunk_sun(m, data_dirs, run_dir, cfg, *, val_dirs=None, max_minutes=None, log=print):
         calls.update(data=data_dirs, run=run_dir, cfg=cfg, val=val_dirs, max_minutes=max_minutes)
@@ -107,9 +107,9 @@ def test_trunk_sun_preset_calls_the_coordinators_function(tmp_path, monkeypatch,
     m.save(run / "model.pt")
     photos = make_fake_dataset(tmp_path / "photos", scenes=1, lightings=1, probes=4)
     assert train_main(["finetune", "--preset", "trunk-sun", "--run", str(run), "--data", str(photos), "--data",
-                       str(photos), "--val", str(photos), "--set", "steps=3", "--max-minutes", "7"]) == 0
+                       str(photos), "--val", str(photos), "--dry-run", "--set", "steps=3", "--max-minutes", "7"]) == 0
     assert calls["data"] == [photos, photos] and calls["val"] == [photos] and calls["max_minutes"] == 7
-    assert calls["cfg"] == TrunkSunConfig(steps=3)
+    assert calls["cfg"] == TrunkSunConfig(steps=3, batch=4)  # --dry-run's settings only where the config has them
     rec = LightingModel.load(run / "model.pt").meta["stages"]["trunk-sun"]
     assert rec["done"] and rec["steps"] == 3 and rec["photos_per_s"] == 2.0 and rec["config"]["steps"] == 3
     with pytest.raises(SystemExit, match="unknown settings"):
