@@ -260,6 +260,7 @@ def check_dataset(d: Path, target: int | None = None, read_arrays: bool = True, 
     st = None
     if study is not None and Path(study).is_file():
         st = json.loads(Path(study).read_text())
+
         def f(v, k):
             x = v.get(k)
             return "-" if x is None else f"{x:.4f}"
