@@ -129,5 +129,5 @@ class TestCalibrate:
 
     def test_cli_no_data(self, tmp_path):
         with pytest.raises(FileNotFoundError):
-            train_main(["calibrate", "--weights", "default", "--data", str(tmp_path), "--out", str(tmp_path / "x.pt"),
+            train_main(["calibrate", "--weights", "shipped", "--data", str(tmp_path), "--out", str(tmp_path / "x.pt"),
                         "--no-progress"])
