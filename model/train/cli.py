@@ -373,7 +373,7 @@ def _trunk_sun(args, m: LightingModel, run: Path, preset: Preset, cfg, record: s
     for d in dirs:
         if not d.is_dir():
             raise SystemExit(f"--data {d}: no such directory")
-    val = [Path(args.val).expanduser()] if args.val else None
+    val = [Path(v).expanduser() for v in args.val] if args.val else None
     rec = trunk_sun.train_trunk_sun(m, dirs, run, cfg, val_dirs=val, max_minutes=args.max_minutes, log=print)
     cfg_d = to_dict(cfg) if dataclasses.is_dataclass(cfg) else {}
     _save_run_model(m, run, record, {}, {"preset": preset.name, "stage": "finetune", "config": cfg_d,
@@ -526,8 +526,11 @@ def _add_stage_args(p: argparse.ArgumentParser, stage: str) -> None:
                    ("; repeatable" if stage == "finetune" else ""))
     if stage == "stage1":
         p.add_argument("--domes", help="directory of sky-dome npz shards (python -m model.synth domes)")
-    if stage in ("stage1", "finetune"):
-        p.add_argument("--val", help="validation directory (stage1 --preset plateau: dome shards; trunk-sun: photos)")
+    if stage == "stage1":
+        p.add_argument("--val", help="validation directory (stage1 --preset plateau: dome shards)")
+    if stage == "finetune":
+        p.add_argument("--val", action="append", help="validation directory (trunk-sun: samples whose clean photos "
+                                                       "choose the kept weights); repeatable")
     p.add_argument("--steps", type=int)
     p.add_argument("--batch", type=int)
     p.add_argument("--lr", type=float)

@@ -15,25 +15,24 @@ Validation (``val_dirs``: full or photo-only samples, clean photos): sun angular
 accuracy and recall, every ``eval_every`` steps; the best score (:func:`val_score`) is kept as the run's
 ``model.pt``. Resumable from ``{run}/trunk_sun.state.pt`` (written every ``ckpt_minutes``).
 
-    python -m model.train.trunk_sun --run RUN --from default --data DIR [--data DIR] --val DIR [--val DIR]
+    python -m model.train finetune --preset trunk-sun --run RUN --from shipped --data DIR [--data DIR] \
+        --val DIR [--val DIR]
 """
 
 from __future__ import annotations
 
-import argparse
 import copy
 import json
 import math
 import os
 import time
-from dataclasses import asdict, dataclass, field, fields, replace
+from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
 import torch
 from torch import Tensor, nn
 
-from model.data.paths import home
 from model.data.samples import PackedDataset, pack
 from model.facade import LightingModel
 from model.lighting.sun import NO_SUN, mean_sun_direction, sun_class, sun_mask, sun_patch_target
@@ -41,7 +40,7 @@ from model.lighting.tonemap import tonemap
 from model.train.losses import code_l2, masked_l1
 from model.train.trunk_cache import TrunkCache, Variant, build_trunk_cache, default_variants, mirror_dir, mirror_dome
 
-__all__ = ["TRAINED_STAGES", "TrunkSunConfig", "TrunkSun", "train_trunk_sun", "val_score", "main"]
+__all__ = ["TRAINED_STAGES", "TrunkSunConfig", "TrunkSun", "train_trunk_sun", "val_score", "evaluate"]
 
 TRAINED_STAGES = (5, 6)
 """EfficientNet-Lite0 stages that train (192 and 320 channels at stride 32); they read the cached stage-4 output."""
@@ -373,7 +372,8 @@ def train_trunk_sun(m: LightingModel, data_dirs: list[Path], run_dir: Path, cfg:
         n_photos += cfg.batch
         wall += time.time() - t0
         if step % 10 == 0:
-            rec = {"step": step, "wall_s": round(wall, 1), **{k: round(float(v), 5) for k, v in losses.items()}}
+            rec = {"step": step, "wall_s": round(wall, 1),
+                   **{k: round(float(v.detach()), 5) for k, v in losses.items()}}
             with open(log_path, "a") as f:
                 f.write(json.dumps(rec) + "\n")
         if vsets and (step % cfg.eval_every == 0 or step == total):
@@ -396,41 +396,3 @@ def train_trunk_sun(m: LightingModel, data_dirs: list[Path], run_dir: Path, cfg:
            "data": [str(d) for d in data_dirs], "val": [str(d) for d in val_dirs or []], "best": best,
            "history": history, "config": asdict(cfg)}
     return rec
-
-
-def main(argv: list[str] | None = None) -> None:
-    ap = argparse.ArgumentParser(prog="python -m model.train.trunk_sun", description=__doc__.split("\n\n")[0])
-    ap.add_argument("--run", required=True, help="run directory name under $URBANLIGHT_HOME/runs (or a path)")
-    ap.add_argument("--from", dest="start", default="default",
-                    help="weights to start from when the run has no model.pt yet (default: the shipped weights)")
-    ap.add_argument("--data", action="append", required=True, help="photo-only (or full) training set; repeatable")
-    ap.add_argument("--val", action="append", default=[], help="validation set; repeatable")
-    ap.add_argument("--max-minutes", type=float, default=None)
-    ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="a TrunkSunConfig field")
-    a = ap.parse_args(argv)
-    run = Path(a.run) if os.sep in a.run else home() / "runs" / a.run
-    cfg = TrunkSunConfig()
-    types = {f.name: f.type for f in fields(TrunkSunConfig)}
-    for kv in a.set:
-        k, v = kv.split("=", 1)
-        if k not in types:
-            raise SystemExit(f"--set {k}: not a setting ({', '.join(types)})")
-        cast = {"int": int, "float": float, "bool": lambda s: s.lower() in ("1", "true", "yes")}.get(str(types[k]), str)
-        cfg = replace(cfg, **{k: cast(v)})
-    base = run / "start.pt"
-    if not base.exists():
-        src = None if a.start == "default" else Path(a.start)
-        run.mkdir(parents=True, exist_ok=True)
-        m0 = LightingModel.load(src)
-        m0.save(base, meta=m0.meta)
-    m = LightingModel.load(base)
-    rec = train_trunk_sun(m, [Path(d) for d in a.data], run, cfg, val_dirs=[Path(d) for d in a.val],
-                          max_minutes=a.max_minutes)
-    m.meta.setdefault("stages", {})["trunk-sun"] = {k: v for k, v in rec.items() if k != "history"}
-    m.save(run / "model.pt", meta=m.meta)
-    (run / "trunk_sun.json").write_text(json.dumps(rec, indent=1))
-    print(json.dumps(rec["best"]))
-
-
-if __name__ == "__main__":
-    main()
