@@ -44,10 +44,12 @@ class Step:
     stage: str
     preset: str
     reads: str
-    """Which of the recipe's inputs it reads: "domes", "domes+samples", "samples" (full samples) or "photos" (the
-    photo-only directory when given, else the full samples)."""
+    """Which of the recipe's inputs it reads: "domes", "domes+samples", "samples" (full samples), "photos" (the
+    photo-only directory when given, else the full samples) or "photos+samples" (the photos of both)."""
     settings: dict = field(default_factory=dict)
     """Config settings over the preset's defaults (``--set KEY=VALUE``)."""
+    validated: bool = False
+    """The step keeps the weights that score best on the recipe's validation sets (``--val``)."""
 
 
 @dataclass(frozen=True)
@@ -75,6 +77,8 @@ RECIPES: dict[str, Recipe] = {
             Step("sun-code", "finetune", "sun-code", "photos", {"steps": 600}),
             Step("irradiance", "finetune", "irradiance", "photos", {"steps": 1500}),
             Step("visibility", "finetune", "visibility", "photos", {"steps": 1500, "lr": 1.5e-4}),
+            Step("trunk-sun", "finetune", "trunk-sun", "photos+samples", {"steps": 1500, "eval_every": 100},
+                 validated=True),
             Step("sh-head", "finetune", "sh-head", "samples", {"steps": 4000}),
         )),
 }
@@ -142,6 +146,10 @@ def _inputs(args) -> dict[str, Path]:
         raise SystemExit("recipe: give --domes DIR (dome shards: python -m model.synth domes)")
     ins = {"samples": by["samples"][0], "domes": Path(args.domes).expanduser()}
     ins["photos"] = by["photos"][0] if by["photos"] else ins["samples"]
+    ins["val"] = [Path(v).expanduser() for v in (getattr(args, "val", None) or [])]
+    for v in ins["val"]:
+        if not v.is_dir():
+            raise SystemExit(f"--val {v}: no such directory")
     return ins
 
 
@@ -166,10 +174,16 @@ def step_argv(step: Step, run: Path, ins: dict[str, Path], settings: dict) -> li
     argv = [step.stage, "--run", str(run), "--preset", step.preset, "--as", step.name, "--no-progress"]
     if "domes" in step.reads:
         argv += ["--domes", str(ins["domes"])]
-    if "samples" in step.reads:
+    if step.reads == "photos+samples":
+        argv += ["--data", str(ins["photos"])] + (["--data", str(ins["samples"])]
+                                                  if ins["samples"] != ins["photos"] else [])
+    elif "samples" in step.reads:
         argv += ["--data", str(ins["samples"])]
     elif step.reads == "photos":
         argv += ["--data", str(ins["photos"])]
+    if step.validated:
+        for v in ins.get("val", []):
+            argv += ["--val", str(v)]
     for k, v in settings.items():
         argv += ["--set", f"{k}={json.dumps(v)}"]
     return argv
@@ -281,6 +295,7 @@ def cmd_recipe(args) -> int:
         tiny = make_tiny_data(run / "tiny-data", threads=args.threads)
         timing["render_s"] = round(time.perf_counter() - t0, 1)
         args.data, args.domes = [str(tiny["train"]), str(tiny["photos"])], str(tiny["domes"])
+        args.val = [str(tiny["photos"])]
     ins = _inputs(args)
     names = [s.name for s in recipe.steps]
     rec = _start(run, recipe, args, names)
@@ -346,6 +361,8 @@ def add_parser(sub) -> None:
     p.add_argument("name", choices=list(RECIPES), help="recipe")
     p.add_argument("--data", action="append", help="full samples, and optionally photo-only samples; repeatable")
     p.add_argument("--domes", help="directory of dome shards")
+    p.add_argument("--val", action="append",
+                   help="validation samples for the steps that keep their best validated weights; repeatable")
     p.add_argument("--run", help="run name or path (default: recipe-NAME, recipe-NAME-tiny with --tiny)")
     p.add_argument("--out", help="export the result here (NAME.pt, its card NAME.json and NAME-sh.pt)")
     p.add_argument("--fp16", help="networks stored as float16 by the export (see export --help)")

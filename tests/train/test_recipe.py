@@ -175,7 +175,7 @@ def test_recipe_from_shipped_starts_at_a_step(tmp_path, monkeypatch):
     ran = _stub_steps(monkeypatch)
     assert train_main(["recipe", "urbanlight-small", "--run", str(tmp_path / "r"), "--data", str(full), "--domes",
                        str(tmp_path / "domes"), "--from-shipped", "visibility"]) == 0
-    assert ran == ["visibility", "sh-head"]
+    assert ran == ["visibility", "trunk-sun", "sh-head"]
     m = LightingModel.load(tmp_path / "r" / "model.pt")
     rec = m.meta["recipe"]
     assert rec["from_shipped"] == "visibility" and rec["steps"]["stage3"]["status"] == "from shipped"
@@ -183,6 +183,21 @@ def test_recipe_from_shipped_starts_at_a_step(tmp_path, monkeypatch):
     with pytest.raises(SystemExit, match="new run only"):
         train_main(["recipe", "urbanlight-small", "--run", str(tmp_path / "r"), "--data", str(full), "--domes",
                     str(tmp_path / "domes"), "--from-shipped", "heads"])
+
+
+def test_trunk_sun_step_reads_both_photo_sets_and_the_validation_sets(tmp_path):
+    step = next(s for s in R.RECIPES["urbanlight-small"].steps if s.name == "trunk-sun")
+    ins = {"samples": tmp_path / "full", "photos": tmp_path / "photos", "domes": tmp_path / "d",
+           "val": [tmp_path / "v1", tmp_path / "v2"]}
+    argv = R.step_argv(step, tmp_path / "r", ins, {"steps": 3})
+    data = [argv[i + 1] for i, a in enumerate(argv) if a == "--data"]
+    val = [argv[i + 1] for i, a in enumerate(argv) if a == "--val"]
+    assert data == [str(tmp_path / "photos"), str(tmp_path / "full")]
+    assert val == [str(tmp_path / "v1"), str(tmp_path / "v2")]
+    sh = next(s for s in R.RECIPES["urbanlight-small"].steps if s.name == "sh-head")
+    assert "--val" not in R.step_argv(sh, tmp_path / "r", ins, {})  # only the validated steps choose on it
+    names = [s.name for s in R.RECIPES["urbanlight-small"].steps]
+    assert names.index("trunk-sun") < names.index("sh-head")  # the add-on reads the features trunk-sun changes
 
 
 @pytest.mark.slow
