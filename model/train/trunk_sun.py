@@ -40,7 +40,8 @@ from model.lighting.tonemap import tonemap
 from model.train.losses import code_l2, masked_l1
 from model.train.trunk_cache import TrunkCache, Variant, build_trunk_cache, default_variants, mirror_dir, mirror_dome
 
-__all__ = ["TRAINED_STAGES", "TrunkSunConfig", "TrunkSun", "train_trunk_sun", "val_score", "evaluate"]
+__all__ = ["TRAINED_STAGES", "TrunkSunConfig", "TrunkSun", "train_trunk_sun", "val_score", "evaluate",
+           "data_record"]
 
 TRAINED_STAGES = (5, 6)
 """EfficientNet-Lite0 stages that train (192 and 320 channels at stride 32); they read the cached stage-4 output."""
@@ -284,6 +285,17 @@ def evaluate(net: TrunkSun, sets: list[tuple[PackedDataset, TrunkCache]], batch:
     return r
 
 
+def data_record(sets: list[PackedDataset]) -> dict:
+    """The record of the photos a run trained on, as the other stages write it (``scenes``: the scene ids as
+    ranges, which ``python -m model.eval`` checks an evaluation's scenes against)."""
+    from model.provenance import scene_ranges
+
+    names = [n for d in sets for n in d.names]
+    return {"dir": [str(d.root) for d in sets], "n": len(names), "per_dir": [len(d) for d in sets],
+            "first": names[0] if names else None, "last": names[-1] if names else None,
+            "scenes": scene_ranges([int(s) for d in sets for s in d.scene_id.tolist()])}
+
+
 def _sky_clip(m: LightingModel) -> float:
     """The sky code's clip: the autoencoder config's, else stage 1's recorded setting."""
     v = getattr(m.cfg.global_ae, "sky_clip", None)
@@ -393,6 +405,6 @@ def train_trunk_sun(m: LightingModel, data_dirs: list[Path], run_dir: Path, cfg:
     rec = {"preset": "trunk-sun", "steps": step, "planned_steps": total, "wall_s": round(wall, 1),
            "photos_per_s": round(step * cfg.batch / wall, 3) if wall else None, "batch": cfg.batch,
            "photos": len(pool), "variants": len(variants), "trained_stages": list(TRAINED_STAGES),
-           "data": [str(d) for d in data_dirs], "val": [str(d) for d in val_dirs or []], "best": best,
+           "data": data_record([d for d, *_ in sets]), "val": [str(d) for d in val_dirs or []], "best": best,
            "history": history, "config": asdict(cfg)}
     return rec

@@ -40,6 +40,7 @@ def test_trains_the_upper_trunk_and_heads_and_nothing_else(fake, tmp_path):
               "D_sky": _snapshot(m.sky_decoder), "E_sky": _snapshot(m.sky_encoder)}
     rec = T.train_trunk_sun(m, [fake], tmp_path / "run", CFG, log=lambda s: None)
     assert rec["steps"] == 3 and rec["photos"] == 4
+    assert rec["data"]["n"] == 4 and rec["data"]["scenes"] == [[0, 1]]  # what model.eval checks overlap against
     for k in ("upper", "fusion", "sun_pos", "vis"):
         assert not _same(before[k], _snapshot({"upper": stages[5:], "fusion": est.backbone.fusion,
                                                "sun_pos": est.sun_position_head, "vis": est.visibility_head}[k])), k
