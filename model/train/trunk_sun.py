@@ -291,7 +291,8 @@ def data_record(sets: list[PackedDataset]) -> dict:
     from model.provenance import scene_ranges
 
     names = [n for d in sets for n in d.names]
-    return {"dir": [str(d.root) for d in sets], "n": len(names), "per_dir": [len(d) for d in sets],
+    return {"dir": str(sets[0].root) if sets else None, "dirs": [str(d.root) for d in sets], "n": len(names),
+            "per_dir": [len(d) for d in sets],
             "first": names[0] if names else None, "last": names[-1] if names else None,
             "scenes": scene_ranges([int(s) for d in sets for s in d.scene_id.tolist()])}
 
@@ -348,7 +349,7 @@ def train_trunk_sun(m: LightingModel, data_dirs: list[Path], run_dir: Path, cfg:
     g = torch.Generator().manual_seed(cfg.seed)
     total = cfg.steps
     if state_path.exists():
-        st = torch.load(state_path, weights_only=False)
+        st = torch.load(state_path, weights_only=True)
         net.load_state_dict(st["net"], strict=False)
         opt.load_state_dict(st["opt"])
         step, wall, best, history = st["step"], st["wall"], st["best"], st["history"]
