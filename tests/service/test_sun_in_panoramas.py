@@ -2,8 +2,9 @@
 shipped weights.
 
 The photo, ``tests/data/sunny_2000626.jpg``, is one the project rendered itself: ``python -m model.synth generate
---seeds 2000626:2000627 --lightings 1 --quality standard`` (a clear sky; scene seed outside every reserved split),
-``image.png`` saved as JPEG quality 92. On the shipped weights it has a sun and lit, shadowed and uncertain points.
+--seeds 2000626:2000627 --lightings 1`` (generator 0.4.0, default quality: denoised; a clear sky; scene seed outside
+every reserved split), ``image.png`` saved as JPEG quality 92. On the shipped weights it has a sun and lit, shadowed
+and uncertain points.
 
 Sun energy in a panorama P: ``sum (P - P0) * Omega`` with P0 the same panorama composed with the sun's weight 0
 (``/v1/render`` with the same codes and ``sun_weight: [0]``); its centroid is the energy-weighted mean direction of
