@@ -64,11 +64,15 @@ UNSEEN_CAMERA_SEED = 20_261_219
 """Sample k of a dataset is perturbed by ``unseen_camera`` with ``torch.Generator().manual_seed(UNSEEN_CAMERA_SEED + k)``."""
 
 
+def _per_sample(perturb, image: Tensor, seed: int) -> Tensor:
+    """``perturb(photo, generator)`` on each photo of a batch, photo i with ``manual_seed(seed + i)``."""
+    return torch.cat([perturb(image[i:i + 1], torch.Generator().manual_seed(seed + i)) for i in range(image.shape[0])])
+
+
 def unseen_camera_photos(image: Tensor, start: int) -> Tensor:
     """Photos (B, 3, H, W) of samples ``start`` .. ``start + B - 1`` through a camera pipeline training never uses
     (:func:`model.data.augment.unseen_camera`: another tone curve, sensor noise, JPEG 30-70), fixed seeds."""
-    return torch.cat([unseen_camera(image[i:i + 1], torch.Generator().manual_seed(UNSEEN_CAMERA_SEED + start + i))
-                      for i in range(image.shape[0])])
+    return _per_sample(unseen_camera, image, UNSEEN_CAMERA_SEED + start)
 
 
 def invariance(metrics: dict, key: str) -> dict:
@@ -86,8 +90,7 @@ def invariance(metrics: dict, key: str) -> dict:
 
 def camera_shifted(image: Tensor, start: int) -> Tensor:
     """Photos (B, 3, H, W) of samples ``start`` .. ``start + B - 1`` through the evaluation's fixed camera shift."""
-    return torch.cat([camera_shift(image[i:i + 1], torch.Generator().manual_seed(CAMERA_SHIFT_SEED + start + i))
-                      for i in range(image.shape[0])])
+    return _per_sample(camera_shift, image, CAMERA_SHIFT_SEED + start)
 _VIS_CODE = {"lit": M.LIT, "shadowed": M.SHADOWED, "uncertain": M.UNCERTAIN}
 
 

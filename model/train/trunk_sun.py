@@ -24,7 +24,6 @@ from __future__ import annotations
 import copy
 import json
 import math
-import os
 import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -37,7 +36,10 @@ from model.data.samples import PackedDataset, pack
 from model.facade import LightingModel
 from model.lighting.sun import NO_SUN, mean_sun_direction, sun_class, sun_mask, sun_patch_target
 from model.lighting.tonemap import tonemap
+from model.train.loop import _save_atomic
 from model.train.losses import code_l2, masked_l1
+from model.train.stages import (expected_direction_loss, extract_global_codes, irradiance_usable, soft_sun_targets,
+                                sun_irradiance_targets)
 from model.train.trunk_cache import TrunkCache, Variant, build_trunk_cache, default_variants, mirror_dir, mirror_dome
 
 __all__ = ["TRAINED_STAGES", "TrunkSunConfig", "TrunkSun", "train_trunk_sun", "val_score", "evaluate",
@@ -82,8 +84,6 @@ class TrunkSunConfig:
     eval_every: int = 200
     ckpt_minutes: float = 5.0
     seed: int = 0
-    threads: int = 0
-    """torch threads (0: leave as is)."""
 
 
 def val_score(r: dict) -> float:
@@ -96,7 +96,7 @@ def val_score(r: dict) -> float:
 class _Pool:
     """Training photos of several packed datasets and their trunk caches, addressed by one flat index."""
 
-    def __init__(self, sets: list[tuple[PackedDataset, TrunkCache, dict, Tensor]]):
+    def __init__(self, sets: list[tuple[PackedDataset, TrunkCache, dict]]):
         self.sets = sets
         self.offsets = np.cumsum([0] + [len(d) for d, *_ in sets])
 
@@ -115,8 +115,6 @@ class _Pool:
 
 def _labels(m: LightingModel, data: PackedDataset, cfg: TrunkSunConfig, sky_clip: float) -> dict:
     """Per-sample labels that need the frozen encoders or the measured sun: codes and ln irradiance."""
-    from model.train.stages import extract_global_codes, irradiance_usable, sun_irradiance_targets
-
     codes = extract_global_codes(m, data, sky_clip=sky_clip)
     t = sun_irradiance_targets(data, cfg.irradiance_eps)
     return {"z_sky": codes["z_sky"], "z_sun": codes["z_sun"], "log_irr": t,
@@ -138,7 +136,7 @@ def _batch(pool: _Pool, idx: np.ndarray, vidx: np.ndarray, variants: list[Varian
     vis = torch.zeros(min(sub, B), 1, 240, 320)
     flip = torch.tensor([variants[v].flip for v in vidx])
     for k, pos, ii in pool.split(idx):
-        data, cache, lab, _ = pool.sets[k]
+        data, cache, lab = pool.sets[k]
         a, b_, c = cache.take(ii, vidx[pos])
         p = torch.from_numpy(pos)
         f8[p], f16[p], f32[p] = a, b_, c
@@ -207,8 +205,6 @@ class TrunkSun(nn.Module):
         return self.fusion([f8, f16, x])
 
     def forward(self, b: dict, g: torch.Generator, pixels: bool = True) -> dict[str, Tensor]:
-        from model.train.stages import expected_direction_loss, soft_sun_targets
-
         c, fz, est = self.cfg, self._frozen, self._ref["estimator"]
         F_global = self.features(b["f8"], b["f16"])
         sunny, sun_dir = b["sunny"], b["sun_dir"]
@@ -314,27 +310,19 @@ def _lr_at(step: int, total: int, cfg: TrunkSunConfig) -> float:
     return 0.1 + 0.9 * 0.5 * (1 + math.cos(math.pi * min(1.0, t)))
 
 
-def _save_atomic(obj, path: Path) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    torch.save(obj, tmp)
-    os.replace(tmp, path)
-
-
 def train_trunk_sun(m: LightingModel, data_dirs: list[Path], run_dir: Path, cfg: TrunkSunConfig, *,
                     val_dirs: list[Path] | None = None, max_minutes: float | None = None, log=print) -> dict:
     """Run the preset on ``m`` in place (resumable in ``run_dir``); returns the stage record. With validation sets,
     ``m`` ends holding the best validated weights, which are also ``run_dir/model.pt``."""
     run_dir = Path(run_dir)
     run_dir.mkdir(parents=True, exist_ok=True)
-    if cfg.threads:
-        torch.set_num_threads(cfg.threads)
     sky_clip = _sky_clip(m)
     variants = default_variants(cfg.n_shift)
     sets = []
     for d in data_dirs:
         data = pack(Path(d))
         cache = build_trunk_cache(m, data, variants, sky_clip)
-        sets.append((data, cache, _labels(m, data, cfg, sky_clip), None))
+        sets.append((data, cache, _labels(m, data, cfg, sky_clip)))
     pool = _Pool(sets)
     vsets = []
     for d in val_dirs or []:
@@ -365,7 +353,6 @@ def train_trunk_sun(m: LightingModel, data_dirs: list[Path], run_dir: Path, cfg:
         log(f"trunk-sun: start val {json.dumps(r0)}")
         m.save(run_dir / "model.pt", meta=m.meta)
     last_ckpt = time.time()
-    n_photos = 0
     while step < total:
         if deadline is not None and time.time() > deadline:
             log(f"trunk-sun: time budget reached at step {step}")
@@ -382,7 +369,6 @@ def train_trunk_sun(m: LightingModel, data_dirs: list[Path], run_dir: Path, cfg:
         torch.nn.utils.clip_grad_norm_(trunk_p + rest_p, 5.0)
         opt.step()
         step += 1
-        n_photos += cfg.batch
         wall += time.time() - t0
         if step % 10 == 0:
             rec = {"step": step, "wall_s": round(wall, 1),
@@ -406,6 +392,6 @@ def train_trunk_sun(m: LightingModel, data_dirs: list[Path], run_dir: Path, cfg:
     rec = {"preset": "trunk-sun", "steps": step, "planned_steps": total, "wall_s": round(wall, 1),
            "photos_per_s": round(step * cfg.batch / wall, 3) if wall else None, "batch": cfg.batch,
            "photos": len(pool), "variants": len(variants), "trained_stages": list(TRAINED_STAGES),
-           "data": data_record([d for d, *_ in sets]), "val": [str(d) for d in val_dirs or []], "best": best,
+           "data": data_record([d for d, _, _ in sets]), "val": [str(d) for d in val_dirs or []], "best": best,
            "history": history, "config": asdict(cfg)}
     return rec

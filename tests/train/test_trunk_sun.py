@@ -55,7 +55,7 @@ def test_distillation_starts_at_zero_and_labels_follow_the_mirror(fake):
     data = pack(fake, progress=False)
     variants = default_variants(1)  # [clean, shifted, mirrored clean, mirrored shifted]
     cache = build_trunk_cache(m, data, variants, sc, progress=False)
-    pool = T._Pool([(data, cache, T._labels(m, data, CFG, sc), None)])
+    pool = T._Pool([(data, cache, T._labels(m, data, CFG, sc))])
     idx = np.array([0, 0, 1, 2])
     vidx = np.array([0, 2, 0, 2])
     b = T._batch(pool, idx, vidx, variants, sub=2)
