@@ -46,7 +46,7 @@ from model.eval import metrics as M
 from model.lighting.sun import sun_mask, sun_radiance
 from model.lighting.tonemap import inverse_tonemap, tonemap
 
-__all__ = ["evaluate_local", "CONDITIONS", "SUNLIT_FRAC", "PCABaseline", "global_figures", "load_domes", "mean_dome", "reconstruct",
+__all__ = ["evaluate_local", "load_local_probes", "local_reconstruct", "local_figures", "mean_panorama_figures", "CONDITIONS", "SUNLIT_FRAC", "PCABaseline", "global_figures", "load_domes", "mean_dome", "reconstruct",
            "evaluate_autoencoders", "write_dome_sheet"]
 
 CONDITIONS = ("clear", "partly", "overcast")
@@ -285,67 +285,140 @@ def dumps(res: dict) -> str:
     return json.dumps({k: v for k, v in res.items() if not k.startswith("_")}, indent=2)
 
 
-@torch.no_grad()
-def evaluate_local(model, data: Path, limit: int | None = None, sky_clip: float | None = None,
-                   local_clip: float | None = None) -> dict:
-    """``autoencoders.local`` for the probes of a sample dataset (SPEC §3), see the module docstring."""
+def load_local_probes(data: Path, limit: int | None = None, max_probes: int | None = None) -> dict:
+    """The probes of a sample dataset (SPEC §3) for :func:`local_figures`, read once: the first ``limit`` sample
+    directories in name order, of those with local panoramas and their ``local_{i}_mask.png`` every probe, cut to the
+    first ``max_probes`` (in sample, then probe order).
+
+    Returns ``local`` (N, 3, 64, 128) linear (clamped at 0), ``mask`` (N, 1, 64, 128) float 0/1, ``sample`` (N,)
+    index of each probe's sample in the per-sample ``sky`` (K, 3, 32, 128) linear, ``sun_dir`` (K, 3) and
+    ``sunny`` (K,) bool; ``weight`` (N,): the probe's sun weight (``pixel_sun_visible`` of a sunny sample);
+    ``names`` (K,), ``scene_ids`` (K,) (None where unknown) and ``n_dirs``, the sample directories read.
+
+    Raises:
+        FileNotFoundError: no sample directories, or none with local panoramas and masks.
+    """
+    from model.data.samples import list_samples, read_meta
     from model.eval.run import load_sample
+
+    dirs = list_samples(Path(data).expanduser())[:limit]
+    if not dirs:
+        raise FileNotFoundError(f"{data}: no samples (directories with a meta.json)")
+    out: dict[str, list] = {k: [] for k in ("local", "mask", "sample", "weight", "sky", "sun_dir", "sunny", "names",
+                                            "scene_ids")}
+    n, read = 0, 0
+    for d in dirs:
+        if max_probes is not None and n >= max_probes:
+            break
+        read += 1
+        s = load_sample(d)
+        k = s["local"].shape[0] if max_probes is None else min(s["local"].shape[0], max_probes - n)
+        if k == 0 or s["masks"] is None:
+            continue
+        out["local"].append(s["local"][:k].clamp_min(0))
+        out["mask"].append(s["masks"][:k, None].float())
+        out["sample"].append(torch.full((k,), len(out["sky"]), dtype=torch.long))
+        out["weight"].append(s["pixel_vis"][:k].float() * float(s["sunny"]))
+        out["sky"].append(s["sky"][None].clamp_min(0))
+        out["sun_dir"].append(s["sun_dir"][None].float())
+        out["sunny"].append(torch.tensor([s["sunny"]]))
+        out["names"].append(d.name)
+        sid = read_meta(d).get("scene_id")
+        out["scene_ids"].append(int(sid) if sid is not None else None)
+        n += k
+    if not n:
+        raise FileNotFoundError(f"{data}: no sample with local panoramas and their local_{{i}}_mask.png")
+    res = {k: torch.cat(v) for k, v in out.items() if k not in ("names", "scene_ids")}
+    return {**res, "names": out["names"], "scene_ids": out["scene_ids"], "n_dirs": read}
+
+
+@torch.no_grad()
+def local_reconstruct(model, probes: dict, sky_clip: float | None = None, local_clip: float | None = None,
+                      batch: int = 64) -> tuple[Tensor, Tensor]:
+    """Encode → decode every probe of ``probes`` (:func:`load_local_probes`), ``batch`` probes per forward pass, in
+    eval mode (each network's mode restored): ``M_sil = D_sil(z_local)``, ``P_app = R_app(z_local, z_sky, z_sun,
+    M_cos)`` from the true dome's codes and the true sun, composed with the decoded dome at the true sun by
+    :func:`model.lighting.compose.compose_local_sun`, the sun weighted by the probe's ``weight``.
+
+    Returns (P_hat (N, 3, 64, 128) linear, M_sil (N, 1, 64, 128)), on the CPU."""
     from model.lighting.compose import compose_local_sun
     from model.lighting.sun import cos_mask
-    from model.data.samples import list_samples
     from model.lighting.tonemap import clip_local
 
     sky_clip = sky_clip or model.cfg.global_ae.sky_clip
     local_clip = local_clip or model.cfg.local_ae.local_clip
-    dirs = list_samples(Path(data).expanduser())[:limit]
-    if not dirs:
-        raise FileNotFoundError(f"{data}: no samples (directories with a meta.json)")
     norm = model.cfg.global_ae.sun_solid_angle_norm
+    dev = next(model.local_encoder.parameters()).device
     nets = [model.sky_encoder, model.sun_encoder, model.local_encoder, model.sky_decoder, model.sun_decoder,
             model.silhouette_decoder, model.appearance_renderer]
     modes = [n.training for n in nets]
     for n in nets:
         n.eval()
-    preds, truths, ious, excl = [], [], [], []
+    z_sky, z_sun, P_sky, P_sun = [], [], [], []
+    preds, sils = [], []
     try:
-        for d in dirs:
-            s = load_sample(d)
-            n = s["local"].shape[0]
-            if n == 0 or s["masks"] is None:
-                continue
-            G, sd, sunny = s["sky"][None].clamp_min(0), s["sun_dir"][None].float(), torch.tensor([s["sunny"]])
+        for i in range(0, len(probes["sky"]), batch):  # the samples' domes: codes and the decoded dome
+            G = probes["sky"][i:i + batch].to(dev)
+            sd, sunny = probes["sun_dir"][i:i + batch].to(dev), probes["sunny"][i:i + batch].to(dev)
             Ms = sun_mask(sd, present=sunny)
-            z_sky = model.sky_encoder(tonemap(G.clamp_max(sky_clip)))
-            z_sun = model.sun_encoder(tonemap(G))
-            P_sky = inverse_tonemap(model.sky_decoder(z_sky).float())
-            P_sun = sun_radiance(model.sun_decoder(z_sun, Ms), sd, norm)
-            L, S = s["local"].clamp_min(0), s["masks"][:, None].float()
+            zs, zu = model.sky_encoder(tonemap(G.clamp_max(sky_clip))), model.sun_encoder(tonemap(G))
+            z_sky.append(zs)
+            z_sun.append(zu)
+            P_sky.append(inverse_tonemap(model.sky_decoder(zs).float()) * (1 - Ms))
+            P_sun.append(sun_radiance(model.sun_decoder(zu, Ms), sd, norm))
+        z_sky, z_sun, P_sky, P_sun = (torch.cat(t) for t in (z_sky, z_sun, P_sky, P_sun))
+        for i in range(0, len(probes["local"]), batch):
+            j = probes["sample"][i:i + batch].to(dev)
+            L, S = probes["local"][i:i + batch].to(dev), probes["mask"][i:i + batch].to(dev)
             z_l = model.local_encoder(tonemap(clip_local(L, S, local_clip)))
             M_sil = model.silhouette_decoder(z_l)
-            rep = lambda t: t.expand(n, *t.shape[1:])  # noqa: E731
-            P_app = inverse_tonemap(model.appearance_renderer(z_l, rep(z_sky), rep(z_sun),
-                                                              cos_mask(rep(sd), present=rep(sunny))).float())
-            P_sky_only = P_sky * (1 - Ms)
-            w = s["pixel_vis"].float() * float(s["sunny"])
-            preds.append(compose_local_sun(rep(P_sky_only), rep(P_sun), P_app, M_sil, w))
-            truths.append(L)
-            ious.append(M.mask_iou(M_sil[:, 0], S[:, 0]))
-            excl.append(M.sun_window_mask(rep(sd), rep(sunny), 64))
+            Mc = cos_mask(probes["sun_dir"][j.cpu()].to(dev), present=probes["sunny"][j.cpu()].to(dev))
+            P_app = inverse_tonemap(model.appearance_renderer(z_l, z_sky[j], z_sun[j], Mc).float())
+            preds.append(compose_local_sun(P_sky[j], P_sun[j], P_app, M_sil,
+                                           probes["weight"][i:i + batch].to(dev)).cpu())
+            sils.append(M_sil.float().cpu())
     finally:
         for net, t in zip(nets, modes):
             net.train(t)
-    if not preds:
-        raise FileNotFoundError(f"{data}: no sample with local panoramas and their local_{{i}}_mask.png")
-    P, L, ex = torch.cat(preds), torch.cat(truths), torch.cat(excl)
+    return torch.cat(preds), torch.cat(sils)
 
-    def figures(P_hat: Tensor) -> dict:
-        mae, _ = M.log_pano_errors(P_hat, L, ex)
-        return {"log_mae": float(mae.mean()), "fixed_pattern": _fixed_pattern(tonemap(P_hat) - tonemap(L)),
-                "n": int(len(L))}
 
-    model_f = {**figures(P), "silhouette_iou": float(torch.cat(ious).mean())}
-    base = figures(L.double().mean(0, keepdim=True).float().expand_as(L))
+def _local_scores(P_hat: Tensor, probes: dict) -> dict:
+    """``log_mae`` (outside the 3×3 sun window), ``fixed_pattern`` and ``n`` of panoramas ``P_hat`` of the probes."""
+    L = probes["local"]
+    j = probes["sample"]
+    ex = M.sun_window_mask(probes["sun_dir"][j], probes["sunny"][j], 64)
+    mae, _ = M.log_pano_errors(P_hat, L, ex)
+    return {"log_mae": float(mae.mean()), "fixed_pattern": _fixed_pattern(tonemap(P_hat) - tonemap(L)),
+            "n": int(len(L))}
+
+
+def local_figures(model, probes: dict, sky_clip: float | None = None, local_clip: float | None = None,
+                  batch: int = 64) -> dict:
+    """The model's ``autoencoders.local`` figures on preloaded ``probes`` (:func:`load_local_probes`): ``log_mae``,
+    ``fixed_pattern``, ``n`` and ``silhouette_iou`` (mean over probes of the IoU of ``M_sil > 0.5`` with the mask)
+    of :func:`local_reconstruct`'s panoramas."""
+    P_hat, M_sil = local_reconstruct(model, probes, sky_clip, local_clip, batch)
+    return {**_local_scores(P_hat, probes),
+            "silhouette_iou": float(M.mask_iou(M_sil[:, 0], probes["mask"][:, 0]).mean())}
+
+
+def mean_panorama_figures(probes: dict) -> dict:
+    """The ``mean_panorama`` baseline's figures: the mean linear panorama of the probes, the same for each."""
+    L = probes["local"]
+    return _local_scores(L.double().mean(0, keepdim=True).float().expand_as(L), probes)
+
+
+def evaluate_local(model, data: Path, limit: int | None = None, sky_clip: float | None = None,
+                   local_clip: float | None = None, batch: int = 64) -> dict:
+    """``autoencoders.local`` for the probes of a sample dataset (SPEC §3), see the module docstring: the first
+    ``limit`` samples read by :func:`load_local_probes`, scored by :func:`local_figures` beside
+    :func:`mean_panorama_figures`."""
+    probes = load_local_probes(data, limit)
+    local_clip = local_clip or model.cfg.local_ae.local_clip
+    model_f = local_figures(model, probes, sky_clip, local_clip, batch)
+    base = mean_panorama_figures(probes)
     model_f["log_mae_ratio_to_mean_panorama"] = model_f["log_mae"] / max(base["log_mae"], 1e-12)
-    return {"model": model_f, "mean_panorama": base, "data": str(data), "n_samples": len(dirs),
+    return {"model": model_f, "mean_panorama": base, "data": str(data), "n_samples": probes["n_dirs"],
             "local_clip": local_clip, "composition": "compose_local_sun with the decoded dome at the true sun, "
             "the sun weighted by pixel_sun_visible"}
