@@ -2,7 +2,7 @@
 
     python -m model.train stage1 --run R [--model urbanlight-small] --domes DIR [--preset plateau --val DIR]
     python -m model.train stage1 --run R --preset sun-energy --domes DIR [--data DIR]
-    python -m model.train stage2 --run R --data DIR
+    python -m model.train stage2 --run R --data DIR [--preset plateau --val DIR]
     python -m model.train stage3 --run R --data DIR
     python -m model.train finetune --run R --preset NAME --data DIR      (NAME: see finetune --help)
     python -m model.train recipe urbanlight-small --data DIR [--data DIR] --domes DIR   (every step, resumable)
@@ -218,6 +218,17 @@ def _codes(m: LightingModel, run: Path, data, local: bool = True) -> dict:
 
 def _stage2(args, m: LightingModel, run: Path, preset: Preset, cfg, record: str) -> None:
     _needs(m, "stage2", "stage1")
+    if preset.name == "plateau":
+        from model.train.stage2_probes import train_stage2
+
+        if not args.val:
+            raise SystemExit("stage2 --preset plateau scores validation probes: give --val DIR (full samples)")
+        val = Path(args.val).expanduser()
+        if not val.is_dir():
+            raise SystemExit(f"--val {val}: no such directory")
+        train_stage2(m, run, _one_data(args, "stage2 --preset plateau"), val, cfg, record=record,
+                     seed=args.seed or 0, progress=not args.no_progress)
+        return
     data = pack(_one_data(args, "stage2"))
     groups = data.pair_groups()
     if not groups:
@@ -526,8 +537,9 @@ def _add_stage_args(p: argparse.ArgumentParser, stage: str) -> None:
                    ("; repeatable" if stage == "finetune" else ""))
     if stage == "stage1":
         p.add_argument("--domes", help="directory of sky-dome npz shards (python -m model.synth domes)")
-    if stage == "stage1":
-        p.add_argument("--val", help="validation directory (stage1 --preset plateau: dome shards)")
+    if stage in ("stage1", "stage2"):
+        p.add_argument("--val", help="validation directory (stage1 --preset plateau: dome shards; stage2 --preset "
+                                     "plateau: full samples, whose first val_n probes are scored)")
     if stage == "finetune":
         p.add_argument("--val", action="append", help="validation directory (trunk-sun: samples whose clean photos "
                                                        "choose the kept weights); repeatable")

@@ -12,7 +12,7 @@ from __future__ import annotations
 import importlib
 from dataclasses import asdict, dataclass, fields, replace
 
-__all__ = ["Stage1Config", "Stage1PlateauConfig", "Stage1SunDecoderConfig", "Stage2Config", "Stage3Config",
+__all__ = ["Stage1Config", "Stage1PlateauConfig", "Stage1SunDecoderConfig", "Stage2Config", "Stage2PlateauConfig", "Stage3Config",
            "Stage3TrunkConfig", "Stage3GlobalConfig", "Stage3SunConfig", "Stage3SunCodeConfig", "Stage3VisConfig",
            "Stage3IrradianceConfig", "SHHeadConfig", "Preset", "STAGES", "STAGE_PRESETS", "READS", "get_preset",
            "stage_config", "to_dict"]
@@ -289,6 +289,34 @@ class Stage1PlateauConfig(Stage1Config):
 
 
 @dataclass(frozen=True)
+class Stage2PlateauConfig(Stage2Config):
+    """Stage 2, preset ``plateau``: :class:`Stage2Config`'s loss weights, then validation probes, a plateau schedule,
+    a stop rule and a time cap (:func:`model.train.stage2_probes.train_stage2`)."""
+
+    steps: int = 1_000_000
+    """Upper bound only: the stop rule or ``max_hours`` ends the run."""
+    lr_factor: float = 0.5
+    """ReduceLROnPlateau: the learning rate is multiplied by this when the validation figure stalls."""
+    lr_patience: int = 1
+    """... for more than this many evaluations."""
+    lr_min: float = 1e-5
+    eval_every: int = 500
+    val_n: int = 1000
+    """Validation probes: the first this many of the --val samples (name order)."""
+    val_batch: int = 64
+    """Probes per forward pass of the validation."""
+    stop_window: int = 3
+    stop_rel: float = 0.01
+    max_hours: float = 10.0
+    """Cap on the training time in hours of the machine's ``threads`` cores: the process CPU time divided by the
+    torch thread count (the wall time, which on a shared machine also counts the waits, is logged beside it)."""
+    repack_frac: float = 0.05
+    """At an evaluation, the training directory is packed again when its finished samples grew by this share."""
+    ckpt_minutes: float = 5.0
+    log_every: int = 20
+
+
+@dataclass(frozen=True)
 class SHHeadConfig:
     """Finetune ``sh-head``: the SH add-on head on cached F_local patches of the frozen estimator."""
 
@@ -369,6 +397,10 @@ STAGE_PRESETS: dict[str, dict[str, Preset]] = {
     "stage2": {
         "default": _P("stage2", "default", Stage2Config, ("local_encoder", "silhouette_decoder", "appearance_renderer"),
                       "samples", "the local autoencoder on probe pairs (two lightings of a scene)", "stage2"),
+        "plateau": _P("stage2", "plateau", Stage2PlateauConfig,
+                      ("local_encoder", "silhouette_decoder", "appearance_renderer"), "samples",
+                      "the same until it reconstructs: validation probes (--val), plateau schedule, stop rule, "
+                      "time cap", "stage2"),
     },
     "stage3": {
         "default": _P("stage3", "default", Stage3Config, ("estimator",), "samples",
