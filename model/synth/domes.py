@@ -28,10 +28,12 @@ DOME_STREAM = 1000
 DOME_DOMAIN = "train"
 """The sky domain of every dome (``model.synth.sky.SKY_MODELS``): the OOD-reserved models are left out."""
 ENV_RES = (128, 256)
-EXPOSURE_FIT = {  # ln(k * E_h): mean and std, by sunny; fit_exposure on 26 development-seed scenes
-    True: (1.7, 0.8),  # (seeds 2,000,000+, never the held-out set); std widened a little. Refit on train.
-    False: (2.0, 0.8),
+EXPOSURE_FIT = {  # ln(k * E_h): mean and std, by sunny; fit_exposure on train_photo_v4 (558 samples, 0.4.0)
+    True: (1.63, 0.81),
+    False: (1.35, 0.91),
 }
+"""The domes' exposure: ln(k·E_h) drawn from a normal with these (mean, std), by sunny, to match the scene samples'.
+Shards record the fit they were drawn with (manifest ``runs[].exposure_fit``)."""
 
 _EVAL = None
 
@@ -100,7 +102,8 @@ def write_dome_shards(out: Path, seeds: range, per_shard: int = 1000, shard: tup
     meta.update(generator_version=GENERATOR_VERSION, env_res=list(ENV_RES), exposure_fit={str(a): b for a, b in
                                                                                             EXPOSURE_FIT.items()},
                 sky_domain=DOME_DOMAIN, sky_model=getattr(sky, "SKY_MODELS", {}).get(DOME_DOMAIN))
-    meta["runs"].append({"seeds": [seeds.start, seeds.stop], "per_shard": per_shard, "shard": f"{k}/{nsh}"})
+    meta["runs"].append({"seeds": [seeds.start, seeds.stop], "per_shard": per_shard, "shard": f"{k}/{nsh}",
+                         "exposure_fit": {str(a): b for a, b in EXPOSURE_FIT.items()}})
     man.write_text(json.dumps(meta, indent=1))
     paths = []
     for a in tqdm(starts, unit="shard", mininterval=10):
