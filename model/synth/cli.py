@@ -15,6 +15,7 @@ import json
 import os
 import platform
 import subprocess
+import sys
 import time
 from pathlib import Path
 
@@ -218,6 +219,18 @@ def _bench(a) -> int:
     return 0
 
 
+def cmd_denoise_probes(a) -> int:
+    from model.synth.upgrade import denoise_probes
+
+    for d in a.data:
+        if not Path(d).expanduser().is_dir():
+            print(f"--data {d}: no such directory", file=sys.stderr)
+            return 2
+    for d in a.data:
+        print(d, json.dumps(denoise_probes(Path(d))), flush=True)
+    return 0
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="python -m model.synth", description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -267,5 +280,15 @@ def main(argv=None) -> int:
     ds.add_argument("--save", default=None, help="directory for each scene's arrays (SEED.npz: reference halves, "
                                                  "candidates, visibility, surface mask, albedo)")
     ds.set_defaults(fn=lambda a: __import__("model.synth.study", fromlist=["main_study"]).main_study(a))
+    ps = sub.add_parser("probe-study", help="local-panorama labels against high-spp references of the same probes")
+    ps.add_argument("--seeds", required=True, help="A:B scene seeds (use development seeds, e.g. 2000600:2000610)")
+    ps.add_argument("--ref-spp", type=int, default=512)
+    ps.add_argument("--threads", type=int, default=None)
+    ps.add_argument("--json", default=None, help="write the result here (and each scene to JSON.rows.jsonl)")
+    ps.set_defaults(fn=lambda a: __import__("model.synth.study", fromlist=["main_probe_study"]).main_probe_study(a))
+    dp = sub.add_parser("denoise-probes", help="give a generator-0.4.0 set the denoised local-panorama labels of "
+                                               "0.5.0, in place (resumable)")
+    dp.add_argument("--data", required=True, action="append", help="a data set directory (repeatable)")
+    dp.set_defaults(fn=cmd_denoise_probes)
     a = ap.parse_args(argv)
     return a.fn(a)

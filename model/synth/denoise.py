@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["denoise", "noise_level", "relative_error"]
+__all__ = ["denoise", "denoise_probe", "noise_level", "relative_error"]
 
 
 def denoise(img: np.ndarray, albedo: np.ndarray | None = None, normal: np.ndarray | None = None) -> np.ndarray:
@@ -27,6 +27,17 @@ def denoise(img: np.ndarray, albedo: np.ndarray | None = None, normal: np.ndarra
     sky = (np.abs(n).sum(-1) == 0) & (a.sum(-1) == 0)
     out = np.where(sky[..., None], c, out)
     return np.clip(out, 0.0, None).astype(np.float32)
+
+
+def denoise_probe(radiance: np.ndarray, surface: np.ndarray) -> np.ndarray:
+    """A probe's local panorama (64, 128, 3) linear radiance without the sun splat, denoised by OIDN (no guides) on
+    its surface pixels (``surface`` (64, 128) bool, the probe's hit mask); its sky pixels, evaluated analytically,
+    keep their rendered value. The sun is splatted after this (``generate.probe_labels``)."""
+    r = np.asarray(radiance, np.float32)
+    m = np.asarray(surface, bool)
+    if not m.any():
+        return r.copy()
+    return np.where(m[..., None], denoise(r), r).astype(np.float32)
 
 
 def noise_level(linear_rgb: np.ndarray) -> float:

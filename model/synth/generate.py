@@ -22,6 +22,7 @@ from model.exr import write_exr, write_mask_png
 from model.lighting.sun import splat_sun
 from model.lighting.tonemap import srgb_encode
 from model.synth import GENERATOR_VERSION, camera, city, sky
+from model.synth.denoise import denoise_probe
 
 __all__ = ["GenConfig", "render_scene", "write_sample", "sample_name", "sample_complete", "exposure",
            "luminance", "PROBE_OFFSET", "splat"]
@@ -164,9 +165,12 @@ def _choose_pixels(rng, hits, vis0, sunny0, cam, n, R, origin):
     return chosen
 
 
-def probe_labels(R, origins: np.ndarray, sun_dir, e_sun, sunny: bool, k: float, spp: int, seed: int):
+def probe_labels(R, origins: np.ndarray, sun_dir, e_sun, sunny: bool, k: float, spp: int, seed: int,
+                 surfaces: list | None = None):
     """Local panorama labels at probe origins (P, 3): k·(rendered radiance + the sun splat times its
-    visibility from the origin). Returns (list of (64, 128, 3) arrays, list of visibility 0/1)."""
+    visibility from the origin). With ``surfaces`` (each probe's (64, 128) hit mask) the radiance k·L is denoised
+    first (:func:`denoise_probe`) and k times the sun splat added after. Returns (list of (64, 128, 3) arrays, list
+    of visibility 0/1)."""
     origins = np.asarray(origins, np.float64).reshape(-1, 3)
     if not len(origins):
         return [], []
@@ -177,18 +181,28 @@ def probe_labels(R, origins: np.ndarray, sun_dir, e_sun, sunny: bool, k: float, 
     for j in range(len(origins)):
         pano = panos[j]
         v = 1.0 if (sunny and not occ[j]) else 0.0
+        vis.append(v)
+        if surfaces is not None:
+            out.append(denoise_probe(pano * k, surfaces[j]) + v * sun_pixels(s, e_sun, k))
+            continue
         if v > 0:
             pano = splat(pano, s, e_sun)
-        vis.append(v)
         out.append(pano * k)
     return out, vis
+
+
+def sun_pixels(sun_dir, e_sun, k: float = 1.0) -> np.ndarray:
+    """k times the sun splat alone: a (64, 128, 3) panorama that is zero outside the sun's 1-4 pixels."""
+    return splat(np.zeros((64, 128, 3), np.float32), np.asarray(sun_dir, np.float64),
+                 np.asarray(e_sun, np.float64) * k)
 
 
 def render_scene(R, seed: int, cfg: GenConfig, lightings: list[int] | None = None, scene=None) -> list[dict]:
     """Render every lighting of one scene seed. Returns one dict per lighting with arrays and meta.
 
     ``scene`` replaces the generated city (a city.CityScene in its own frame; tests). Each returned dict
-    also carries ``_city`` (the scene in the lighting frame) and ``_camera`` for checks; they are not written.
+    also carries ``_city`` (the scene in the lighting frame), ``_camera``, ``_probe_origins`` (P, 3) and
+    ``_probe_seed`` (the probes' render seed) for checks and studies; they are not written.
     """
     from model.splits import domain_of
     from model.synth.render import get_quality
@@ -282,7 +296,7 @@ def render_scene(R, seed: int, cfg: GenConfig, lightings: list[int] | None = Non
         if len(O):
             R.set_lighting(res["env"], res["s"], res["e_sun"])
         locals_, pvis = probe_labels(R, O, res["s"], res["e_sun"], res["sunny"], res["k"], q.probe_spp,
-                                     res["rseed"] + 1)
+                                     res["rseed"] + 1, surfaces=masks if q.probe_denoise else None)
         k = res["k"]
         sun_meta = None
         if res["sunny"]:
@@ -321,16 +335,18 @@ def render_scene(R, seed: int, cfg: GenConfig, lightings: list[int] | None = Non
             "tone_curve": curve,
             "exposure_rule": res["rule"],
             "view": view,
-            "quality": cfg.quality,
+            "quality": cfg.quality if isinstance(cfg.quality, str) else asdict(q),
             "render": {"image_spp": q.image_spp, "probe_spp": q.probe_spp, "max_depth": q.max_depth,
-                       "denoised": bool(q.denoise), "aov_spp": int(q.aov_spp) if q.denoise else 0},
+                       "denoised": bool(q.denoise), "aov_spp": int(q.aov_spp) if q.denoise else 0,
+                       **({"probes_denoised": True} if q.probe_denoise else {})},
             "variant": R.variant,
             "image_size": [W, H],
         }
         samples.append({"name": sample_name(seed, li), "image": img_ldr, "sky": res["dome"] * k,
                         "locals": locals_, "masks": masks, "visibility": res["vis"], "meta": meta,
                         "_city": scw, "_camera": cam, "_sun_irradiance_raw": res["e_sun"], "_linear": res["img"],
-                        "_hit": hits["hit"].reshape(H, W), "_rseed": res["rseed"]})
+                        "_hit": hits["hit"].reshape(H, W), "_rseed": res["rseed"], "_probe_origins": O,
+                        "_probe_seed": res["rseed"] + 1})
     for smp in samples:  # not in meta.json: files stay byte-identical for a seed
         smp["seconds"] = (time.time() - t0) / max(len(samples), 1)
     return samples

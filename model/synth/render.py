@@ -39,16 +39,18 @@ class Quality:
     vis_ss: int = 1  # visibility supersampling per axis (1 = the pixel centre)
     denoise: bool = False  # the photo denoised by OIDN with albedo and normal AOVs (model.synth.denoise)
     aov_spp: int = 32  # samples per pixel of the albedo / normal AOVs that guide the denoiser
+    probe_denoise: bool = False  # local-panorama labels denoised on their surfaces (model.synth.denoise.denoise_probe)
 
 
 QUALITIES = {
-    "clean": Quality(16, 16, 3, denoise=True),
-    "clean-high": Quality(64, 64, 4, denoise=True),
+    "clean": Quality(16, 16, 3, denoise=True, probe_denoise=True),
+    "clean-high": Quality(64, 64, 4, denoise=True, probe_denoise=True),
+    "clean-0.4": Quality(16, 16, 3, denoise=True),  # generator 0.4.0's clean quality: probe labels not denoised
     "preview": Quality(8, 8, 3),
     "standard": Quality(16, 32, 3),  # the noisy photos of generator 0.2-0.3 (kept to reproduce old sets)
     "high": Quality(64, 128, 4),
     "test": Quality(2, 2, 3, env_res=(32, 64)),
-    "test-clean": Quality(2, 2, 3, env_res=(32, 64), denoise=True, aov_spp=2),
+    "test-clean": Quality(2, 2, 3, env_res=(32, 64), denoise=True, aov_spp=2, probe_denoise=True),
 }
 
 DEFAULT_BY_MACHINE = {

@@ -22,7 +22,7 @@ from pathlib import Path
 
 import numpy as np
 
-__all__ = ["denoise_study", "interior", "region_figures", "EDGE_PX"]
+__all__ = ["denoise_study", "probe_study", "interior", "region_figures", "EDGE_PX"]
 
 EDGE_PX = 3
 """Pixels closer than this to a sun/shadow (or surface/sky) boundary are left out of the ``*_interior`` figures."""
@@ -180,4 +180,105 @@ def main_study(a) -> int:
     if a.json:
         Path(a.json).write_text(json.dumps(out, indent=1))
     print(json.dumps({"summary": out["summary"], "ref_floor": out["ref_floor"]}, indent=1))
+    return 0
+
+
+
+# ------------------------------------------------------------------------------------------------ probe labels
+
+
+def _pano_scores(x: list, ref: list, exclude, surface: list) -> dict:
+    """log MAE (SPEC §2.5 ``T``, ``exclude`` left out) over every pixel and over surface pixels, and MARE."""
+    import torch
+
+    from model.eval.metrics import log_pano_errors
+
+    a = torch.from_numpy(np.stack(x)).permute(0, 3, 1, 2).float()
+    b = torch.from_numpy(np.stack(ref)).permute(0, 3, 1, 2).float()
+    mae, _ = log_pano_errors(a, b, exclude)
+    srf = torch.from_numpy(np.stack(surface))[:, None]
+    mae_s, _ = log_pano_errors(a, b, exclude | ~srf)
+    an, bn = a.double().numpy(), b.double().numpy()
+    return {"log_mae": float(mae.mean()), "log_mae_surface": float(mae_s.mean()),
+            "mare": float(np.abs(an - bn).mean() / max(float(bn.mean()), 1e-12))}
+
+
+def probe_study(seeds, ref_spp: int = 512, threads: int | None = None, log=print,
+                rows_file: Path | None = None) -> dict:
+    """How far the generator's local-panorama labels lie from noise-free ones: the floor no decoder goes below.
+
+    For each scene seed (one lighting, a full sample through ``generate.render_scene``) the probes are re-rendered
+    at ``ref_spp`` as two independent halves with the label's own sun splat (``probe_labels``: same origins, same
+    visibility); the reference is their mean. Candidates, scored against it by :func:`_pano_scores` (the sun's 9x9
+    window left out): ``label`` (the 16-spp panorama of generator 0.4.0, quality ``clean-0.4``) and ``label_oidn``
+    (that label as generator 0.5.0 and ``denoise-probes`` make it: its radiance without the sun through
+    :func:`model.synth.denoise.denoise_probe`, then the sun splat added back). ``ref_floor`` is the two halves
+    against each other divided by 2 (for independent noise, about the full reference's own error).
+
+    Returns {ref_spp, seeds, summary: {candidate: figures}, rows}."""
+    import torch
+
+    from model.eval.metrics import sun_window_mask
+    from model.lighting.panorama import PANO_H
+    from model.synth.denoise import denoise_probe
+    from model.synth.generate import GenConfig, probe_labels, render_scene, sun_pixels
+    from model.synth.render import Renderer, get_quality
+
+    R = Renderer("clean", threads=threads, n_probes=4)
+    half = max(1, int(ref_spp) // 2)
+    rows = []
+    if rows_file is not None and Path(rows_file).is_file():
+        rows = [json.loads(x) for x in Path(rows_file).read_text().splitlines() if x.strip()]
+        rows = [r for r in rows if r["seed"] in {int(v) for v in seeds} and r.get("ref_spp") == 2 * half]
+    finished = {r["seed"] for r in rows}
+    for seed in seeds:
+        if int(seed) in finished:
+            continue
+        t = time.time()
+        smp = render_scene(R, int(seed), GenConfig(quality=get_quality("clean-0.4"), lightings=1))[0]
+        label_seconds = time.time() - t
+        O, meta = smp["_probe_origins"], smp["meta"]
+        n = len(O)
+        if not n:
+            continue
+        k, sunny = float(meta["exposure_k"]), bool(meta["sunny"])
+        s = np.asarray(meta["sun_direction"] if sunny else (0.0, 0.0, 1.0), np.float64)
+        e_sun = np.asarray(smp["_sun_irradiance_raw"], np.float64)
+        t = time.time()
+        base = (smp["_probe_seed"] ^ 0x5A17)
+        h1, vis = probe_labels(R, O, s, e_sun, sunny, k, half, base + 101)
+        h2, _ = probe_labels(R, O, s, e_sun, sunny, k, half, base + 202)
+        ref_seconds = time.time() - t
+        sun_px = sun_pixels(s, e_sun, k) if sunny else 0.0
+        labels = [np.asarray(x, np.float32) for x in smp["locals"]]
+        surface = [np.asarray(m_, bool) for m_ in smp["masks"]]
+        refs = [0.5 * (a + b) for a, b in zip(h1, h2)]
+        den = [denoise_probe(np.clip(lab - sun_px * v, 0.0, None), srf) + sun_px * v
+               for lab, srf, v in zip(labels, surface, vis)]
+        ex = sun_window_mask(torch.from_numpy(np.repeat(s[None], n, 0)).float(), torch.tensor([sunny] * n), PANO_H)
+        fl = _pano_scores(h1, h2, ex, surface)
+        row = {"seed": int(seed), "condition": meta.get("condition"), "ref_spp": 2 * half, "probes": n,
+               "label_spp": meta["render"]["probe_spp"], "label_seconds": round(label_seconds, 2),
+               "ref_seconds": round(ref_seconds, 2), "label": _pano_scores(labels, refs, ex, surface),
+               "label_oidn": _pano_scores(den, refs, ex, surface), "ref_floor": {a: v / 2 for a, v in fl.items()}}
+        rows.append(row)
+        log(json.dumps(row))
+        if rows_file is not None:
+            with open(rows_file, "a") as f:
+                f.write(json.dumps(row) + "\n")
+    summary = {}
+    for name in ("label", "label_oidn", "ref_floor"):
+        keys = sorted({a for r in rows for a in r[name]})
+        summary[name] = {a: float(np.mean([r[name][a] for r in rows])) for a in keys}
+        summary[name]["scenes"] = len(rows)
+    return {"ref_spp": 2 * half, "seeds": [int(v) for v in seeds], "summary": summary, "rows": rows}
+
+
+def main_probe_study(a) -> int:
+    seeds = range(*(int(v) for v in a.seeds.split(":")))
+    rows_file = Path(a.json).with_suffix(".rows.jsonl") if a.json else None
+    out = probe_study(seeds, a.ref_spp, a.threads, rows_file=rows_file)
+    if a.json:
+        Path(a.json).write_text(json.dumps(out, indent=1))
+    print(json.dumps({"ref_spp": out["ref_spp"], "summary": out["summary"]}, indent=1))
     return 0

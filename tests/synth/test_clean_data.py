@@ -164,6 +164,76 @@ class TestDenoiseStudy:
         assert net(fig["mare_sun"], fl["floor_sun"]) == pytest.approx(relative_error(x, truth, vis > 0.5), rel=0.05)
         assert net(None, 0.1) is None and net(0.05, 0.1) == 0.0
 
+    def test_probe_scores_leave_out_the_sun_window_and_split_surfaces(self):
+        import torch
+
+        from model.eval.metrics import sun_window_mask
+        from model.synth.study import _pano_scores
+
+        rng = np.random.default_rng(5)
+        ref = [rng.uniform(0.2, 2.0, (64, 128, 3)).astype(np.float32) for _ in range(2)]
+        surface = [np.zeros((64, 128), bool) for _ in range(2)]
+        for m in surface:
+            m[32:] = True  # the lower half is a surface
+        sd = torch.tensor([[1.0, 0.0, 1.0], [0.0, 1.0, 1.0]]) / math.sqrt(2)
+        ex = sun_window_mask(sd, torch.tensor([True, True]), 64)
+        same = _pano_scores(ref, ref, ex, surface)
+        assert same["log_mae"] == 0 and same["log_mae_surface"] == 0 and same["mare"] == 0
+        x = [r.copy() for r in ref]
+        for xi, e in zip(x, ex[:, 0].numpy()):
+            xi[e] *= 1e3  # only inside the sun's window: left out of the log figures
+        f = _pano_scores(x, ref, ex, surface)
+        assert f["log_mae"] == 0 and f["log_mae_surface"] == 0 and f["mare"] > 0
+        y = [r.copy() for r in ref]
+        for yi in y:
+            yi[:32] *= 2.0  # only the sky half
+        g = _pano_scores(y, ref, ex, surface)
+        assert g["log_mae"] > 0.01 and g["log_mae_surface"] == 0
+
+    def test_probe_origins_reproduce_the_labels(self, renderer, cfg_factory):
+        """The study re-renders a sample's probes from ``_probe_origins`` right after ``render_scene`` (the renderer
+        still holds that scene and lighting): at the label's seed and spp that gives the label back, sun splat and
+        visibility included."""
+        from model.synth.generate import probe_labels, render_scene
+
+        s = render_scene(renderer, 2_000_611, cfg_factory(condition="clear"))[0]
+        O, meta = s["_probe_origins"], s["meta"]
+        assert meta["sunny"] and O.shape == (len(meta["pixels"]), 3) and len(O) > 0
+        spp = meta["render"]["probe_spp"]
+        again, vis = probe_labels(renderer, O, np.asarray(meta["sun_direction"]), s["_sun_irradiance_raw"], True,
+                                  meta["exposure_k"], spp, s["_probe_seed"])
+        assert vis == [float(v) for v in meta["probe_sun_visible"]]
+        np.testing.assert_allclose(np.stack(again), np.stack(s["locals"]), rtol=1e-5, atol=1e-6)
+
+    def test_denoise_probes_in_place_matches_a_new_render(self, renderer, cfg_factory, tmp_path):
+        """A 0.4.0 sample upgraded by ``denoise-probes`` carries the labels a 0.5.0 render of the seed writes, and
+        the upgrade changes only surface pixels, is idempotent and drops the stale packed cache."""
+        import dataclasses
+
+        from model.exr import read_exr
+        from model.synth.generate import render_scene, write_sample
+        from model.synth.render import get_quality
+        from model.synth.upgrade import denoise_probes
+
+        q_old = get_quality("test")
+        q_new = dataclasses.replace(q_old, probe_denoise=True)
+        old = render_scene(renderer, 2_000_611, cfg_factory(condition="clear", quality=q_old))[0]
+        new = render_scene(renderer, 2_000_611, cfg_factory(condition="clear", quality=q_new))[0]
+        assert new["meta"]["render"]["probes_denoised"] and "probes_denoised" not in old["meta"]["render"]
+        d = write_sample(old, tmp_path / "set")
+        (tmp_path / "set" / ".packed").mkdir()
+        assert denoise_probes(tmp_path / "set", progress=False) == {"upgraded": 1, "skipped": 0}
+        assert not (tmp_path / "set" / ".packed").exists()
+        changed = False
+        for i, (a, b, m) in enumerate(zip(old["locals"], new["locals"], new["masks"])):
+            up = read_exr(d / f"local_{i}.exr")
+            np.testing.assert_allclose(up, b, rtol=1e-4, atol=1e-5)
+            np.testing.assert_array_equal(up[~np.asarray(m, bool)], a[~np.asarray(m, bool)])  # sky as rendered
+            changed |= bool(np.abs(up - a).max() > 1e-3)
+        assert changed
+        assert json.loads((d / "meta.json").read_text())["render"]["probes_denoised"]
+        assert denoise_probes(tmp_path / "set", progress=False) == {"upgraded": 0, "skipped": 1}
+
     def test_rendering_keeps_torch_on_one_thread_and_restores_it(self):
         import torch
 
