@@ -405,7 +405,8 @@ class LightingModel(nn.Module):
                     sun_irradiance: Tensor | None = None) -> DomeParts:
         """Sky dome from codes and a sun position: ``P_global = P_sky + P_sun`` (SPEC §2.3, "The sun in a panorama").
 
-        ``P_sky`` is the sky decoder's dome. The sun ``P_sun`` is one sub-pixel splat (:func:`model.lighting.sun.
+        ``P_sky`` is the sky decoder's dome (a sphere decoder draws it around ``sun_dir``: moving the sun moves the
+        circumsolar sky with it; the paper's decoder does not take the sun). The sun ``P_sun`` is one sub-pixel splat (:func:`model.lighting.sun.
         sun_splat`) at ``sun_dir`` carrying the sun's RGB irradiance: its colour is that of D_sun's decoded patch
         (the patch's excess over ``P_sky``, :func:`model.lighting.sun.sun_rgb_irradiance`), its mean over RGB is
         ``sun_irradiance`` where given, else the decoded patch's excess. D_sun's decoded patch itself (its glow) is
@@ -430,14 +431,16 @@ class LightingModel(nn.Module):
             sun_irradiance = _finite(sun_irradiance.to(self.device, torch.float32), "sun_irradiance")
             if bool(((sun_irradiance < 0) | (sun_irradiance > SUN_IRRADIANCE_MAX)).any()):
                 raise InputError(f"sun_irradiance: must be in [0, {SUN_IRRADIANCE_MAX:g}]")
-        P_sky = inverse_tonemap(self.sky_decoder(z_sky).float())
-        P_sun = torch.zeros_like(P_sky)
-        M_sun = torch.zeros(B, 1, DOME_H, 128, device=self.device)
+        has = None
         if sun_dir is not None:
             check_shape(sun_dir, [B, 3], "sun_dir")
             sun_dir = _finite(sun_dir.to(self.device, torch.float32), "sun_dir")
             has = torch.ones(B, dtype=torch.bool, device=self.device) if has_sun is None else has_sun.to(self.device)
             has = has & (sun_dir[:, 2] > -1e-6)
+        P_sky = inverse_tonemap(self.sky_decoder(z_sky, sun_dir, has).float())
+        P_sun = torch.zeros_like(P_sky)
+        M_sun = torch.zeros(B, 1, DOME_H, 128, device=self.device)
+        if sun_dir is not None:
             idx = has.nonzero().flatten()
             if idx.numel():
                 M = sun_mask(sun_dir[idx])

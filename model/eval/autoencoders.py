@@ -123,7 +123,7 @@ def reconstruct(m, H: Tensor, sun_dir: Tensor, sunny: Tensor, sky_clip: float | 
         for i in range(0, len(H), batch):
             h, d, s = H[i:i + batch].to(dev).float(), sun_dir[i:i + batch].to(dev), sunny[i:i + batch].to(dev)
             Ms = sun_mask(d, present=s)
-            P_sky = inverse_tonemap(m.sky_decoder(m.sky_encoder(tonemap(h.clamp_max(sky_clip)))).float())
+            P_sky = inverse_tonemap(m.sky_decoder(m.sky_encoder(tonemap(h.clamp_max(sky_clip))), d, s).float())
             P_sun = sun_radiance(m.sun_decoder(m.sun_encoder(tonemap(h)), Ms), d, norm)
             out.append((P_sky * (1 - Ms) + P_sun).cpu())
     finally:
@@ -364,7 +364,7 @@ def local_reconstruct(model, probes: dict, sky_clip: float | None = None, local_
             zs, zu = model.sky_encoder(tonemap(G.clamp_max(sky_clip))), model.sun_encoder(tonemap(G))
             z_sky.append(zs)
             z_sun.append(zu)
-            P_sky.append(inverse_tonemap(model.sky_decoder(zs).float()) * (1 - Ms))
+            P_sky.append(inverse_tonemap(model.sky_decoder(zs, sd, sunny).float()) * (1 - Ms))
             P_sun.append(sun_radiance(model.sun_decoder(zu, Ms), sd, norm))
         z_sky, z_sun, P_sky, P_sun = (torch.cat(t) for t in (z_sky, z_sun, P_sky, P_sun))
         for i in range(0, len(probes["local"]), batch):

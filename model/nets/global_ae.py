@@ -17,6 +17,7 @@ from torch import Tensor, nn
 
 from model.config import DOME_H, DOME_W, Z_SKY, Z_SUN, GlobalAEConfig
 from model.errors import check_shape
+from model.lighting.frame import elaz_to_dir
 from model.nets.blocks import (CondConvNormAct, CondSequential, ConvNormAct, SphereUpConv, UpConv, cond_res_blocks,
                                kaiming_init_, res_blocks, tile_code)
 
@@ -95,8 +96,10 @@ class SkyDecoder(nn.Module):
     """D_sky: z_sky (B, 16) → sky dome (B, 3, 32, 128) in log space (notes §2.3).
 
     FC to an 8×4×16 map, three [conv, R×2, bilinear up-conv] stages, then conv, R×2 (no norm),
-    conv (no norm), output conv.
+    conv (no norm), output conv. The sun's direction, which every D_sky is handed, is not an input of this one.
     """
+
+    takes_sun = False
 
     def __init__(self, cfg: GlobalAEConfig, device=None, dtype=None) -> None:
         super().__init__()
@@ -122,7 +125,7 @@ class SkyDecoder(nn.Module):
         ]))
         kaiming_init_(self)
 
-    def forward(self, z_sky: Tensor) -> Tensor:
+    def forward(self, z_sky: Tensor, sun_dir: Tensor | None = None, present: Tensor | None = None) -> Tensor:
         check_shape(z_sky, ["B", Z_SKY], "z_sky")
         return self.layers(self.fc(z_sky).view(-1, *self.seed_shape))
 
@@ -180,43 +183,80 @@ class _LevelHead(nn.Module):
         return self.fc(z)[:, :, None, None]
 
 
+def dome_geometry(sun_dir: Tensor | None, present: Tensor | None, B: int, h: int, w: int, device=None,
+                  dtype=torch.float32) -> Tensor:
+    """Sun-relative geometry of an h×w grid over the dome (pixel centres at the dome grid's elevations 90°…0° and
+    SPEC §2.2 azimuths): channels [present·cos(angle to the sun), present, sin(elevation)], (B, 3, h, w). Rows
+    without a sun (``present`` False, or no ``sun_dir``) carry zeros in the first two channels."""
+    r = torch.arange(h, device=device, dtype=torch.float64)
+    c = torch.arange(w, device=device, dtype=torch.float64)
+    el = (math.pi / 2) * (1 - (r + 0.5) / h)
+    az = (c + 0.5) / w * 2 * math.pi - math.pi
+    el, az = torch.meshgrid(el, az, indexing="ij")
+    d = elaz_to_dir(el, az).permute(2, 0, 1)  # (3, h, w), SPEC §2.1 frame
+    sin_el = el.sin().to(dtype).expand(B, 1, h, w)
+    if sun_dir is None:
+        return torch.cat([torch.zeros(B, 2, h, w, device=device, dtype=dtype), sin_el], 1)
+    p = torch.ones(B, device=device, dtype=torch.bool) if present is None else present.to(device).bool()
+    cos_g = torch.einsum("bk,khw->bhw", sun_dir.to(device, torch.float64), d).to(dtype)[:, None]
+    pf = p.to(dtype)[:, None, None, None]
+    return torch.cat([cos_g * pf, pf.expand(B, 1, h, w), sin_el], 1)
+
+
 class SphereSkyDecoder(nn.Module):
-    """D_sky, sphere version: z_sky (B, 16) → sky dome (B, 3, 32, 128) in log space.
+    """D_sky, sphere version: (z_sky (B, 16), the sun's direction) → sky dome (B, 3, 32, 128) in log space.
 
     The paper's stages (FC to an 8×4×16 map, three [conv, R×2, up-conv] stages, conv, R×2 (no norm), conv (no
     norm), output conv) with sphere padding (:data:`DOME_PAD`), seam-exact up-sampling, FiLM on z_sky after every
-    norm, and a code-predicted RGB level added to the output.
+    norm, a code-predicted RGB level added to the output, and the sun-relative geometry (:func:`dome_geometry`)
+    concatenated to the input of each stage (4×16, 8×32, 16×64, 32×128): a clear sky's brightness follows the angle
+    to the sun (circumsolar region, the anti-solar side), which a code pooled over the dome cannot place. Without a
+    sun (``present`` False) the geometry is elevation alone.
     """
+
+    takes_sun = True
+    GEOMETRY = 3
 
     def __init__(self, cfg: GlobalAEConfig, device=None, dtype=None) -> None:
         super().__init__()
         dd = {"device": device, "dtype": dtype, **DOME_PAD}
         ch = cfg.channels
         c8, c16, c32, c64, c128 = ch(8), ch(16), ch(32), ch(64), ch(128)
-        z = Z_SKY
+        z, g = Z_SKY, self.GEOMETRY
         self.seed_shape = (c8, DOME_H // 8, DOME_W // 8)
         self.fc = nn.Linear(Z_SKY, c8 * (DOME_H // 8) * (DOME_W // 8), device=device, dtype=dtype)
-        self.layers = CondSequential(OrderedDict([
-            ("conv1", CondConvNormAct(c8, c64, z, **dd)),
-            ("res1", cond_res_blocks(2, c64, z, **dd)),
-            ("up1", SphereUpConv(c64, c64, **dd)),
-            ("conv2", CondConvNormAct(c64, c128, z, **dd)),
-            ("res2", cond_res_blocks(2, c128, z, **dd)),
-            ("up2", SphereUpConv(c128, c128, **dd)),
-            ("conv3", CondConvNormAct(c128, c64, z, **dd)),
-            ("res3", cond_res_blocks(2, c64, z, **dd)),
-            ("up3", SphereUpConv(c64, c64, **dd)),
-            ("conv4", CondConvNormAct(c64, c32, z, **dd)),
-            ("res4", cond_res_blocks(2, c32, z, norm="none", **dd)),
-            ("out1", CondConvNormAct(c32, c16, z, norm="none", **dd)),
-            ("out2", CondConvNormAct(c16, 3, z, norm="none", act="none", **dd)),
-        ]))
+        self.stages = nn.ModuleList([
+            CondSequential(OrderedDict([
+                ("conv1", CondConvNormAct(c8 + g, c64, z, **dd)),
+                ("res1", cond_res_blocks(2, c64, z, **dd)),
+                ("up1", SphereUpConv(c64, c64, **dd))])),
+            CondSequential(OrderedDict([
+                ("conv2", CondConvNormAct(c64 + g, c128, z, **dd)),
+                ("res2", cond_res_blocks(2, c128, z, **dd)),
+                ("up2", SphereUpConv(c128, c128, **dd))])),
+            CondSequential(OrderedDict([
+                ("conv3", CondConvNormAct(c128 + g, c64, z, **dd)),
+                ("res3", cond_res_blocks(2, c64, z, **dd)),
+                ("up3", SphereUpConv(c64, c64, **dd))])),
+            CondSequential(OrderedDict([
+                ("conv4", CondConvNormAct(c64 + g, c32, z, **dd)),
+                ("res4", cond_res_blocks(2, c32, z, norm="none", **dd)),
+                ("out1", CondConvNormAct(c32, c16, z, norm="none", **dd)),
+                ("out2", CondConvNormAct(c16, 3, z, norm="none", act="none", **dd))])),
+        ])
         self.level = _LevelHead(Z_SKY, device=device, dtype=dtype)
         kaiming_init_(self)
 
-    def forward(self, z_sky: Tensor) -> Tensor:
+    def forward(self, z_sky: Tensor, sun_dir: Tensor | None = None, present: Tensor | None = None) -> Tensor:
         check_shape(z_sky, ["B", Z_SKY], "z_sky")
-        return self.layers(self.fc(z_sky).view(-1, *self.seed_shape), z_sky) + self.level(z_sky)
+        B = z_sky.shape[0]
+        if sun_dir is not None:
+            check_shape(sun_dir, [B, 3], "sun_dir")
+        x = self.fc(z_sky).view(-1, *self.seed_shape)
+        for stage in self.stages:
+            geo = dome_geometry(sun_dir, present, B, x.shape[-2], x.shape[-1], x.device, x.dtype)
+            x = stage(torch.cat([x, geo], 1), z_sky)
+        return x + self.level(z_sky)
 
 
 class SphereSunDecoder(nn.Module):

@@ -45,7 +45,7 @@ class Stage1(nn.Module):
         T = tonemap(H)
         T_sky = tonemap(H.clamp_max(self.sky_clip))
         z_sky, z_sun = self.sky_encoder(T_sky), self.sun_encoder(T)
-        s, u = self.sky_decoder(z_sky), self.sun_decoder(z_sun, M)
+        s, u = self.sky_decoder(z_sky, sun_dir, sunny), self.sun_decoder(z_sun, M)
         P_sky, P_sun = inverse_tonemap(s), sun_radiance(u, sun_dir, self.sun_norm).to(s.dtype)
         H_hat = P_sky * (1 - M) + P_sun
         w = sunny.float()
@@ -109,7 +109,7 @@ class Stage1SunDecoder(nn.Module):
         with torch.no_grad():
             z_sky = fz["sky_encoder"](tonemap(H.clamp_max(self.sky_clip)))
             z_sun = fz["sun_encoder"](T)
-            P_sky = inverse_tonemap(fz["sky_decoder"](z_sky).float())
+            P_sky = inverse_tonemap(fz["sky_decoder"](z_sky, sun_dir, sunny).float())
         u = self.sun_decoder(z_sun, M)
         H_hat = P_sky * (1 - M) + sun_radiance(u, sun_dir, self.sun_norm)
         energy, E_pred, E_true = measured_energy_loss(H_hat, H, sun_dir, sunny, c.energy_eps)
@@ -236,7 +236,8 @@ class Stage3(nn.Module):
         # L_pano through the frozen decoders (gradients reach the codes, not the decoders)
         G = b["sky"]
         M = sun_mask(sun_dir, present=sunny)
-        losses["pano_sky"] = c.w_pano_sky * masked_l1(fz["sky"](z_sky), tonemap(G.clamp_max(self.sky_clip)), 1 - M)
+        losses["pano_sky"] = c.w_pano_sky * masked_l1(fz["sky"](z_sky, sun_dir, sunny),
+                                                      tonemap(G.clamp_max(self.sky_clip)), 1 - M)
         losses["pano_sun"] = c.w_pano_sun * masked_l1(fz["sun"](z_sun, M),
                                                       tonemap(sun_patch_target(G, sun_dir, self.sun_norm)), M)
         n = min(c.pano_probes, P)
@@ -342,7 +343,7 @@ class Stage3Global(nn.Module):
                 "sky_code": c.w_sky_code * code_l2(z_sky, b["z_sky"]),
                 "sun_code": c.w_sun_code * code_l2(z_sun, b["z_sun"], sunny.float()),
             })
-            s_sky = fz["sky"](z_sky) if (c.w_pano_sky or c.w_sun_energy) else None
+            s_sky = fz["sky"](z_sky, sun_dir, sunny) if (c.w_pano_sky or c.w_sun_energy) else None
             u_sun = fz["sun"](z_sun, M)
             if c.w_pano_sky:
                 losses["pano_sky"] = c.w_pano_sky * masked_l1(s_sky, tonemap(G.clamp_max(self.sky_clip)), 1 - M)

@@ -223,7 +223,8 @@ class TrunkSun(nn.Module):
             M = sun_mask(sun_dir[:n], present=sunny[:n])
             if c.w_pano_sky:
                 target_sky = tonemap(G.clamp_max(self.sky_clip))
-                losses["pano_sky"] = c.w_pano_sky * masked_l1(fz["sky"](z_sky[:n]), target_sky, 1 - M)
+                losses["pano_sky"] = c.w_pano_sky * masked_l1(fz["sky"](z_sky[:n], sun_dir[:n], sunny[:n]),
+                                                              target_sky, 1 - M)
             if c.w_pano_sun:
                 t_sun = tonemap(sun_patch_target(G, sun_dir[:n], self.sun_norm))
                 losses["pano_sun"] = c.w_pano_sun * masked_l1(fz["sun"](z_sun[:n], M), t_sun, M)

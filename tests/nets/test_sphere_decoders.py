@@ -140,6 +140,34 @@ class TestSkyDecoder:
         assert seam < 3 * inner  # columns continue across the seam as much as anywhere else
 
 
+    def test_sky_is_drawn_around_the_sun(self):
+        """The sun's direction is an input: moving the sun changes the sky; without a sun (present False) the
+        direction is ignored."""
+        torch.manual_seed(8)
+        dec = SphereSkyDecoder(G).eval()
+        z = torch.randn(1, Z_SKY)
+        a, b = _dirs([30.0], [-90.0]), _dirs([30.0], [90.0])
+        with torch.no_grad():
+            sa, sb = dec(z, a, torch.tensor([True])), dec(z, b, torch.tensor([True]))
+            na, nb = dec(z, a, torch.tensor([False])), dec(z, b, torch.tensor([False]))
+            none = dec(z)
+        assert torch.equal(na, nb) and torch.equal(na, none)
+        assert (sa - sb).abs().mean() > 0.05 * sa.std() and (sa - na).abs().mean() > 0.05 * sa.std()
+
+    def test_dome_geometry_is_the_angle_to_the_sun(self):
+        from model.lighting.panorama import pano_directions
+        from model.nets.global_ae import dome_geometry
+
+        s = _dirs([20.0, 70.0], [40.0, -150.0])
+        g = dome_geometry(s, torch.tensor([True, False]), 2, DOME_H, DOME_W)
+        d = pano_directions(DOME_H)
+        torch.testing.assert_close(g[0, 0], d @ s[0], atol=1e-6, rtol=0)
+        assert torch.equal(g[1, :2], torch.zeros(2, DOME_H, DOME_W)) and torch.equal(g[0, 1], torch.ones(DOME_H, DOME_W))
+        torch.testing.assert_close(g[0, 2], d[..., 2], atol=1e-6, rtol=0)  # sin(elevation)
+        coarse = dome_geometry(s, None, 2, 4, 16)  # pixel centres of a coarser grid over the same dome
+        assert coarse.shape == (2, 3, 4, 16) and torch.allclose(coarse[:, 1], torch.ones(2, 4, 16))
+
+
 class TestLocalDecoders:
     def test_renderer_depends_on_z_sun_in_the_interior(self):
         torch.manual_seed(8)
