@@ -8,8 +8,10 @@ run (from ``{run}/stage2p.state.pt``, written atomically every ``ckpt_minutes``)
 
 - the loss is stage 2's (:class:`model.train.stages.Stage2`: appearance, silhouette, identity and cross-render
   terms) on :func:`model.train.stages.stage2_batch` batches: ``batch / 2`` pairs, two lightings of one scene at the
-  same probe, rolled in azimuth and distorted as stage 2 does; E_local, D_sil and R_app train (Adam, fp32, gradient
-  norm clipped at 10);
+  same probe, rolled in azimuth and distorted as stage 2 does; E_local, D_sil and R_app train (Adam, gradient
+  norm clipped at 10) in ``cfg.precision``: "auto" times fp32 and bf16 steps at the start of a run
+  (:func:`model.train.loop.decide_precision`) and trains in bf16 only where it is >= 1.2x faster; a resumed run
+  keeps its precision; evaluations run in fp32;
 - every ``eval_every`` steps the first ``val_n`` probes of the ``--val`` samples (read once, at the start) are
   encoded and decoded as ``python -m model.eval --autoencoders`` does (:func:`model.eval.autoencoders.local_figures`:
   the true global codes and sun, composed with the decoded dome at the true sun by ``compose_local_sun``), in
@@ -42,10 +44,11 @@ from model.data.samples import PackedDataset, list_samples, pack
 from model.eval.autoencoders import load_local_probes, local_figures, mean_panorama_figures
 from model.facade import LightingModel
 from model.provenance import scene_ranges
-from model.runtime import cpu_info
+from model.runtime import autocast, cpu_info
 from model.train import stages as S
 from model.train.cli import _data_seeds
 from model.train.config import Stage2PlateauConfig, to_dict
+from model.train.loop import decide_precision
 from model.train.stage1_domes import _save_atomic, stop_rule
 
 __all__ = ["STAGE", "load_training_data", "load_validation", "train_stage2"]
@@ -152,9 +155,16 @@ def train_stage2(m: LightingModel, run: Path, data_dir: Path, val_dir: Path, cfg
         step, elapsed, cpu_s = int(st["step"]), float(st["elapsed"]), float(st["cpu_s"])
         eval_cpu_s, history, best = float(st["eval_cpu_s"]), list(st["history"]), float(st["best"])
         repacks = list(st["repacks"])
+        precision = st.get("precision", "fp32")  # a resumed run keeps its precision (fp32 before it was recorded)
+        probe = {**json.loads(st.get("precision_probe") or "{}"), "resumed": True}
         if log_path.exists():  # drop rows logged after the checkpoint
             keep = [r for r in log_path.read_text().splitlines() if r.strip() and json.loads(r)["step"] <= step]
             log_path.write_text("".join(r + "\n" for r in keep))
+    else:
+        precision, probe = decide_precision(cfg.precision, mod, lambda gg: S.stage2_batch(data, groups, cfg, gg),
+                                            cfg.seed + seed)
+        (run / f"{STAGE}.precision.json").write_text(json.dumps(probe, indent=1) + "\n")
+    print(f"{STAGE}: training precision {precision} ({probe.get('reason', '')})", flush=True)
     base = mean_panorama_figures(val)
     val_scenes = [s for s in val["scene_ids"] if s is not None]
     overlap = len(set(val_scenes) & set(data.scene_id.tolist()))
@@ -180,7 +190,7 @@ def train_stage2(m: LightingModel, run: Path, data_dir: Path, val_dir: Path, cfg
                "s_per_step": round(elapsed / max(step, 1), 3), "cpu_s_per_step": round(cpu_s / max(step, 1), 3),
                "probes_per_s": round(step * cfg.batch / max(elapsed, 1e-9), 2), "data": _data_seeds(data),
                "pairs": len(groups), "repacks": repacks, "val_history": history, "best_val_log_mae": best,
-               "machine": cpu_info()["model"], **extra}
+               "machine": cpu_info()["model"], "precision": precision, "precision_probe": probe, **extra}
         m.meta.setdefault("stages", {})[record] = rec
         m.meta["random_weights"] = False
         m.save(path)
@@ -188,7 +198,8 @@ def train_stage2(m: LightingModel, run: Path, data_dir: Path, val_dir: Path, cfg
     def checkpoint() -> None:
         _save_atomic({"step": step, "elapsed": elapsed, "cpu_s": cpu_s, "eval_cpu_s": eval_cpu_s,
                       "module": mod.state_dict(), "opt": opt.state_dict(), "sched": sched.state_dict(),
-                      "gen": g.get_state(), "history": history, "best": best, "repacks": repacks}, state_path)
+                      "gen": g.get_state(), "history": history, "best": best, "repacks": repacks,
+                      "precision": precision, "precision_probe": json.dumps(probe)}, state_path)
         rows = [json.loads(r) for r in log_path.read_text().splitlines() if r.strip()] if log_path.exists() else []
         _plot(rows, run / f"{STAGE}_curve.png")
         save_model({"latest": True}, run / "latest.pt")
@@ -209,7 +220,8 @@ def train_stage2(m: LightingModel, run: Path, data_dir: Path, val_dir: Path, cfg
             reason = f"time cap {cfg.max_hours} h of {threads} cores"
             break
         t0, c0 = time.time(), time.process_time()
-        losses = mod(*S.stage2_batch(data, groups, cfg, g))
+        with autocast(precision, "cpu"):
+            losses = mod(*S.stage2_batch(data, groups, cfg, g))
         total = losses["total"]
         if not torch.isfinite(total):
             raise FloatingPointError(f"{STAGE}: non-finite loss at step {step}: { {k: float(v) for k, v in losses.items()} }")
@@ -264,7 +276,7 @@ def train_stage2(m: LightingModel, run: Path, data_dir: Path, val_dir: Path, cfg
     rec = m2.meta["stages"][record]
     rec.update(done=True, stop_reason=reason, steps_total=step, wall_s_total=round(elapsed, 1),
                cpu_s_total=round(cpu_s, 1), eval_cpu_s_total=round(eval_cpu_s, 1), val_history=history,
-               data_latest=_data_seeds(data), repacks=repacks)
+               data_latest=_data_seeds(data), repacks=repacks, precision=precision, precision_probe=probe)
     m2.save(model_path)
     print(f"{STAGE}: stopped at step {step} ({reason}); best validation log MAE {best:.4f} -> {model_path}", flush=True)
     return rec

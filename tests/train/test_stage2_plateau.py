@@ -112,6 +112,20 @@ def test_tiny_run_evaluates_resumes_and_keeps_the_best(data, tmp_path):
     assert rec["steps_total"] == 6 and len(rec["val_history"]) == 3 and rec["val_history"][:2] == [r["val"] for r in evals]
 
 
+@pytest.mark.precision("bf16")
+def test_precision_is_recorded_and_kept_on_resume(data, tmp_path):
+    """The run trains in the precision its start decided (here ``auto`` = bf16, as an AMX machine decides), records
+    it, and a resumed run keeps it even when asked for another."""
+    run = tmp_path / "run"
+    assert train_main(_argv(data, run, "steps=2", "eval_every=100", "val_n=4")) == 0
+    rec = LightingModel.load(run / "model.pt").meta["stages"]["stage2"]
+    assert rec["precision"] == "bf16" and rec["precision_probe"]["probed"] is False
+    assert torch.load(run / f"{STAGE}.state.pt", weights_only=True)["precision"] == "bf16"
+    assert train_main(_argv(data, run, "steps=3", "eval_every=100", "val_n=4", "precision=\"fp32\"")) == 0
+    rec = LightingModel.load(run / "model.pt").meta["stages"]["stage2"]
+    assert rec["steps_total"] == 3 and rec["precision"] == "bf16" and rec["precision_probe"]["resumed"]
+
+
 @pytest.mark.parametrize(("settings", "steps", "reason"), [
     pytest.param(("lr=0", "lr_min=0", "eval_every=1", "stop_window=2", "steps=50"), 3, "validation better by <",
                  marks=pytest.mark.slow),
