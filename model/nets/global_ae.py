@@ -31,6 +31,12 @@ class CodeEncoder(nn.Module):
     Five stages, four stride-2 convs (32×128 → 2×8, or 64×128 → 4×8), then a global average pool.
     The deep R×2 stage uses ``deep_norm``: "none" for the global encoders, "in" for E_local.
 
+    ``level_stats`` (the sphere presets): the first layer's InstanceNorm takes each channel's level out of the
+    map, and in log space an exposure or a colour cast is such a level, so the code could only learn it from
+    the zero padding at the borders. With it, the input's per-channel means over ``LEVEL_BANDS`` bands of rows
+    and its per-channel standard deviation (``3 * (LEVEL_BANDS + 1)`` numbers) go through a linear layer that is
+    added to the code.
+
     Shape:
         (B, 3, H, W) -> (B, c_out), H and W multiples of 16.
     """
@@ -43,11 +49,13 @@ class CodeEncoder(nn.Module):
         in_size: tuple[int, int],
         device=None,
         dtype=None,
+        level_stats: bool = False,
     ) -> None:
         super().__init__()
         dd = {"device": device, "dtype": dtype}
         self.c_out = c_out
         self.in_size = in_size
+        self.level = nn.Linear(3 * (LEVEL_BANDS + 1), c_out, **dd) if level_stats else None
         c32, c64, c128 = ch(32), ch(64), ch(128)
         self.layers = nn.Sequential(OrderedDict([
             ("conv1_1", ConvNormAct(3, c32, 5, **dd)),
@@ -68,14 +76,31 @@ class CodeEncoder(nn.Module):
 
     def forward(self, x: Tensor) -> Tensor:
         check_shape(x, ["B", 3, *self.in_size], f"{type(self).__name__} input")
-        return self.layers(x).mean(dim=(2, 3))
+        z = self.layers(x).mean(dim=(2, 3))
+        if self.level is None:
+            return z
+        return z + self.level(level_stats(x).to(z.dtype))
+
+
+LEVEL_BANDS = 4
+"""Bands of rows whose per-channel means :func:`level_stats` reports (the dome: 8 rows, about 22° each)."""
+
+
+def level_stats(x: Tensor) -> Tensor:
+    """(B, 3, H, W) → (B, 3·(LEVEL_BANDS + 1)): per-channel means over ``LEVEL_BANDS`` equal bands of rows, top to
+    bottom, then per-channel standard deviations over the whole map (computed in float32)."""
+    B, C, H, W = x.shape
+    xf = x.float()
+    bands = xf.view(B, C, LEVEL_BANDS, H // LEVEL_BANDS, W).mean(dim=(-2, -1)).flatten(1)
+    return torch.cat([bands, xf.std(dim=(2, 3))], 1)
 
 
 class GlobalEncoder(CodeEncoder):
     """Sky dome (B, 3, 32, 128) log-HDR → code (B, c_out); E_sky, E_sun and the info encoders."""
 
     def __init__(self, cfg: GlobalAEConfig, c_out: int, device=None, dtype=None) -> None:
-        super().__init__(c_out, cfg.channels, "none", (DOME_H, DOME_W), device=device, dtype=dtype)
+        super().__init__(c_out, cfg.channels, "none", (DOME_H, DOME_W), device=device, dtype=dtype,
+                         level_stats=cfg.decoder == "sphere")
 
 
 class SkyEncoder(GlobalEncoder):

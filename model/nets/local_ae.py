@@ -39,7 +39,8 @@ class LocalEncoder(CodeEncoder):
     """
 
     def __init__(self, cfg: LocalAEConfig, device=None, dtype=None) -> None:
-        super().__init__(Z_LOCAL, cfg.channels, "in", (PANO_H, PANO_W), device=device, dtype=dtype)
+        super().__init__(Z_LOCAL, cfg.channels, "in", (PANO_H, PANO_W), device=device, dtype=dtype,
+                         level_stats=cfg.decoder == "sphere")
 
 
 class SilhouetteDecoder(nn.Module):

@@ -96,12 +96,15 @@ class TestParamCounts:
         assert {k: {n: t.shape for n, t in sd.items()} for k, sd in ck["state_dicts"].items()} == {
             k: {n: t.shape for n, t in sd.items()} for k, sd in built.items()}
 
-    def test_small_v2_differs_from_small_only_in_the_decoders(self):
+    def test_small_v2_differs_from_small_only_in_the_autoencoders(self):
         v2, small = param_counts("small-v2"), param_counts("small")
         decoders = {"sky_decoder", "sun_decoder", "silhouette_decoder", "appearance_renderer"}
+        encoders = {"sky_encoder", "sun_encoder", "local_encoder"}  # the level statistics' linear layer
         estimator_changes = {"backbone", "sun_position_head"}  # effnet_lite0 trunk, compact sun head (the shipped file's)
-        assert {k for k in small if v2[k] != small[k]} == decoders | estimator_changes
+        assert {k for k in small if v2[k] != small[k]} == decoders | encoders | estimator_changes
         assert all(v2[k] > small[k] for k in decoders)  # the FiLM layers
+        assert all(v2[k] - small[k] == (15 + 1) * z for k, z in zip(("sky_encoder", "sun_encoder", "local_encoder"),
+                                                                     (16, 45, 64)))
 
     def test_counts_shrink_with_width(self):
         totals = [sum(param_counts(p).values()) for p in ("tiny", "small", "base", "paper")]

@@ -220,3 +220,40 @@ def test_small_v2_weights_file_fits_25_mb(tmp_path):
     assert back.cfg == m.cfg
     sd = back.sun_decoder.state_dict()
     assert all(torch.equal(v, m.sun_decoder.state_dict()[k]) for k, v in sd.items())  # decoders kept in float32
+
+
+class TestEncoders:
+    def test_code_adds_a_linear_map_of_the_level_statistics(self):
+        """An exposure (a uniform offset in log space) or a colour cast moves the sphere encoders' code by the level
+        path's linear map of the statistics' change, on top of what the conv path (its zero padding) lets through."""
+        from model.facade import LightingModel
+        from model.nets.global_ae import level_stats
+
+        torch.manual_seed(9)
+        m = LightingModel.build("small-v2", seed=1)
+        for enc in (m.sky_encoder.eval(), m.sun_encoder.eval()):
+            x = torch.rand(4, 3, DOME_H, DOME_W) * 0.3 + 0.2
+            cast = x.clone()
+            cast[:, 0] += 0.1
+            for y in (x + 0.1, cast):
+                with torch.no_grad():
+                    dz = enc(y) - enc(x)
+                    W = enc.level.weight.clone()
+                    enc.level.weight.zero_()
+                    dz_conv = enc(y) - enc(x)
+                    enc.level.weight.copy_(W)
+                    expected = (level_stats(y) - level_stats(x)) @ W.T
+                torch.testing.assert_close(dz - dz_conv, expected, atol=1e-5, rtol=1e-4)
+                assert expected.norm(dim=1).min() > 1e-3
+        assert m.local_encoder.level is not None and LightingModel.build("small", seed=1).sky_encoder.level is None
+
+    def test_level_stats(self):
+        from model.nets.global_ae import LEVEL_BANDS, level_stats
+
+        x = torch.zeros(2, 3, DOME_H, DOME_W)
+        x[:, 1, : DOME_H // LEVEL_BANDS] = 1.0  # the top band of the green channel
+        s = level_stats(x)
+        assert s.shape == (2, 3 * (LEVEL_BANDS + 1))
+        bands = s[:, : 3 * LEVEL_BANDS].view(2, 3, LEVEL_BANDS)
+        assert torch.equal(bands[:, 1, 0], torch.ones(2)) and bands.sum() == 2
+        assert s[0, 3 * LEVEL_BANDS + 1] > 0 and s[0, 3 * LEVEL_BANDS] == 0  # std of green only
