@@ -162,6 +162,8 @@ def test_a_grown_data_set_is_packed_again(data, tmp_path, monkeypatch):
     rec = LightingModel.load(run / "model.pt").meta["stages"]["stage2"]
     assert rec["repacks"] == [{"step": 2, "samples": 8, "pairs": 4}]
     assert rec["data_latest"]["n"] == 8 and rec["data_latest"]["scenes"] == [[0, 2], [50, 50]]
+    packs = [p for p in (train / ".packed").iterdir() if (p / "done.json").exists()]
+    assert len(packs) == 1 and len(json.loads((packs[0] / "done.json").read_text())["names"]) == 8  # old copy gone
 
 
 @pytest.mark.parametrize(("change", "message"), [
