@@ -9,7 +9,9 @@ it does:
 
 - the loss is stage 1's (:class:`model.train.stages.Stage1`, info encoders included), on batches of the training
   shards rotated in azimuth by a random whole number of columns (the dome and its sun together) and through stage
-  1's radiometric distortion;
+  1's radiometric distortion, in ``cfg.precision`` ("auto": bf16 only where the start-of-run probe of
+  :func:`model.train.loop.decide_precision` measures it >= 1.2x faster; a resumed run keeps its precision;
+  evaluations in fp32);
 - every ``eval_every`` steps the composed reconstruction (encode → decode at the true sun, P_sky (1 - M_sun) +
   P_sun) of the first ``val_n`` validation domes is scored by :func:`model.eval.autoencoders.global_figures`; the
   validation figure is its ``log_mae``; ``ReduceLROnPlateau`` (factor ``lr_factor``, patience ``lr_patience``
@@ -39,10 +41,11 @@ from model.eval.autoencoders import global_figures, load_domes, reconstruct
 from model.facade import LightingModel
 from model.lighting.panorama import PANO_W, roll_azimuth
 from model.nets import build_info_encoders
-from model.runtime import cpu_info
+from model.runtime import autocast, cpu_info
 from model.train import stages as S
 from model.data.augment import rotate_dir_z
 from model.train.config import Stage1PlateauConfig, to_dict
+from model.train.loop import decide_precision
 from model.data.samples import DomeSource
 
 __all__ = ["STAGE", "rotated_batch", "stop_rule", "train_stage1"]
@@ -132,11 +135,17 @@ def train_stage1(m: LightingModel, run: Path, domes_dir: Path, val_dir: Path, cf
         g.set_state(st["gen"])
         step, elapsed, cpu_s = int(st["step"]), float(st["elapsed"]), float(st.get("cpu_s", 0.0))
         history, best = list(st["history"]), float(st["best"])
+        precision = st.get("precision", "fp32")  # a resumed run keeps its precision (fp32 before it was recorded)
+        probe = {**json.loads(st.get("precision_probe") or "{}"), "resumed": True}
         if log_path.exists():  # drop rows logged after the checkpoint
             keep = [r for r in log_path.read_text().splitlines() if r.strip() and json.loads(r)["step"] <= step]
             log_path.write_text("".join(r + "\n" for r in keep))
     domes = DomeSource(domes_dir)
     n_shards = len(list(Path(domes_dir).glob("*.npz")))
+    if st is None:
+        precision, probe = decide_precision(cfg.precision, mod, lambda gg: rotated_batch(domes, cfg, gg), cfg.seed + seed)
+        (run / f"{STAGE}.precision.json").write_text(json.dumps(probe, indent=1) + "\n")
+    print(f"{STAGE}: training precision {precision} ({probe.get('reason', '')})", flush=True)
     val = load_domes(val_dir, cfg.val_n)
     record_base = {"config": to_dict(cfg), "dome_dir": str(domes_dir), "val_dir": str(val_dir), "val_n": len(val["dome"]),
                    "loss": "model.train.stages.Stage1", "stage": "stage1", "preset": "plateau"}
@@ -150,7 +159,8 @@ def train_stage1(m: LightingModel, run: Path, domes_dir: Path, val_dir: Path, cf
 
     def checkpoint() -> None:
         _save_atomic({"step": step, "elapsed": elapsed, "cpu_s": cpu_s, "module": mod.state_dict(), "opt": opt.state_dict(),
-                      "sched": sched.state_dict(), "gen": g.get_state(), "history": history, "best": best}, state_path)
+                      "sched": sched.state_dict(), "gen": g.get_state(), "history": history, "best": best,
+                      "precision": precision, "precision_probe": json.dumps(probe)}, state_path)
         rows = [json.loads(r) for r in log_path.read_text().splitlines() if r.strip()] if log_path.exists() else []
         _plot(rows, run / f"{STAGE}_curve.png")
         save_model({"latest": True}, run / "latest.pt")
@@ -159,7 +169,8 @@ def train_stage1(m: LightingModel, run: Path, domes_dir: Path, val_dir: Path, cf
         rec = {**record_base, "steps": step, "wall_s": round(elapsed, 1), "cpu_s": round(cpu_s, 1),
                "threads": threads, "batch": cfg.batch, "s_per_step": round(elapsed / max(step, 1), 3),
                "cpu_s_per_step": round(cpu_s / max(step, 1), 3), "domes": len(domes), "val_history": history,
-               "best_val_log_mae": best, "machine": cpu_info()["model"], **extra}
+               "best_val_log_mae": best, "machine": cpu_info()["model"], "precision": precision,
+               "precision_probe": probe, **extra}
         m.meta.setdefault("stages", {})[record] = rec
         m.meta["random_weights"] = False
         m.save(path)
@@ -181,7 +192,8 @@ def train_stage1(m: LightingModel, run: Path, domes_dir: Path, val_dir: Path, cf
             reason = f"time cap {cfg.max_hours} h of {threads} cores"
             break
         t0, c0 = time.time(), time.process_time()
-        losses = mod(*rotated_batch(domes, cfg, g))
+        with autocast(precision, "cpu"):
+            losses = mod(*rotated_batch(domes, cfg, g))
         total = losses["total"]
         if not torch.isfinite(total):
             raise FloatingPointError(f"{STAGE}: non-finite loss at step {step}: { {k: float(v) for k, v in losses.items()} }")
@@ -228,7 +240,8 @@ def train_stage1(m: LightingModel, run: Path, domes_dir: Path, val_dir: Path, cf
     m2 = LightingModel.load(model_path)
     rec = m2.meta["stages"][record]
     rec.update(done=True, stop_reason=reason, steps_total=step, wall_s_total=round(elapsed, 1),
-               cpu_s_total=round(cpu_s, 1), val_history=history, domes=len(domes))
+               cpu_s_total=round(cpu_s, 1), val_history=history, domes=len(domes), precision=precision,
+               precision_probe=probe)
     m2.save(model_path)
     print(f"{STAGE}: stopped at step {step} ({reason}); best validation log MAE {best:.4f} -> {model_path}", flush=True)
     return rec

@@ -90,3 +90,19 @@ def test_time_cap_in_core_hours_stops_the_run(tmp_path):
                  "--threads", "1", "--set", "batch=2", "--set", "max_hours=1e-9", "--set", "eval_every=100"]) == 0
     rec = LightingModel.load(run / "model.pt").meta["stages"]["stage1"]
     assert rec["steps_total"] == 1 and rec["stop_reason"].startswith("time cap") and rec["cpu_s_total"] > 0
+
+
+@pytest.mark.precision("bf16")
+def test_precision_is_recorded_and_kept_on_resume(tmp_path):
+    """The run trains in the precision its start decided (``auto`` = bf16 here, as an AMX machine decides), records
+    it in the state and the model's record, and a resumed run keeps it even when asked for another."""
+    tr, va = _shards(tmp_path / "train", 8, 6), _shards(tmp_path / "val", 4, 7)
+    run = tmp_path / "run"
+    common = ["stage1", "--preset", "plateau", "--run", str(run), "--model", "tiny", "--domes", str(tr), "--val",
+              str(va), "--no-progress", "--threads", "1", "--set", "batch=2", "--set", "eval_every=100"]
+    assert train_main([*common, "--set", "steps=2"]) == 0
+    assert torch.load(run / f"{STAGE}.state.pt", weights_only=True)["precision"] == "bf16"
+    assert LightingModel.load(run / "model.pt").meta["stages"]["stage1"]["precision"] == "bf16"
+    assert train_main([*common, "--set", "steps=3", "--set", 'precision="fp32"']) == 0
+    rec = LightingModel.load(run / "model.pt").meta["stages"]["stage1"]
+    assert rec["steps_total"] == 3 and rec["precision"] == "bf16" and rec["precision_probe"]["resumed"]
