@@ -5,8 +5,9 @@ labels of 0.5.0: each ``local_{i}.exr`` is k·(L + v·sun splat); the sun part, 
 (``sun_direction``, ``sun_irradiance`` = k·E_sun, ``probe_sun_visible``), is taken off, the radiance k·L is denoised
 on the probe's surface pixels (``local_{i}_mask.png``) by :func:`model.synth.denoise.denoise_probe`, and the sun
 put back, as ``generate.probe_labels`` does for a new render. ``meta.render.probes_denoised`` marks a done sample
-(so a second run skips it, and an interrupted one resumes); the set's packed cache (``.packed``) is removed, as its
-arrays hold the old labels.
+(so a second run skips it); until then each label's original is kept as ``.orig_local_{i}.exr`` and read from there,
+so an interrupted run resumes without denoising a label twice. The set's packed cache (``.packed``) is removed, as
+its arrays hold the old labels.
 """
 
 from __future__ import annotations
@@ -37,7 +38,11 @@ def denoise_sample_probes(d: Path) -> bool:
     sun = sun_pixels(meta["sun_direction"], meta["sun_irradiance"]) if sunny else np.zeros((64, 128, 3), np.float32)
     vis = meta.get("probe_sun_visible") or [False] * n
     for i in range(n):
-        lab = read_exr(d / f"local_{i}.exr")
+        orig = d / f".orig_local_{i}.exr"  # the 0.4.0 label, kept until the sample is marked done
+        if not orig.exists():
+            shutil.copy2(d / f"local_{i}.exr", d / f".tmp_orig_local_{i}.exr")
+            os.replace(d / f".tmp_orig_local_{i}.exr", orig)
+        lab = read_exr(orig)
         surface = read_mask_png(d / f"local_{i}_mask.png") > 0.5
         add = sun * float(bool(vis[i]) and sunny)
         out = denoise_probe(np.clip(lab - add, 0.0, None), surface) + add
@@ -49,6 +54,8 @@ def denoise_sample_probes(d: Path) -> bool:
     tmp = d / ".tmp_meta.json"
     tmp.write_text(json.dumps(meta, indent=1))
     os.replace(tmp, d / "meta.json")
+    for i in range(n):
+        (d / f".orig_local_{i}.exr").unlink(missing_ok=True)
     return True
 
 

@@ -232,7 +232,34 @@ class TestDenoiseStudy:
             changed |= bool(np.abs(up - a).max() > 1e-3)
         assert changed
         assert json.loads((d / "meta.json").read_text())["render"]["probes_denoised"]
+        assert not list(d.glob(".orig_*")) and not list(d.glob(".tmp_*"))
         assert denoise_probes(tmp_path / "set", progress=False) == {"upgraded": 0, "skipped": 1}
+
+    def test_denoise_probes_resumes_an_interrupted_sample_without_denoising_twice(self, renderer, cfg_factory,
+                                                                                   tmp_path, monkeypatch):
+        from model.exr import read_exr
+        from model.synth import upgrade
+        from model.synth.generate import render_scene, write_sample
+        from model.synth.render import get_quality
+
+        old = render_scene(renderer, 2_000_611, cfg_factory(condition="clear", quality=get_quality("test")))[0]
+        ref = write_sample(old, tmp_path / "ref")
+        upgrade.denoise_sample_probes(ref)
+        d = write_sample(old, tmp_path / "set")
+        real = upgrade.os.replace
+
+        def crash_before_the_meta(src, dst):  # the labels are written, the process dies before meta.json
+            if str(dst).endswith("meta.json"):
+                raise KeyboardInterrupt
+            return real(src, dst)
+
+        monkeypatch.setattr(upgrade.os, "replace", crash_before_the_meta)
+        with pytest.raises(KeyboardInterrupt):
+            upgrade.denoise_sample_probes(d)
+        monkeypatch.setattr(upgrade.os, "replace", real)
+        assert upgrade.denoise_sample_probes(d)  # not marked done: runs again, from the kept originals
+        for i in range(len(old["locals"])):
+            np.testing.assert_array_equal(read_exr(d / f"local_{i}.exr"), read_exr(ref / f"local_{i}.exr"))
 
     def test_rendering_keeps_torch_on_one_thread_and_restores_it(self):
         import torch
