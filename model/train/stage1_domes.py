@@ -48,7 +48,7 @@ from model.train.config import Stage1PlateauConfig, to_dict
 from model.train.loop import decide_precision
 from model.data.samples import DomeSource
 
-__all__ = ["STAGE", "rotated_batch", "stop_rule", "train_stage1"]
+__all__ = ["STAGE", "plot_curve", "rotated_batch", "stop_rule", "train_stage1"]
 
 STAGE = "stage1p"
 """File stem of the run's state, log and curve."""
@@ -82,7 +82,11 @@ def _save_atomic(obj, path: Path) -> None:
     os.replace(tmp, path)
 
 
-def _plot(rows: list[dict], png: Path) -> None:
+def plot_curve(rows: list[dict], png: Path, title: str, train_key: str, train_label: str, train_scale: float = 1.0,
+               baseline: tuple[str, str] | None = None) -> None:
+    """A plateau run's curve (log scale): the training rows' ``train_key`` times ``train_scale`` and the evaluation
+    rows' ``val``; with ``baseline`` = (figure, label), a dashed line at the last evaluation's ``val_figures[figure]``.
+    Nothing is drawn without matplotlib."""
     try:
         import matplotlib
 
@@ -94,12 +98,15 @@ def _plot(rows: list[dict], png: Path) -> None:
     va = [r for r in rows if "val" in r]
     fig, ax = plt.subplots(figsize=(8, 4.5), dpi=100)
     if tr:
-        ax.plot([r["step"] for r in tr], [r["loss/hdr"] / 10.0 for r in tr], lw=0.6, label="train hdr L1 (T) / w")
+        ax.plot([r["step"] for r in tr], [r[train_key] * train_scale for r in tr], lw=0.6, label=train_label)
     if va:
         ax.plot([r["step"] for r in va], [r["val"] for r in va], "o-", lw=1.5, label="validation log MAE (T)")
+        base = va[-1].get("val_figures", {}).get(baseline[0]) if baseline else None
+        if base:
+            ax.axhline(base, color="grey", ls="--", lw=1, label=baseline[1])
     ax.set_yscale("log")
     ax.set_xlabel("step")
-    ax.set_title("stage 1 on domes")
+    ax.set_title(title)
     ax.grid(alpha=0.3)
     if tr or va:
         ax.legend()
@@ -162,7 +169,7 @@ def train_stage1(m: LightingModel, run: Path, domes_dir: Path, val_dir: Path, cf
                       "sched": sched.state_dict(), "gen": g.get_state(), "history": history, "best": best,
                       "precision": precision, "precision_probe": json.dumps(probe)}, state_path)
         rows = [json.loads(r) for r in log_path.read_text().splitlines() if r.strip()] if log_path.exists() else []
-        _plot(rows, run / f"{STAGE}_curve.png")
+        plot_curve(rows, run / f"{STAGE}_curve.png", "stage 1 on domes", "loss/hdr", "train hdr L1 (T) / w", 0.1)
         save_model({"latest": True}, run / "latest.pt")
 
     def save_model(extra: dict, path: Path = model_path) -> None:

@@ -50,7 +50,7 @@ from model.train import stages as S
 from model.train.cli import _data_seeds
 from model.train.config import Stage2PlateauConfig, to_dict
 from model.train.loop import decide_precision
-from model.train.stage1_domes import _save_atomic, stop_rule
+from model.train.stage1_domes import _save_atomic, plot_curve, stop_rule
 
 __all__ = ["STAGE", "load_training_data", "load_validation", "train_stage2"]
 
@@ -103,35 +103,6 @@ def load_validation(val_dir: Path, n: int) -> dict:
     if len(val["local"]) < 4:
         raise SystemExit(f"--val {val_dir}: {len(val['local'])} probes; at least 4 are needed")
     return val
-
-
-def _plot(rows: list[dict], png: Path) -> None:
-    try:
-        import matplotlib
-
-        matplotlib.use("Agg")
-        import matplotlib.pyplot as plt
-    except ImportError:
-        return
-    tr = [r for r in rows if "loss/total" in r]
-    va = [r for r in rows if "val" in r]
-    fig, ax = plt.subplots(figsize=(8, 4.5), dpi=100)
-    if tr:
-        ax.plot([r["step"] for r in tr], [r["loss/app"] for r in tr], lw=0.6, label="train appearance loss (T)")
-    if va:
-        ax.plot([r["step"] for r in va], [r["val"] for r in va], "o-", lw=1.5, label="validation log MAE (T)")
-        base = va[-1].get("val_figures", {}).get("mean_panorama_log_mae")
-        if base:
-            ax.axhline(base, color="grey", ls="--", lw=1, label="mean panorama of the validation probes")
-    ax.set_yscale("log")
-    ax.set_xlabel("step")
-    ax.set_title("stage 2 on probes")
-    ax.grid(alpha=0.3)
-    if tr or va:
-        ax.legend()
-    fig.tight_layout()
-    fig.savefig(png)
-    plt.close(fig)
 
 
 def train_stage2(m: LightingModel, run: Path, data_dir: Path, val_dir: Path, cfg: Stage2PlateauConfig,
@@ -210,7 +181,8 @@ def train_stage2(m: LightingModel, run: Path, data_dir: Path, val_dir: Path, cfg
                       "gen": g.get_state(), "history": history, "best": best, "repacks": repacks,
                       "precision": precision, "precision_probe": json.dumps(probe)}, state_path)
         rows = [json.loads(r) for r in log_path.read_text().splitlines() if r.strip()] if log_path.exists() else []
-        _plot(rows, run / f"{STAGE}_curve.png")
+        plot_curve(rows, run / f"{STAGE}_curve.png", "stage 2 on probes", "loss/app", "train appearance loss (T)",
+                   baseline=("mean_panorama_log_mae", "mean panorama of the validation probes"))
         save_model({"latest": True}, run / "latest.pt")
 
     def evaluate() -> dict:
