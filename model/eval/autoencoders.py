@@ -1,8 +1,10 @@
 """``python -m model.eval --autoencoders``: what the stage-1 autoencoder draws when it encodes a true dome.
 
 Each dome ``H`` is encoded (``z_sky = E_sky(T(min(H, sky_clip)))``, ``z_sun = E_sun(T(H))``) and decoded at its true
-sun as stage 1 composes it: ``H_hat = P_sky (1 - M_sun) + P_sun``. Figures, per sky condition of the generator
-("clear", "partly", "overcast") and over all domes (``autoencoders.global``):
+sun as the service draws it (``model``: :meth:`model.facade.LightingModel.decode_dome`, D_sky's whole dome plus one
+sub-pixel splat carrying the energy and colour of D_sun's patch) and as stage 1 composes it in training
+(``model_patch``: ``H_hat = P_sky (1 - M_sun) + P_sun``, D_sun's patch drawn as decoded). Figures, per sky condition
+of the generator ("clear", "partly", "overcast") and over all domes (``autoencoders.global``):
 
 - ``log_mae``: mean over domes of the dome's mean |T(H_hat) - T(H)| (SPEC §2.5's ``T``, both sides clamped).
 - ``colour_angle_deg``: median over domes of the per-dome median angle between the RGB vectors of H_hat and H.
@@ -107,9 +109,13 @@ def load_domes(path: Path, limit: int | None = None) -> dict[str, Tensor]:
 # ------------------------------------------------------------------------------------------------ predictors
 @torch.no_grad()
 def reconstruct(m, H: Tensor, sun_dir: Tensor, sunny: Tensor, sky_clip: float | None = None,
-                batch: int = 64) -> Tensor:
-    """Encode → decode at the true sun, composed as stage 1 does: ``P_sky (1 - M_sun) + P_sun`` (linear, (N, 3, 32,
-    128)). ``m`` is a :class:`model.facade.LightingModel`; ``sky_clip`` None = its ``cfg.global_ae.sky_clip``."""
+                batch: int = 64, compose: str = "patch") -> Tensor:
+    """Encode → decode at the true sun (linear, (N, 3, 32, 128)), composed as stage 1 does (``compose="patch"``:
+    ``P_sky (1 - M_sun) + P_sun``, D_sun's patch as decoded) or as the service draws it (``"service"``:
+    ``decode_dome``'s ``P_global``, D_sky's whole dome plus the sun's splat). ``m`` is a
+    :class:`model.facade.LightingModel`; ``sky_clip`` None = its ``cfg.global_ae.sky_clip``."""
+    if compose not in ("patch", "service"):
+        raise ValueError(f"compose: 'patch' or 'service', not {compose!r}")
     if sky_clip is None:
         sky_clip = m.cfg.global_ae.sky_clip
     norm = m.cfg.global_ae.sun_solid_angle_norm
@@ -122,9 +128,13 @@ def reconstruct(m, H: Tensor, sun_dir: Tensor, sunny: Tensor, sky_clip: float | 
     try:
         for i in range(0, len(H), batch):
             h, d, s = H[i:i + batch].to(dev).float(), sun_dir[i:i + batch].to(dev), sunny[i:i + batch].to(dev)
+            z_sky, z_sun = m.sky_encoder(tonemap(h.clamp_max(sky_clip))), m.sun_encoder(tonemap(h))
+            if compose == "service":
+                out.append(m.decode_dome(z_sky, z_sun, d, s).P_global.float().cpu())
+                continue
             Ms = sun_mask(d, present=s)
-            P_sky = inverse_tonemap(m.sky_decoder(m.sky_encoder(tonemap(h.clamp_max(sky_clip))), d, s).float())
-            P_sun = sun_radiance(m.sun_decoder(m.sun_encoder(tonemap(h)), Ms), d, norm)
+            P_sky = inverse_tonemap(m.sky_decoder(z_sky, d, s).float())
+            P_sun = sun_radiance(m.sun_decoder(z_sun, Ms), d, norm)
             out.append((P_sky * (1 - Ms) + P_sun).cpu())
     finally:
         for n, t in zip(nets, modes):
@@ -242,8 +252,9 @@ def evaluate_autoencoders(model, data: Path, baseline_domes: Path | None = None,
     if sky_clip is None:
         sky_clip = model.cfg.global_ae.sky_clip
     H, sd, sunny, cond = d["dome"].clamp_min(0), d["sun_dir"], d["sunny"], d["condition"]
-    H_hat = reconstruct(model, H, sd, sunny, sky_clip)
-    res = {"model": by_condition(H_hat, H, sd, sunny, cond)}
+    H_hat = reconstruct(model, H, sd, sunny, sky_clip, compose="service")
+    res = {"model": by_condition(H_hat, H, sd, sunny, cond),
+           "model_patch": by_condition(reconstruct(model, H, sd, sunny, sky_clip, compose="patch"), H, sd, sunny, cond)}
     fit_on = "the evaluated domes (no --baseline-domes)"
     train = H
     if baseline_domes is not None:
@@ -253,7 +264,9 @@ def evaluate_autoencoders(model, data: Path, baseline_domes: Path | None = None,
     if len(train) > PCA_COMPONENTS:
         res["pca61"] = by_condition(PCABaseline(train)(H), H, sd, sunny, cond)
     return {"global": res, "data": str(data), "n": int(len(H)), "sky_clip": sky_clip, "baselines_fit_on": fit_on,
-            "composition": "P_sky (1 - M_sun) + P_sun at the true sun (stage 1's)", "_pred": H_hat, "_domes": d}
+            "composition": {"model": "decode_dome at the true sun: P_sky + the sun's splat (the service's)",
+                            "model_patch": "P_sky (1 - M_sun) + P_sun at the true sun (stage 1's)"},
+            "_pred": H_hat, "_domes": d}
 
 
 def write_dome_sheet(path: Path, H: Tensor, H_hat: Tensor, rows: int = 12) -> None:
@@ -337,7 +350,8 @@ def local_reconstruct(model, probes: dict, sky_clip: float | None = None, local_
                       batch: int = 64) -> tuple[Tensor, Tensor]:
     """Encode → decode every probe of ``probes`` (:func:`load_local_probes`), ``batch`` probes per forward pass, in
     eval mode (each network's mode restored): ``M_sil = D_sil(z_local)``, ``P_app = R_app(z_local, z_sky, z_sun,
-    M_cos)`` from the true dome's codes and the true sun, composed with the decoded dome at the true sun by
+    M_cos)`` from the true dome's codes and the true sun, composed with the dome the service decodes at the true sun
+    (:meth:`model.facade.LightingModel.decode_dome`: D_sky's dome and the sun's splat) by
     :func:`model.lighting.compose.compose_local_sun`, the sun weighted by the probe's ``weight``.
 
     Returns (P_hat (N, 3, 64, 128) linear, M_sil (N, 1, 64, 128)), on the CPU."""
@@ -347,7 +361,6 @@ def local_reconstruct(model, probes: dict, sky_clip: float | None = None, local_
 
     sky_clip = sky_clip or model.cfg.global_ae.sky_clip
     local_clip = local_clip or model.cfg.local_ae.local_clip
-    norm = model.cfg.global_ae.sun_solid_angle_norm
     dev = next(model.local_encoder.parameters()).device
     nets = [model.sky_encoder, model.sun_encoder, model.local_encoder, model.sky_decoder, model.sun_decoder,
             model.silhouette_decoder, model.appearance_renderer]
@@ -360,12 +373,12 @@ def local_reconstruct(model, probes: dict, sky_clip: float | None = None, local_
         for i in range(0, len(probes["sky"]), batch):  # the samples' domes: codes and the decoded dome
             G = probes["sky"][i:i + batch].to(dev)
             sd, sunny = probes["sun_dir"][i:i + batch].to(dev), probes["sunny"][i:i + batch].to(dev)
-            Ms = sun_mask(sd, present=sunny)
             zs, zu = model.sky_encoder(tonemap(G.clamp_max(sky_clip))), model.sun_encoder(tonemap(G))
             z_sky.append(zs)
             z_sun.append(zu)
-            P_sky.append(inverse_tonemap(model.sky_decoder(zs, sd, sunny).float()) * (1 - Ms))
-            P_sun.append(sun_radiance(model.sun_decoder(zu, Ms), sd, norm))
+            dome = model.decode_dome(zs, zu, sd, sunny)
+            P_sky.append(dome.P_sky.float())
+            P_sun.append(dome.P_sun.float())
         z_sky, z_sun, P_sky, P_sun = (torch.cat(t) for t in (z_sky, z_sun, P_sky, P_sun))
         for i in range(0, len(probes["local"]), batch):
             j = probes["sample"][i:i + batch].to(dev)

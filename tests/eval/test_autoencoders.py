@@ -107,7 +107,7 @@ def test_cli_writes_per_condition_figures(tmp_path, weights, capsys):
                "--out", str(out), "--contact-sheet", str(sheet), "--sheet-rows", "3", "--no-progress"])
     assert rc == 0 and sheet.is_file()
     res = json.loads(out.read_text())["autoencoders"]["global"]
-    assert set(res) == {"model", "mean_lighting"}  # 10 training domes: too few for the 61-component PCA
+    assert set(res) == {"model", "model_patch", "mean_lighting"}  # 10 training domes: too few for the 61-PCA
     for pred in res.values():
         assert set(pred) == {"all", *CONDITIONS}
         for key in ("log_mae", "colour_angle_deg", "sun_colour_deg", "rainbow", "fixed_pattern"):
@@ -135,3 +135,26 @@ def test_cli_local_figures(tmp_path, weights):
     for key in ("log_mae", "fixed_pattern"):
         assert math.isfinite(loc["model"][key]) and math.isfinite(loc["mean_panorama"][key])
     assert loc["model"]["log_mae"] != loc["mean_panorama"]["log_mae"]
+
+
+def test_service_composition_is_the_facades_dome():
+    """``compose="service"`` is what ``decode_dome`` draws (D_sky's whole dome plus the splat); ``"patch"`` is
+    stage 1's ``P_sky (1 - M_sun) + P_sun``: the two agree outside the sun patch and differ inside it."""
+    from model.eval.autoencoders import reconstruct
+    from model.facade import LightingModel
+
+    m = LightingModel.build("small-v2", seed=0)
+    H, sd, sunny = _domes(4)
+    sunny[1] = False
+    svc = reconstruct(m, H, sd, sunny, compose="service")
+    patch = reconstruct(m, H, sd, sunny, compose="patch")
+    with torch.no_grad():
+        z_sky = m.sky_encoder(tonemap(H.clamp_max(m.cfg.global_ae.sky_clip)))
+        want = m.decode_dome(z_sky, m.sun_encoder(tonemap(H)), sd, sunny).P_global
+    assert torch.allclose(svc, want.float(), rtol=1e-5, atol=1e-6)
+    out = (1 - sun_mask(sd, present=sunny)).bool().expand_as(H)
+    assert torch.allclose(svc[out], patch[out], rtol=1e-5, atol=1e-6)
+    assert not torch.allclose(svc[0][~out[0]], patch[0][~out[0]])
+    assert torch.equal(svc[1], patch[1])  # no sun: both are D_sky's dome
+    with pytest.raises(ValueError, match="compose"):
+        reconstruct(m, H, sd, sunny, compose="splat")
