@@ -4,14 +4,19 @@
         [--data ~/.cache/urbanlight/data/train_photo] --domes ~/.cache/urbanlight/data/domes \\
         [--out model/weights/urbanlight-small.pt] [--from-shipped STEP]
     python -m model.train recipe urbanlight-small --tiny
+    python -m model.train recipe urbanlight-small-v2 --data DIR [--data DIR] --domes DIR --val-domes DIR \
+        --val-probes DIR [--val DIR ...] [--warm-from FILE] [--from-shipped STEP --from-weights FILE]
 
 A recipe builds its model preset (random weights and the ImageNet-pretrained trunk; the architecture is fixed from
 then on) in one run directory (default ``$URBANLIGHT_HOME/runs/recipe-NAME``) and runs its steps there, each a
 stage preset of ``python -m model.train`` with the recipe's settings. The run's ``meta.recipe`` records every step
 (stage, preset, settings, data, status, wall time); a rerun skips the steps it finished and resumes the one it was
-in. ``--from-shipped STEP`` starts a new run from the shipped weights instead (their architecture must be the
-recipe's model) and runs STEP and the steps after it; the earlier steps are recorded as taken from the shipped
-weights. ``--out`` exports the result (the recipe goes into the checkpoint's meta and its card).
+in. ``--from-shipped STEP`` starts a new run from the shipped weights instead (or from ``--from-weights FILE``; the
+architecture must be the recipe's model) and runs STEP and the steps after it; the earlier steps are recorded as
+taken from those weights. A ``warm-start`` step (stage ``recipe``) copies the estimator networks it names from
+``--warm-from FILE`` (default: the shipped weights), whose estimator must be built alike; the step records what it
+copied. Validated steps choose on ``--val`` (samples), ``--val-domes`` (stage 1's plateau) or ``--val-probes``
+(stage 2's plateau). ``--out`` exports the result (the recipe goes into the checkpoint's meta and its card).
 
 Data: ``--data`` is repeatable: one directory of full samples (probes; stage 2, stage 3, the SH head) and at most
 one of photo-only samples, which the photo steps read instead when given. ``--domes`` holds the dome shards.
@@ -50,6 +55,9 @@ class Step:
     """Config settings over the preset's defaults (``--set KEY=VALUE``)."""
     validated: bool = False
     """The step keeps the weights that score best on the recipe's validation sets (``--val``)."""
+    val: str = "samples"
+    """What a validated step is given as ``--val``: "samples" (every ``--val``), "domes" (``--val-domes``, one
+    directory of dome shards) or "probes" (``--val-probes``, one directory of full samples)."""
 
 
 @dataclass(frozen=True)
@@ -77,6 +85,27 @@ RECIPES: dict[str, Recipe] = {
             Step("sun-code", "finetune", "sun-code", "photos", {"steps": 600}),
             Step("irradiance", "finetune", "irradiance", "photos", {"steps": 1500}),
             Step("visibility", "finetune", "visibility", "photos", {"steps": 1500, "lr": 1.5e-4}),
+            Step("trunk-sun", "finetune", "trunk-sun", "photos+samples", {"steps": 1500, "eval_every": 100},
+                 validated=True),
+            Step("sh-head", "finetune", "sh-head", "samples", {"steps": 4000}),
+        )),
+    "urbanlight-small-v2": Recipe(
+        name="urbanlight-small-v2", model="small-v2",
+        summary="the small-v2 model (sphere decoders): both autoencoders trained until they reconstruct (plateau "
+                "schedule, stop rule), the trunk, hourglass, visibility and sun-position heads warm-started from "
+                "--warm-from (the shipped weights), the code heads and stage 3's local branch fitted to the new "
+                "codes, then the trunk's sun and the SH add-on",
+        steps=(
+            Step("stage1", "stage1", "plateau", "domes", validated=True, val="domes"),
+            Step("sun-energy", "stage1", "sun-energy", "domes+samples", {"steps": 1200}),
+            Step("stage2", "stage2", "plateau", "samples", validated=True, val="probes"),
+            Step("warm", "recipe", "warm-start", "weights",
+                 {"parts": ["backbone", "local_feature", "visibility_head", "sun_position_head"]}),
+            Step("global-heads", "finetune", "global-heads", "photos", {"steps": 600}),
+            Step("stage3", "stage3", "default", "samples", {"steps": 400, "lr": 2e-4, "sun_sigma_deg": 6.0}),
+            Step("heads", "finetune", "heads", "photos", {"steps": 1000}),
+            Step("sun-code", "finetune", "sun-code", "photos", {"steps": 600}),
+            Step("irradiance", "finetune", "irradiance", "photos", {"steps": 1500}),
             Step("trunk-sun", "finetune", "trunk-sun", "photos+samples", {"steps": 1500, "eval_every": 100},
                  validated=True),
             Step("sh-head", "finetune", "sh-head", "samples", {"steps": 4000}),
@@ -150,6 +179,12 @@ def _inputs(args) -> dict[str, Path]:
     for v in ins["val"]:
         if not v.is_dir():
             raise SystemExit(f"--val {v}: no such directory")
+    for key in ("val_domes", "val_probes"):
+        v = getattr(args, key, None)
+        if v:
+            if not Path(v).expanduser().is_dir():
+                raise SystemExit(f"--{key.replace('_', '-')} {v}: no such directory")
+            ins[key] = Path(v).expanduser()
     return ins
 
 
@@ -162,12 +197,38 @@ def step_settings(step: Step, tiny: bool) -> dict:
     from model.train.config import get_preset
 
     s = dict(step.settings)
-    if tiny:
+    if tiny and step.stage != RECIPE_STAGE:
         names = {f.name for f in fields(get_preset(step.stage, step.preset).config_class())}
         s.update({k: v for k, v in TINY_SETTINGS.items() if k in names})
         if step.preset == "sh-head":
             s["batch"] = TINY_SH_BATCH
     return s
+
+
+RECIPE_STAGE = "recipe"
+"""The stage of a step the recipe carries out itself (no ``python -m model.train`` stage): ``warm-start``."""
+WARM_PARTS = ("backbone", "local_feature", "visibility_head", "sun_position_head", "sky_code_head", "sun_code_head",
+              "local_code_head", "sun_irradiance_head")
+"""The estimator networks a ``warm-start`` step may copy (by the names of ``python -m model info``)."""
+
+
+def warm_start(m, source, parts: list[str], label: str) -> dict:
+    """Copy the estimator networks ``parts`` of the checkpoint ``source`` (a :class:`model.facade.LightingModel`)
+    into ``m``; both must build them alike (the same estimator config). Returns the step's record."""
+    bad = sorted(set(parts) - set(WARM_PARTS))
+    if bad:
+        raise SystemExit(f"warm-start: {bad} are not estimator networks that can be warm-started "
+                         f"({', '.join(WARM_PARTS)})")
+    if source.cfg.estimator != m.cfg.estimator:
+        raise SystemExit(f"warm-start: {label} has another estimator ({source.preset!r}) than the run's "
+                         f"({m.preset!r}); its networks cannot be copied")
+    sds = source.state_dicts()
+    missing = [n for n in parts if n not in sds]
+    if missing:
+        raise SystemExit(f"warm-start: {label} has no weights for {missing}")
+    m.load_state_dicts({n: sds[n] for n in parts}, source=label)
+    return {"from": label, "from_version": source.meta.get("version"), "parts": list(parts), "done": True,
+            "source_stages": sorted(source.meta.get("stages", {}))}
 
 
 def step_argv(step: Step, run: Path, ins: dict[str, Path], settings: dict) -> list[str]:
@@ -182,8 +243,14 @@ def step_argv(step: Step, run: Path, ins: dict[str, Path], settings: dict) -> li
     elif step.reads == "photos":
         argv += ["--data", str(ins["photos"])]
     if step.validated:
-        for v in ins.get("val", []):
-            argv += ["--val", str(v)]
+        if step.val == "samples":
+            for v in ins.get("val", []):
+                argv += ["--val", str(v)]
+        else:
+            key = f"val_{step.val}"
+            if not ins.get(key):
+                raise SystemExit(f"recipe step {step.name}: give --val-{step.val} DIR (its validation set)")
+            argv += ["--val", str(ins[key])]
     for k, v in settings.items():
         argv += ["--set", f"{k}={json.dumps(v)}"]
     return argv
@@ -201,22 +268,31 @@ def _start(run: Path, recipe: Recipe, args, names: list[str]) -> dict:
         rec = LightingModel.load(path).meta.get("recipe")
         if not rec or rec.get("name") != recipe.name:
             raise SystemExit(f"{path} is not a run of recipe {recipe.name!r}: use another --run")
-        if args.from_shipped and rec.get("from_shipped") != args.from_shipped:
+        if args.from_shipped and (rec.get("from_shipped") != args.from_shipped
+                                  or rec.get("from_weights", "the shipped weights") != _from_label(args)):
             raise SystemExit(f"{run} was started {'from the shipped weights at ' + rec['from_shipped'] if rec.get('from_shipped') else 'from scratch'}; "
                              "--from-shipped applies to a new run only")
         return rec
     rec = {"name": recipe.name, "model": recipe.model, "tiny": bool(args.tiny), "from_shipped": args.from_shipped,
-           "order": names, "steps": {}, "started_at": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}
+           "from_weights": _from_label(args), "order": names, "steps": {},
+           "started_at": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}
+    if args.from_weights and not args.from_shipped:
+        raise SystemExit("--from-weights FILE goes with --from-shipped STEP (the step the run starts at)")
     if args.from_shipped:
         if args.from_shipped not in names:
             raise SystemExit(f"--from-shipped {args.from_shipped}: not a step of {recipe.name} ({', '.join(names)})")
-        m = LightingModel.load(None)
+        src = Path(args.from_weights).expanduser() if args.from_weights else None
+        if src is not None and not src.is_file():
+            raise SystemExit(f"--from-weights {src}: no such weights file")
+        m = LightingModel.load(src)
+        label = _from_label(args)
         if not same_architecture(m.cfg, get_config(recipe.model)):
-            raise SystemExit(f"the shipped weights are not a {recipe.model!r} model: --from-shipped cannot be used")
+            raise SystemExit(f"{label} is not a {recipe.model!r} model ({m.preset!r}): it cannot start "
+                             f"recipe {recipe.name}")
         m.meta.setdefault("stages", {})
-        m.meta["started_from"] = "the shipped weights"
+        m.meta["started_from"] = label
         for n in names[:names.index(args.from_shipped)]:
-            rec["steps"][n] = {"status": "from shipped"}
+            rec["steps"][n] = {"status": "from shipped", "from": label}
     else:
         m = LightingModel.build(recipe.model, seed=args.seed)
         m.meta = {"name": recipe.name, "preset": recipe.model, "backbone": m.cfg.estimator.backbone, "stages": {},
@@ -225,6 +301,14 @@ def _start(run: Path, recipe: Recipe, args, names: list[str]) -> dict:
     run.mkdir(parents=True, exist_ok=True)
     m.save(path)
     return rec
+
+
+def _from_label(args) -> str | None:
+    """What a run started at a step starts from: the ``--from-weights`` file, else "the shipped weights"."""
+    if not getattr(args, "from_shipped", None):
+        return None
+    w = getattr(args, "from_weights", None)
+    return str(Path(w).expanduser().resolve()) if w else "the shipped weights"
 
 
 def _free_port() -> int:
@@ -296,8 +380,13 @@ def cmd_recipe(args) -> int:
         timing["render_s"] = round(time.perf_counter() - t0, 1)
         args.data, args.domes = [str(tiny["train"]), str(tiny["photos"])], str(tiny["domes"])
         args.val = [str(tiny["photos"])]
+        args.val_domes, args.val_probes = str(tiny["domes"]), str(tiny["train"])
     ins = _inputs(args)
     names = [s.name for s in recipe.steps]
+    for step in recipe.steps:
+        if step.validated and step.val != "samples" and f"val_{step.val}" not in ins:
+            raise SystemExit(f"recipe {recipe.name}: step {step.name} chooses on a validation set: give "
+                             f"--val-{step.val} DIR")
     rec = _start(run, recipe, args, names)
     rec["data"] = {k: str(v) for k, v in ins.items()}
     m = LightingModel.load(run / "model.pt")  # held in memory from step to step
@@ -307,10 +396,19 @@ def cmd_recipe(args) -> int:
             print(f"recipe {recipe.name}: {step.name} {st['status']}, skipped", flush=True)
             continue
         settings = step_settings(step, rec.get("tiny", False))
-        argv = step_argv(step, run, ins, settings)
-        print(f"recipe {recipe.name}: {step.name}: python -m model.train {' '.join(argv)}", flush=True)
         t0, c0 = time.perf_counter(), time.process_time()
-        _, m = run_stage(build_parser().parse_args(argv), run, m)
+        if step.stage == RECIPE_STAGE:  # warm-start: networks copied from --warm-from
+            src = Path(args.warm_from).expanduser() if args.warm_from else None
+            if src is not None and not src.is_file():
+                raise SystemExit(f"--warm-from {src}: no such weights file")
+            label = str(src.resolve()) if src is not None else "the shipped weights"
+            print(f"recipe {recipe.name}: {step.name}: {', '.join(settings['parts'])} from {label}", flush=True)
+            m.meta.setdefault("stages", {})[step.name] = warm_start(m, LightingModel.load(src), settings["parts"],
+                                                                    label)
+        else:
+            argv = step_argv(step, run, ins, settings)
+            print(f"recipe {recipe.name}: {step.name}: python -m model.train {' '.join(argv)}", flush=True)
+            _, m = run_stage(build_parser().parse_args(argv), run, m)
         rec["steps"][step.name] = {"stage": step.stage, "preset": step.preset, "reads": step.reads,
                                    "settings": settings, "status": "done",
                                    "wall_s": round(time.perf_counter() - t0, 1),
@@ -363,11 +461,20 @@ def add_parser(sub) -> None:
     p.add_argument("--domes", help="directory of dome shards")
     p.add_argument("--val", action="append",
                    help="validation samples for the steps that keep their best validated weights; repeatable")
+    p.add_argument("--val-domes", dest="val_domes",
+                   help="validation dome shards of the steps that choose on domes (stage1 --preset plateau)")
+    p.add_argument("--val-probes", dest="val_probes",
+                   help="validation full samples of the steps that choose on probes (stage2 --preset plateau)")
+    p.add_argument("--warm-from", dest="warm_from", metavar="FILE",
+                   help="the checkpoint a warm-start step copies its networks from (default: the shipped weights)")
     p.add_argument("--run", help="run name or path (default: recipe-NAME, recipe-NAME-tiny with --tiny)")
     p.add_argument("--out", help="export the result here (NAME.pt, its card NAME.json and NAME-sh.pt)")
     p.add_argument("--fp16", help="networks stored as float16 by the export (see export --help)")
     p.add_argument("--from-shipped", dest="from_shipped", metavar="STEP",
-                   help="a new run starts from the shipped weights and runs STEP and the steps after it")
+                   help="a new run starts from the shipped weights (or --from-weights) and runs STEP and the steps "
+                        "after it")
+    p.add_argument("--from-weights", dest="from_weights", metavar="FILE",
+                   help="with --from-shipped: start from this checkpoint (the recipe's model) instead")
     p.add_argument("--tiny", action="store_true",
                    help="tiny generated data, a few iterations per step, export, evaluation, one HTTP request")
     p.add_argument("--seed", type=int, default=0, help="seed of the built model's random weights")

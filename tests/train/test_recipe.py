@@ -49,6 +49,10 @@ def test_every_preset_has_a_config_and_the_recipe_steps_exist():
         names = [s.name for s in recipe.steps]
         assert len(set(names)) == len(names)
         for step in recipe.steps:
+            if step.stage == R.RECIPE_STAGE:  # carried out by the recipe itself
+                assert step.preset == "warm-start" and set(step.settings["parts"]) <= set(R.WARM_PARTS)
+                assert R.step_settings(step, tiny=True) == step.settings
+                continue
             cfg = stage_config(step.stage, step.preset, **R.step_settings(step, tiny=False))
             assert all(getattr(cfg, k) == v for k, v in step.settings.items())
             tiny = stage_config(step.stage, step.preset, **R.step_settings(step, tiny=True))
@@ -200,31 +204,101 @@ def test_trunk_sun_step_reads_both_photo_sets_and_the_validation_sets(tmp_path):
     assert names.index("trunk-sun") < names.index("sh-head")  # the add-on reads the features trunk-sun changes
 
 
+def test_v2_recipe_validates_both_autoencoders_and_warm_starts_only_what_the_issue_allows(tmp_path):
+    r = R.RECIPES["urbanlight-small-v2"]
+    steps = {s.name: s for s in r.steps}
+    names = [s.name for s in r.steps]
+    assert r.model == "small-v2" and steps["stage1"].preset == "plateau" and steps["stage2"].preset == "plateau"
+    assert names.index("stage2") < names.index("warm") < names.index("global-heads") < names.index("stage3")
+    assert set(steps["warm"].settings["parts"]) == {"backbone", "local_feature", "visibility_head",
+                                                    "sun_position_head"}  # no code head: they are refitted
+    ins = {"samples": tmp_path / "s", "photos": tmp_path / "p", "domes": tmp_path / "d", "val": [tmp_path / "v"],
+           "val_domes": tmp_path / "vd", "val_probes": tmp_path / "vp"}
+    val = lambda a: [a[i + 1] for i, x in enumerate(a) if x == "--val"]  # noqa: E731
+    assert val(R.step_argv(steps["stage1"], tmp_path / "r", ins, {})) == [str(tmp_path / "vd")]
+    assert val(R.step_argv(steps["stage2"], tmp_path / "r", ins, {})) == [str(tmp_path / "vp")]
+    assert val(R.step_argv(steps["trunk-sun"], tmp_path / "r", ins, {})) == [str(tmp_path / "v")]
+    with pytest.raises(SystemExit, match="--val-domes"):
+        R.step_argv(steps["stage1"], tmp_path / "r", {k: v for k, v in ins.items() if k != "val_domes"}, {})
+
+
+def test_v2_recipe_needs_its_validation_sets(tmp_path):
+    full = make_fake_dataset(tmp_path / "full", scenes=1, lightings=1, probes=4)
+    (tmp_path / "domes").mkdir()
+    with pytest.raises(SystemExit, match="--val-domes"):
+        train_main(["recipe", "urbanlight-small-v2", "--run", str(tmp_path / "r"), "--data", str(full), "--domes",
+                    str(tmp_path / "domes"), "--val-probes", str(full)])
+    assert not (tmp_path / "r" / "model.pt").exists()  # refused before anything was built
+
+
+def test_warm_start_copies_the_named_estimator_networks_only():
+    m, src = LightingModel.build("small-v2", seed=0), LightingModel.build("urbanlight-small", seed=1)
+    before = {k: v.clone() for k, v in m.state_dicts()["sky_code_head"].items()}
+    rec = R.warm_start(m, src, ["backbone", "visibility_head"], "src")
+    got, want = m.state_dicts(), src.state_dicts()
+    for part in ("backbone", "visibility_head"):
+        assert all(torch.equal(got[part][k], want[part][k]) for k in want[part])
+    assert all(torch.equal(got["sky_code_head"][k], before[k]) for k in before)  # not named: kept
+    assert rec["parts"] == ["backbone", "visibility_head"] and rec["from"] == "src" and rec["done"]
+    with pytest.raises(SystemExit, match="not estimator networks"):
+        R.warm_start(m, src, ["sky_decoder"], "src")
+    with pytest.raises(SystemExit, match="another estimator"):
+        R.warm_start(m, LightingModel.build("tiny", seed=0), ["backbone"], "tiny")
+
+
+def test_v2_recipe_from_weights_runs_the_warm_start_itself(tmp_path, monkeypatch):
+    """A v2 run started at sun-energy from a stage-1 checkpoint: the earlier step is recorded as taken from that
+    file, the stage steps run in order, and the warm-start step copies the shipped weights' networks."""
+    full = make_fake_dataset(tmp_path / "full", scenes=1, lightings=1, probes=4)
+    (tmp_path / "domes").mkdir()
+    s1 = LightingModel.build("small-v2", seed=3)
+    s1.meta = {"stages": {"stage1": {"done": True}}}
+    s1.save(tmp_path / "s1.pt")
+    ran = _stub_steps(monkeypatch)
+    argv = ["recipe", "urbanlight-small-v2", "--run", str(tmp_path / "r"), "--data", str(full), "--domes",
+            str(tmp_path / "domes"), "--val-domes", str(tmp_path / "domes"), "--val-probes", str(full),
+            "--from-shipped", "sun-energy", "--from-weights", str(tmp_path / "s1.pt")]
+    assert train_main(argv) == 0
+    names = [s.name for s in R.RECIPES["urbanlight-small-v2"].steps]
+    assert ran == [n for n in names if n not in ("stage1", "warm")]
+    m = LightingModel.load(tmp_path / "r" / "model.pt")
+    rec = m.meta["recipe"]
+    assert rec["steps"]["stage1"]["status"] == "from shipped" and rec["from_weights"] == str((tmp_path / "s1.pt").resolve())
+    assert rec["steps"]["warm"]["status"] == "done" and m.meta["stages"]["warm"]["from"] == "the shipped weights"
+    shipped = LightingModel.load(None).state_dicts()["visibility_head"]
+    assert all(torch.equal(m.state_dicts()["visibility_head"][k], v.float()) for k, v in shipped.items())
+    assert all(torch.equal(m.state_dicts()["sky_decoder"][k], v) for k, v in s1.state_dicts()["sky_decoder"].items())
+    with pytest.raises(SystemExit, match="new run only"):  # the same run, another source
+        train_main(argv[:-1] + [str(tmp_path / "other.pt")])
+
+
 @pytest.mark.slow
-def test_recipe_tiny_end_to_end(tmp_path, monkeypatch):
+@pytest.mark.parametrize("name", list(R.RECIPES))
+def test_recipe_tiny_end_to_end(tmp_path, monkeypatch, name):
     """recipe --tiny: renders its data, runs every step of the recipe, exports (the recipe and each step's wall time
     in the checkpoint's meta and card), evaluates and answers one HTTP request to a service on the result."""
     pytest.importorskip("mitsuba")
     monkeypatch.setenv("URBANLIGHT_HOME", str(tmp_path / "home"))
     run = tmp_path / "run"
-    assert train_main(["recipe", "urbanlight-small", "--tiny", "--run", str(run), "--threads", "2"]) == 0
+    recipe = R.RECIPES[name]
+    assert train_main(["recipe", name, "--tiny", "--run", str(run), "--threads", "2"]) == 0
     res = json.loads((run / "recipe_result.json").read_text())
-    names = [s.name for s in R.RECIPES["urbanlight-small"].steps]
+    names = [s.name for s in recipe.steps]
     assert list(res["steps"]) == names and all(res["steps"][n] > 0 for n in names)
     assert res["http"]["status"] == 200 and {"global", "pixels"} <= set(res["http"]["keys"])
     ev = json.loads((run / "export" / "eval.json").read_text())
-    assert ev["data"]["n_samples"] == 1 and ev["model"]["preset"] == "urbanlight-small" and ev["metrics"]["model"]
-    out = run / "export" / "urbanlight-small.pt"
+    assert ev["data"]["n_samples"] == 1 and ev["model"]["preset"] == recipe.model and ev["metrics"]["model"]
+    out = run / "export" / f"{name}.pt"
     m = LightingModel.load(out)
     rec = m.meta["recipe"]
-    assert rec["name"] == "urbanlight-small" and rec["tiny"] and rec["order"] == names
+    assert rec["name"] == name and rec["tiny"] and rec["order"] == names
     assert all(rec["steps"][n]["status"] == "done" and rec["steps"][n]["wall_s"] > 0 for n in names)
     assert rec["steps"]["stage3"]["settings"]["steps"] == 2 and rec["steps"]["stage2"]["settings"]["batch"] == 2
     assert set(names) <= set(m.meta["stages"]) and m.meta["random_weights"] is False
     card = json.loads(out.with_suffix(".json").read_text())
-    assert card["recipe"]["steps"]["visibility"]["wall_s"] == rec["steps"]["visibility"]["wall_s"]
-    assert (run / "export" / "urbanlight-small-sh.pt").is_file()
-    built = LightingModel.build("urbanlight-small")
+    assert card["recipe"]["steps"][names[-2]]["wall_s"] == rec["steps"][names[-2]]["wall_s"]
+    assert (run / "export" / f"{name}-sh.pt").is_file()
+    built = LightingModel.build(recipe.model)
     assert m.cfg.estimator == built.cfg.estimator and m.cfg.global_ae == built.cfg.global_ae
     trained = {k: v for k, v in m.state_dict().items() if k.startswith("estimator.sun_code_head")}
     assert any(not torch.equal(v, built.state_dict()[k]) for k, v in trained.items())
