@@ -81,6 +81,10 @@ class Stage1SunDecoderConfig(_Common):
     w_energy: float = 1.0
     """|ln((E_pred + eps) / (E_true + eps))| per channel, E measured as the evaluation does."""
     energy_eps: float = 1e-2
+    energy_measure: str = "window"
+    """Which energy of the decoded sun the term compares with the true dome's measured one: "window" (the 9x9 window's
+    excess over its ring on the dome composed with D_sun's patch) or "splat" (the energy the service's sun splat
+    carries, :func:`model.lighting.sun.sun_rgb_irradiance`: the patch's excess over D_sky's whole dome)."""
     w_sun: float = 10.0
     w_hdr: float = 10.0
     w_sun_out: float = 1.0

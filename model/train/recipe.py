@@ -97,7 +97,7 @@ RECIPES: dict[str, Recipe] = {
                 "codes, then the trunk's sun and the SH add-on",
         steps=(
             Step("stage1", "stage1", "plateau", "domes", validated=True, val="domes"),
-            Step("sun-energy", "stage1", "sun-energy", "domes+samples", {"steps": 1200}),
+            Step("sun-energy", "stage1", "sun-energy", "domes+samples", {"steps": 1200, "energy_measure": "splat"}),
             Step("stage2", "stage2", "plateau", "samples", validated=True, val="probes"),
             Step("warm", "recipe", "warm-start", "weights",
                  {"parts": ["backbone", "local_feature", "visibility_head", "sun_position_head"]}),

@@ -17,7 +17,7 @@ from model.eval.metrics import sun_energy as measured_energy
 from model.facade import LightingModel
 from model.lighting.panorama import PANO_W, roll_azimuth
 from model.lighting.sun import (N_CELLS, NO_SUN, cell_directions, cos_mask, mean_sun_direction, sun_class,
-                               sun_mask, sun_patch_target, sun_radiance)
+                               sun_mask, sun_patch_target, sun_radiance, sun_rgb_irradiance)
 from model.lighting.tonemap import clip_local, inverse_tonemap, tonemap
 from model.data.augment import TRAIN_JPEG_QUALITY, camera_shift, maybe_distort, rotate_dir_z
 from model.train.config import Stage1Config, Stage2Config, Stage3Config, Stage3GlobalConfig
@@ -111,8 +111,17 @@ class Stage1SunDecoder(nn.Module):
             z_sun = fz["sun_encoder"](T)
             P_sky = inverse_tonemap(fz["sky_decoder"](z_sky, sun_dir, sunny).float())
         u = self.sun_decoder(z_sun, M)
-        H_hat = P_sky * (1 - M) + sun_radiance(u, sun_dir, self.sun_norm)
-        energy, E_pred, E_true = measured_energy_loss(H_hat, H, sun_dir, sunny, c.energy_eps)
+        P_sun = sun_radiance(u, sun_dir, self.sun_norm)
+        H_hat = P_sky * (1 - M) + P_sun
+        if c.energy_measure == "splat":  # the energy the service's splat carries: the patch's excess over D_sky
+            E_pred = sun_rgb_irradiance(P_sun, P_sky, M).double()
+            E_true = measured_energy(H, sun_dir, sunny).double()
+            d = (torch.log(E_pred + c.energy_eps) - torch.log(E_true + c.energy_eps)).abs().mean(-1).float()
+            energy = torch.where(sunny.bool(), d, 0.0).sum() / sunny.float().sum().clamp_min(1.0)
+        elif c.energy_measure == "window":
+            energy, E_pred, E_true = measured_energy_loss(H_hat, H, sun_dir, sunny, c.energy_eps)
+        else:
+            raise ValueError(f"energy_measure: 'window' or 'splat', not {c.energy_measure!r}")
         losses = {
             "energy": c.w_energy * energy,
             "sun": c.w_sun * masked_l1(u, tonemap(sun_patch_target(H, sun_dir, self.sun_norm)), M),

@@ -84,6 +84,36 @@ class TestStage1SunDecoder:
         out_none = float(mod(H, d, torch.zeros(4, dtype=torch.bool))["energy"])
         assert out_sunny > 0 and out_none == 0.0
 
+    def test_splat_measure_is_the_services_energy_and_it_falls(self):
+        """``energy_measure="splat"``: the term compares the energy the service's splat carries (the patch's excess
+        over D_sky's whole dome) with the true dome's measured energy, and D_sun alone learns it down."""
+        torch.manual_seed(0)
+        m = LightingModel.build("tiny", seed=0, global_ae={"decoder": "sphere"}).eval()  # D_sky takes the sun
+        for p in m.parameters():
+            p.requires_grad_(False)
+        cfg = stage_config("stage1", "sun-energy", batch=8, lr=2e-3, w_sun=0.0, w_hdr=0.0, w_sun_out=0.0,
+                           energy_measure="splat")
+        mod = S.Stage1SunDecoder(m, cfg)
+        mod.sun_decoder.requires_grad_(True)
+        H, d, s = _domes(8)
+        with torch.no_grad():  # the term by hand: the facade's splat energy against the measured truth
+            z_sky, z_sun = m.sky_encoder(tonemap(H.clamp_max(m.cfg.global_ae.sky_clip))), m.sun_encoder(tonemap(H))
+            Ms = S.sun_mask(d, present=s)
+            P_sky = S.inverse_tonemap(m.sky_decoder(z_sky, d, s).float())
+            E = S.sun_rgb_irradiance(S.sun_radiance(m.sun_decoder(z_sun, Ms), d, m.cfg.global_ae.sun_solid_angle_norm), P_sky, Ms).double()
+            want = (torch.log(E + 1e-2) - torch.log(M.sun_energy(H, d, s).double() + 1e-2)).abs().mean()
+            assert float(mod(H, d, s)["energy"]) == pytest.approx(float(want), rel=1e-4)
+        opt = torch.optim.Adam(mod.sun_decoder.parameters(), lr=cfg.lr)
+        first = float(mod(H, d, s)["energy"].detach())
+        for _ in range(25):
+            loss = mod(H, d, s)
+            opt.zero_grad()
+            loss["total"].backward()
+            opt.step()
+        assert float(mod(H, d, s)["energy"]) < 0.7 * first
+        with pytest.raises(ValueError, match="energy_measure"):
+            S.Stage1SunDecoder(m, stage_config("stage1", "sun-energy", energy_measure="patch"))(H, d, s)
+
     def test_batch_mix(self, fake, tmp_path):
         packed = pack(fake, cache=tmp_path / "c", progress=False)
         shards = tmp_path / "shards"
