@@ -67,6 +67,8 @@ class Recipe:
     """Model preset the recipe builds."""
     steps: tuple[Step, ...]
     summary: str
+    fp16: tuple[str, ...] = ()
+    """Networks the export stores as float16 unless ``--fp16`` says otherwise (the 25 MB file limit)."""
 
 
 RECIPES: dict[str, Recipe] = {
@@ -88,7 +90,7 @@ RECIPES: dict[str, Recipe] = {
             Step("trunk-sun", "finetune", "trunk-sun", "photos+samples", {"steps": 1500, "eval_every": 100},
                  validated=True),
             Step("sh-head", "finetune", "sh-head", "samples", {"steps": 4000}),
-        )),
+        ), fp16=("visibility_head", "sky_code_head", "sun_code_head", "sun_irradiance_head")),
     "urbanlight-small-v2": Recipe(
         name="urbanlight-small-v2", model="small-v2",
         summary="the small-v2 model (sphere decoders): both autoencoders trained until they reconstruct (plateau "
@@ -109,7 +111,7 @@ RECIPES: dict[str, Recipe] = {
             Step("trunk-sun", "finetune", "trunk-sun", "photos+samples", {"steps": 1500, "eval_every": 100},
                  validated=True),
             Step("sh-head", "finetune", "sh-head", "samples", {"steps": 4000}),
-        )),
+        ), fp16=("visibility_head", "sky_code_head", "sun_code_head", "sun_irradiance_head", "sun_position_head")),
 }
 """Named recipes."""
 
@@ -421,7 +423,8 @@ def cmd_recipe(args) -> int:
               "steps_cpu_s": {n: rec["steps"][n].get("cpu_s") for n in names}}
     if out is not None:
         t0 = time.perf_counter()
-        cmd_export(argparse.Namespace(out=str(out), fp16=args.fp16, metrics=None, notes=None, extra=None), run)
+        fp16 = args.fp16 if args.fp16 is not None else ",".join(recipe.fp16)
+        cmd_export(argparse.Namespace(out=str(out), fp16=fp16, metrics=None, notes=None, extra=None), run)
         timing["export_s"] = round(time.perf_counter() - t0, 1)
         result["weights"] = str(out)
     if args.tiny:
@@ -469,7 +472,8 @@ def add_parser(sub) -> None:
                    help="the checkpoint a warm-start step copies its networks from (default: the shipped weights)")
     p.add_argument("--run", help="run name or path (default: recipe-NAME, recipe-NAME-tiny with --tiny)")
     p.add_argument("--out", help="export the result here (NAME.pt, its card NAME.json and NAME-sh.pt)")
-    p.add_argument("--fp16", help="networks stored as float16 by the export (see export --help)")
+    p.add_argument("--fp16", help="networks stored as float16 by the export (see export --help; default: the "
+                                  "recipe's list, '' for none)")
     p.add_argument("--from-shipped", dest="from_shipped", metavar="STEP",
                    help="a new run starts from the shipped weights (or --from-weights) and runs STEP and the steps "
                         "after it")

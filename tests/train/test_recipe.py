@@ -302,3 +302,14 @@ def test_recipe_tiny_end_to_end(tmp_path, monkeypatch, name):
     assert m.cfg.estimator == built.cfg.estimator and m.cfg.global_ae == built.cfg.global_ae
     trained = {k: v for k, v in m.state_dict().items() if k.startswith("estimator.sun_code_head")}
     assert any(not torch.equal(v, built.state_dict()[k]) for k, v in trained.items())
+
+
+@pytest.mark.parametrize("name", list(R.RECIPES))
+def test_recipe_export_fits_the_file_limit(tmp_path, name):
+    """A checkpoint of the recipe's model saved with the recipe's float16 list is at most 25 MB (SPEC §6's limit)."""
+    r = R.RECIPES[name]
+    m = LightingModel.build(r.model, seed=0)
+    m.save(tmp_path / "m.pt", fp16_parts=r.fp16)
+    assert (tmp_path / "m.pt").stat().st_size <= 25_000_000
+    m.save(tmp_path / "full.pt")
+    assert (tmp_path / "full.pt").stat().st_size > (tmp_path / "m.pt").stat().st_size or not r.fp16
