@@ -30,8 +30,9 @@ encoded (``E_local`` on ``T`` of the panorama with its local content clipped to 
 decoded with the true global codes and sun: ``M_sil = D_sil(z_local)``, ``P_app = R_app(z_local, z_sky, z_sun,
 M_cos)``, composed with the decoded dome, its sun weighted by the probe's sun visibility
 (:func:`model.lighting.compose.compose_local_sun`). Figures: ``log_mae`` (outside the 3×3 sun window, as the main
-evaluation), ``silhouette_iou`` (``M_sil > 0.5`` against ``local_{i}_mask.png``), ``fixed_pattern`` (as above), each
-beside ``mean_panorama``, the mean linear panorama of the evaluated probes.
+evaluation), ``silhouette_iou`` (``M_sil > 0.5`` against ``local_{i}_mask.png``), ``fixed_pattern``, ``border_rows``
+and ``seam`` (as above; both edges of a local panorama are poles), each beside ``mean_panorama``, the mean linear
+panorama of the evaluated probes.
 """
 
 from __future__ import annotations
@@ -226,12 +227,17 @@ def global_figures(H_hat: Tensor, H: Tensor, sun_dir: Tensor, sunny: Tensor) -> 
     else:
         f.update(sun_colour_deg=None, sun_log_ratio=None, sun_drawn=None, rainbow=None, rainbow_truth=None)
     f["fixed_pattern"] = _fixed_pattern(res)
+    f.update(_borders(T_hat, T))
+    return f
+
+
+def _borders(T_hat: Tensor, T: Tensor) -> dict:
+    """``border_rows`` and ``seam`` of tone-mapped predictions ``T_hat`` against the truth ``T`` (module docstring)."""
     top = ((T_hat[..., 0, :] - T_hat[..., 1, :]).mean() - (T[..., 0, :] - T[..., 1, :]).mean()).abs()
     bottom = ((T_hat[..., -1, :] - T_hat[..., -2, :]).mean() - (T[..., -1, :] - T[..., -2, :]).mean()).abs()
-    f["border_rows"] = float(torch.maximum(top, bottom))
     jump = (T_hat[..., 1:] - T_hat[..., :-1]).abs().mean()
-    f["seam"] = float(((T_hat[..., 0] - T_hat[..., -1]).abs().mean() - jump).abs())
-    return f
+    return {"border_rows": float(torch.maximum(top, bottom)),
+            "seam": float(((T_hat[..., 0] - T_hat[..., -1]).abs().mean() - jump).abs())}
 
 
 def by_condition(H_hat: Tensor, H: Tensor, sun_dir: Tensor, sunny: Tensor, condition: Tensor) -> dict:
@@ -397,12 +403,14 @@ def local_reconstruct(model, probes: dict, sky_clip: float | None = None, local_
 
 
 def _local_scores(P_hat: Tensor, probes: dict) -> dict:
-    """``log_mae`` (outside the 3×3 sun window), ``fixed_pattern`` and ``n`` of panoramas ``P_hat`` of the probes."""
+    """``log_mae`` (outside the 3×3 sun window), ``fixed_pattern``, ``border_rows``, ``seam`` and ``n`` of panoramas
+    ``P_hat`` of the probes."""
     L = probes["local"]
     j = probes["sample"]
     ex = M.sun_window_mask(probes["sun_dir"][j], probes["sunny"][j], 64)
     mae, _ = M.log_pano_errors(P_hat, L, ex)
-    return {"log_mae": float(mae.mean()), "fixed_pattern": _fixed_pattern(tonemap(P_hat) - tonemap(L)),
+    T_hat, T = tonemap(P_hat), tonemap(L)
+    return {"log_mae": float(mae.mean()), "fixed_pattern": _fixed_pattern(T_hat - T), **_borders(T_hat, T),
             "n": int(len(L))}
 
 

@@ -132,7 +132,7 @@ def test_cli_local_figures(tmp_path, weights):
     assert rc == 0
     loc = json.loads(out.read_text())["autoencoders"]["local"]
     assert loc["model"]["n"] == 8 and 0 <= loc["model"]["silhouette_iou"] <= 1
-    for key in ("log_mae", "fixed_pattern"):
+    for key in ("log_mae", "fixed_pattern", "border_rows", "seam"):
         assert math.isfinite(loc["model"][key]) and math.isfinite(loc["mean_panorama"][key])
     assert loc["model"]["log_mae"] != loc["mean_panorama"]["log_mae"]
 
@@ -158,3 +158,18 @@ def test_service_composition_is_the_facades_dome():
     assert torch.equal(svc[1], patch[1])  # no sun: both are D_sky's dome
     with pytest.raises(ValueError, match="compose"):
         reconstruct(m, H, sd, sunny, compose="splat")
+
+
+def test_local_scores_see_a_seam_in_a_local_panorama():
+    """The local figures' ``seam``: a 64-row panorama continuous across azimuth scores ~0, one with a jump at the
+    wrap scores the jump."""
+    from model.eval.autoencoders import _local_scores
+
+    n = 3
+    x = torch.linspace(0, 1, 128).view(1, 1, 1, 128)
+    truth = inverse_tonemap((1 + 0.3 * torch.sin(2 * math.pi * x)).expand(n, 3, 64, 128).contiguous())
+    ramp = inverse_tonemap((1 + 0.5 * x).expand(n, 3, 64, 128).contiguous())
+    probes = {"local": truth, "sample": torch.zeros(n, dtype=torch.long), "sun_dir": torch.tensor([[0.0, 0.6, 0.8]]),
+              "sunny": torch.tensor([False])}
+    assert _local_scores(truth, probes)["seam"] < 0.01 and _local_scores(truth, probes)["border_rows"] == 0
+    assert _local_scores(ramp, probes)["seam"] > 0.4
