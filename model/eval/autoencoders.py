@@ -276,13 +276,16 @@ def evaluate_autoencoders(model, data: Path, baseline_domes: Path | None = None,
 
 
 def write_dome_sheet(path: Path, H: Tensor, H_hat: Tensor, rows: int = 12) -> None:
-    """A PNG contact sheet: truth | reconstruction, one dome per row (display tone map of both)."""
+    """A PNG contact sheet: truth | reconstruction, one dome (or local panorama) per row, rows spread evenly over
+    the set (display tone map of both)."""
     from PIL import Image
 
     from model.lighting.tonemap import display_tonemap
 
     n = min(rows, len(H))
-    pairs = [torch.cat([display_tonemap(H[i]), torch.ones(3, 32, 4), display_tonemap(H_hat[i])], -1) for i in range(n)]
+    idx = np.linspace(0, len(H) - 1, n).round().astype(int).tolist() if n else []
+    h = H.shape[-2]
+    pairs = [torch.cat([display_tonemap(H[i]), torch.ones(3, h, 4), display_tonemap(H_hat[i])], -1) for i in idx]
     img = torch.cat([torch.cat([p, torch.ones(3, 4, p.shape[-1])], -2) for p in pairs], -2)
     a = (img.clamp(0, 1) * 255).round().byte().permute(1, 2, 0).numpy()
     Image.fromarray(a).resize((a.shape[1] * 2, a.shape[0] * 2), Image.NEAREST).save(path)
@@ -419,9 +422,14 @@ def local_figures(model, probes: dict, sky_clip: float | None = None, local_clip
     """The model's ``autoencoders.local`` figures on preloaded ``probes`` (:func:`load_local_probes`): ``log_mae``,
     ``fixed_pattern``, ``n`` and ``silhouette_iou`` (mean over probes of the IoU of ``M_sil > 0.5`` with the mask)
     of :func:`local_reconstruct`'s panoramas."""
+    return _local_eval(model, probes, sky_clip, local_clip, batch)[0]
+
+
+def _local_eval(model, probes: dict, sky_clip, local_clip, batch) -> tuple[dict, Tensor]:
+    """:func:`local_figures` and the reconstructed panoramas they score."""
     P_hat, M_sil = local_reconstruct(model, probes, sky_clip, local_clip, batch)
     return {**_local_scores(P_hat, probes),
-            "silhouette_iou": float(M.mask_iou(M_sil[:, 0], probes["mask"][:, 0]).mean())}
+            "silhouette_iou": float(M.mask_iou(M_sil[:, 0], probes["mask"][:, 0]).mean())}, P_hat
 
 
 def mean_panorama_figures(probes: dict) -> dict:
@@ -437,9 +445,9 @@ def evaluate_local(model, data: Path, limit: int | None = None, sky_clip: float 
     :func:`mean_panorama_figures`."""
     probes = load_local_probes(data, limit)
     local_clip = local_clip or model.cfg.local_ae.local_clip
-    model_f = local_figures(model, probes, sky_clip, local_clip, batch)
+    model_f, P_hat = _local_eval(model, probes, sky_clip, local_clip, batch)
     base = mean_panorama_figures(probes)
     model_f["log_mae_ratio_to_mean_panorama"] = model_f["log_mae"] / max(base["log_mae"], 1e-12)
     return {"model": model_f, "mean_panorama": base, "data": str(data), "n_samples": probes["n_dirs"],
             "local_clip": local_clip, "composition": "compose_local_sun with the decoded dome at the true sun, "
-            "the sun weighted by pixel_sun_visible"}
+            "the sun weighted by pixel_sun_visible", "_pred": P_hat, "_truth": probes["local"]}

@@ -542,6 +542,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--local-data", type=Path, default=None,
                    help="with --autoencoders: a sample dataset (SPEC §3) whose probes score the local autoencoder "
                         "(autoencoders.local)")
+    p.add_argument("--local-sheet", type=Path, default=None,
+                   help="with --autoencoders --local-data: a PNG of 12 probes, truth | reconstruction")
     p.add_argument("--baseline-domes", type=Path, default=None,
                    help="with --autoencoders: training domes for the mean-lighting and PCA baselines "
                         "(default $URBANLIGHT_HOME/data/domes if it exists, else the evaluated domes)")
@@ -552,6 +554,9 @@ def autoencoders_main(args, argv) -> int:
     """``--autoencoders``: JSON ``{"autoencoders": {"global": ...}}`` (see :mod:`model.eval.autoencoders`)."""
     from model.eval import autoencoders as A
 
+    if args.local_sheet and args.local_data is None:
+        print("error: --local-sheet draws the local panoramas of --local-data: give --local-data", file=sys.stderr)
+        return 2
     data = Path(args.data or data_dir("domes_val"))
     model = resolve_model(args.weights, args.device)
     base = args.baseline_domes
@@ -564,17 +569,22 @@ def autoencoders_main(args, argv) -> int:
         print(f"error: {e}", file=sys.stderr)
         return 2
     pred, domes = res.pop("_pred"), res.pop("_domes")
+    local_pred = None
     if args.local_data is not None:
         try:
             res["local"] = A.evaluate_local(model, args.local_data, limit=args.limit)
         except FileNotFoundError as e:
             print(f"error: {e}", file=sys.stderr)
             return 2
+        local_pred = (res["local"].pop("_truth"), res["local"].pop("_pred"))
     res = {"format": EVAL_FORMAT, "format_version": EVAL_FORMAT_VERSION, "model": model.identity,
            "autoencoders": res, "command": ["python", "-m", "model.eval", *(sys.argv[1:] if argv is None else argv)]}
     if args.contact_sheet:
         A.write_dome_sheet(args.contact_sheet, domes["dome"], pred, rows=args.sheet_rows)
         res["contact_sheet"] = str(args.contact_sheet)
+    if args.local_sheet:
+        A.write_dome_sheet(args.local_sheet, *local_pred, rows=12)
+        res["local_sheet"] = str(args.local_sheet)
     out = args.out or home() / "eval" / f"{model.identity['name']}_{data.name}_autoencoders.json"
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(_jsonable(res), indent=2, allow_nan=False) + "\n")

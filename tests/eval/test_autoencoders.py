@@ -119,6 +119,9 @@ def test_cli_writes_per_condition_figures(tmp_path, weights, capsys):
 def test_cli_missing_data_is_a_clear_error(tmp_path, capsys):
     assert main(["--autoencoders", "--data", str(tmp_path / "none"), "--weights", "random:tiny"]) == 2
     assert "no dome shards" in capsys.readouterr().err
+    assert main(["--autoencoders", "--data", str(tmp_path / "none"), "--weights", "random:tiny", "--local-sheet",
+                 str(tmp_path / "x.png")]) == 2
+    assert "--local-data" in capsys.readouterr().err
 
 
 @pytest.mark.parametrize("weights", ["random:small-v2", "random:tiny"])
@@ -126,10 +129,14 @@ def test_cli_local_figures(tmp_path, weights):
     from tests.train.fake_data import make_fake_dataset
 
     data, samples = _write(tmp_path / "val", 10, 0), make_fake_dataset(tmp_path / "samples", scenes=2, lightings=1)
-    out = tmp_path / "ae.json"
+    out, sheet = tmp_path / "ae.json", tmp_path / "local.png"
     rc = main(["--autoencoders", "--data", str(data), "--local-data", str(samples), "--weights", weights,
-               "--out", str(out), "--no-progress"])
+               "--out", str(out), "--local-sheet", str(sheet), "--no-progress"])
     assert rc == 0
+    from PIL import Image
+
+    w, h = Image.open(sheet).size
+    assert (w, h) == (2 * (2 * 128 + 4), 2 * 8 * (64 + 4))  # 8 probes (< 12), truth | reconstruction, drawn 2x
     loc = json.loads(out.read_text())["autoencoders"]["local"]
     assert loc["model"]["n"] == 8 and 0 <= loc["model"]["silhouette_iou"] <= 1
     for key in ("log_mae", "fixed_pattern", "border_rows", "seam"):
