@@ -91,8 +91,8 @@ class TestStage1SunDecoder:
         m = LightingModel.build("tiny", seed=0, global_ae={"decoder": "sphere"}).eval()  # D_sky takes the sun
         for p in m.parameters():
             p.requires_grad_(False)
-        cfg = stage_config("stage1", "sun-energy", batch=8, lr=2e-3, w_sun=0.0, w_hdr=0.0, w_sun_out=0.0,
-                           energy_measure="splat")
+        cfg = stage_config("stage1", "sun-energy", batch=8, lr=2e-3, energy_measure="splat")  # the patch terms
+        # keep the patch above the sky, where the splat's excess (clamped at 0) has a gradient
         mod = S.Stage1SunDecoder(m, cfg)
         mod.sun_decoder.requires_grad_(True)
         H, d, s = _domes(8)
