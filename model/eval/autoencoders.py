@@ -419,9 +419,9 @@ def _local_scores(P_hat: Tensor, probes: dict) -> dict:
 
 def local_figures(model, probes: dict, sky_clip: float | None = None, local_clip: float | None = None,
                   batch: int = 64) -> dict:
-    """The model's ``autoencoders.local`` figures on preloaded ``probes`` (:func:`load_local_probes`): ``log_mae``,
-    ``fixed_pattern``, ``n`` and ``silhouette_iou`` (mean over probes of the IoU of ``M_sil > 0.5`` with the mask)
-    of :func:`local_reconstruct`'s panoramas."""
+    """The model's ``autoencoders.local`` figures on preloaded ``probes`` (:func:`load_local_probes`): those of
+    :func:`_local_scores` and ``silhouette_iou`` (mean over probes of the IoU of ``M_sil > 0.5`` with the mask) of
+    :func:`local_reconstruct`'s panoramas."""
     return _local_eval(model, probes, sky_clip, local_clip, batch)[0]
 
 

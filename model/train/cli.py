@@ -140,14 +140,6 @@ def _one_data(args, what: str) -> Path:
 # ----------------------------------------------------------------------------------------------------- stage 1
 
 
-def _adopt_best(m: LightingModel, run: Path) -> None:
-    """After a plateau trainer: ``m`` takes the networks and meta of the run's ``model.pt`` (its best validation
-    evaluation), not those of its last step, so that a caller holding ``m`` (the recipe) saves the best."""
-    best = LightingModel.load(run / "model.pt")
-    m.load_state_dicts(best.state_dicts(), source=str(run / "model.pt"), strict_parts=True)
-    m.meta = best.meta
-
-
 def _stage1(args, m: LightingModel, run: Path, preset: Preset, cfg, record: str) -> None:
     if preset.name == "plateau":
         from model.train.stage1_domes import train_stage1
@@ -159,7 +151,6 @@ def _stage1(args, m: LightingModel, run: Path, preset: Preset, cfg, record: str)
                 raise SystemExit(f"{d}: no such directory of dome shards")
         train_stage1(m, run, Path(args.domes).expanduser(), Path(args.val).expanduser(), cfg, record=record,
                      seed=args.seed or 0, progress=not args.no_progress)
-        _adopt_best(m, run)
         return
     if not args.domes and not args.data:
         raise SystemExit("stage1 reads sky domes: give --domes DIR (python -m model.synth domes) and/or --data DIR "
@@ -237,7 +228,6 @@ def _stage2(args, m: LightingModel, run: Path, preset: Preset, cfg, record: str)
             raise SystemExit(f"--val {val}: no such directory")
         train_stage2(m, run, _one_data(args, "stage2 --preset plateau"), val, cfg, record=record,
                      seed=args.seed or 0, progress=not args.no_progress)
-        _adopt_best(m, run)
         return
     data = pack(_one_data(args, "stage2"))
     groups = data.pair_groups()

@@ -118,7 +118,8 @@ def plot_curve(rows: list[dict], png: Path, title: str, train_key: str, train_la
 def train_stage1(m: LightingModel, run: Path, domes_dir: Path, val_dir: Path, cfg: Stage1PlateauConfig,
                  record: str = "stage1", seed: int = 0, progress: bool = True) -> dict:
     """Train (or resume) stage 1 of the run's model ``m`` in ``run`` until the stop rule or the cap; the run's
-    ``model.pt`` keeps the best validation networks with the record ``meta.stages[record]``, which is returned."""
+    ``model.pt`` keeps the best validation networks with the record ``meta.stages[record]``, which is returned; ``m``
+    holds those networks and that meta on return."""
     run = Path(run)
     run.mkdir(parents=True, exist_ok=True)
     state_path, log_path, model_path = run / f"{STAGE}.state.pt", run / f"{STAGE}.jsonl", run / "model.pt"
@@ -250,6 +251,8 @@ def train_stage1(m: LightingModel, run: Path, domes_dir: Path, val_dir: Path, cf
                cpu_s_total=round(cpu_s, 1), val_history=history, domes=len(domes), precision=precision,
                precision_probe=probe)
     m2.save(model_path)
+    m.load_state_dicts(m2.state_dicts(), source=str(model_path), strict_parts=True)  # the caller holds the best
+    m.meta = m2.meta
     print(f"{STAGE}: stopped at step {step} ({reason}); best validation log MAE {best:.4f} -> {model_path}", flush=True)
     return rec
 

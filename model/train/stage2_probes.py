@@ -108,7 +108,8 @@ def load_validation(val_dir: Path, n: int) -> dict:
 def train_stage2(m: LightingModel, run: Path, data_dir: Path, val_dir: Path, cfg: Stage2PlateauConfig,
                  record: str = "stage2", seed: int = 0, progress: bool = True) -> dict:
     """Train (or resume) stage 2 of the run's model ``m`` in ``run`` until the stop rule or the cap; the run's
-    ``model.pt`` keeps the best validation networks with the record ``meta.stages[record]``, which is returned."""
+    ``model.pt`` keeps the best validation networks with the record ``meta.stages[record]``, which is returned; ``m``
+    holds those networks and that meta on return."""
     run = Path(run)
     run.mkdir(parents=True, exist_ok=True)
     state_path, log_path, model_path = run / f"{STAGE}.state.pt", run / f"{STAGE}.jsonl", run / "model.pt"
@@ -262,5 +263,7 @@ def train_stage2(m: LightingModel, run: Path, data_dir: Path, val_dir: Path, cfg
                cpu_s_total=round(cpu_s, 1), eval_cpu_s_total=round(eval_cpu_s, 1), val_history=history,
                data_latest=_data_seeds(data), repacks=repacks, precision=precision, precision_probe=probe)
     m2.save(model_path)
+    m.load_state_dicts(m2.state_dicts(), source=str(model_path), strict_parts=True)  # the caller holds the best
+    m.meta = m2.meta
     print(f"{STAGE}: stopped at step {step} ({reason}); best validation log MAE {best:.4f} -> {model_path}", flush=True)
     return rec

@@ -24,7 +24,7 @@ from model.train.config import Stage1Config, Stage2Config, Stage3Config, Stage3G
 from model.data.samples import PackedDataset
 from model.train.losses import code_l2, log_energy_loss, masked_l1, masked_l2, sun_energy, sun_position_ce
 
-__all__ = ["Stage1", "Stage1SunDecoder", "measured_energy_loss", "sun_energy_batch", "Stage2", "Stage3", "Stage3Global", "Stage3Vis", "stage3g_batch", "stage3v_batch", "Stage3Irradiance", "stage3i_batch", "init_irradiance_head", "sun_irradiance_targets", "soft_sun_targets", "expected_direction_loss", "extract_global_codes", "extract_local_codes"]
+__all__ = ["Stage1", "Stage1SunDecoder", "measured_energy_loss", "energy_log_ratio_loss", "sun_energy_batch", "Stage2", "Stage3", "Stage3Global", "Stage3Vis", "stage3g_batch", "stage3v_batch", "Stage3Irradiance", "stage3i_batch", "init_irradiance_head", "sun_irradiance_targets", "soft_sun_targets", "expected_direction_loss", "extract_global_codes", "extract_local_codes"]
 
 
 class Stage1(nn.Module):
@@ -79,9 +79,14 @@ def measured_energy_loss(H_hat: Tensor, H: Tensor, sun_dir: Tensor, sunny: Tenso
     model reports, as the evaluation measures it). Returns (loss, E_pred (B, 3) float64, E_true)."""
     E_pred = measured_energy(H_hat, sun_dir if pred_dir is None else pred_dir, sunny).double()
     E_true = measured_energy(H, sun_dir, sunny).double()
+    return energy_log_ratio_loss(E_pred, E_true, sunny, eps), E_pred, E_true
+
+
+def energy_log_ratio_loss(E_pred: Tensor, E_true: Tensor, sunny: Tensor, eps: float) -> Tensor:
+    """Mean over sunny items of |ln((E_pred + eps) / (E_true + eps))| per channel (E (B, 3)); sunless items count
+    nothing (their log 0 - log 0)."""
     d = (torch.log(E_pred + eps) - torch.log(E_true + eps)).abs().mean(-1).float()
-    w = sunny.float()
-    return torch.where(sunny.bool(), d, 0.0).sum() / w.sum().clamp_min(1.0), E_pred, E_true  # (sunless: log 0 - log 0)
+    return torch.where(sunny.bool(), d, 0.0).sum() / sunny.float().sum().clamp_min(1.0)
 
 
 class Stage1SunDecoder(nn.Module):
@@ -116,8 +121,7 @@ class Stage1SunDecoder(nn.Module):
         if c.energy_measure == "splat":  # the energy the service's splat carries: the patch's excess over D_sky
             E_pred = sun_rgb_irradiance(P_sun, P_sky, M).double()
             E_true = measured_energy(H, sun_dir, sunny).double()
-            d = (torch.log(E_pred + c.energy_eps) - torch.log(E_true + c.energy_eps)).abs().mean(-1).float()
-            energy = torch.where(sunny.bool(), d, 0.0).sum() / sunny.float().sum().clamp_min(1.0)
+            energy = energy_log_ratio_loss(E_pred, E_true, sunny, c.energy_eps)
         elif c.energy_measure == "window":
             energy, E_pred, E_true = measured_energy_loss(H_hat, H, sun_dir, sunny, c.energy_eps)
         else:

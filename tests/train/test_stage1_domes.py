@@ -77,6 +77,12 @@ def test_tiny_run_resumes_and_keeps_the_best(tmp_path):
     assert steps == [1, 2, 3, 4, 5, 6]
     rec = LightingModel.load(run / "model.pt").meta["stages"]["stage1"]
     assert rec["steps_total"] == 6 and len(rec["val_history"]) == 3
+    from model.train.cli import build_parser, run_stage
+
+    _, held = run_stage(build_parser().parse_args([*common, "--set", "steps=8"]), run)  # as the recipe calls it
+    best = LightingModel.load(run / "model.pt")
+    assert held.meta["stages"]["stage1"]["steps_total"] == 8 == best.meta["stages"]["stage1"]["steps_total"]
+    assert all(torch.equal(held.state_dict()[k], v) for k, v in best.state_dict().items())  # the best, not the last
     with pytest.raises(SystemExit, match="unknown setting"):
         train_main([*common, "--set", "stepz=1"])
 
