@@ -395,7 +395,8 @@ def cmd_recipe(args) -> int:
     for step in recipe.steps:
         st = rec["steps"].get(step.name, {})
         if st.get("status") in ("done", "from shipped"):
-            print(f"recipe {recipe.name}: {step.name} {st['status']}, skipped", flush=True)
+            origin = f" ({st['from']})" if st.get("from") not in (None, "the shipped weights") else ""
+            print(f"recipe {recipe.name}: {step.name} {st['status']}{origin}, skipped", flush=True)
             continue
         settings = step_settings(step, rec.get("tiny", False))
         t0, c0 = time.perf_counter(), time.process_time()

@@ -246,7 +246,7 @@ def test_warm_start_copies_the_named_estimator_networks_only():
         R.warm_start(m, LightingModel.build("tiny", seed=0), ["backbone"], "tiny")
 
 
-def test_v2_recipe_from_weights_runs_the_warm_start_itself(tmp_path, monkeypatch):
+def test_v2_recipe_from_weights_runs_the_warm_start_itself(tmp_path, monkeypatch, capsys):
     """A v2 run started at sun-energy from a stage-1 checkpoint: the earlier step is recorded as taken from that
     file, the stage steps run in order, and the warm-start step copies the shipped weights' networks."""
     full = make_fake_dataset(tmp_path / "full", scenes=1, lightings=1, probes=4)
@@ -259,6 +259,7 @@ def test_v2_recipe_from_weights_runs_the_warm_start_itself(tmp_path, monkeypatch
             str(tmp_path / "domes"), "--val-domes", str(tmp_path / "domes"), "--val-probes", str(full),
             "--from-shipped", "sun-energy", "--from-weights", str(tmp_path / "s1.pt")]
     assert train_main(argv) == 0
+    assert f"stage1 from shipped ({(tmp_path / 's1.pt').resolve()}), skipped" in capsys.readouterr().out
     names = [s.name for s in R.RECIPES["urbanlight-small-v2"].steps]
     assert ran == [n for n in names if n not in ("stage1", "warm")]
     m = LightingModel.load(tmp_path / "r" / "model.pt")
