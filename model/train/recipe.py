@@ -395,7 +395,7 @@ def cmd_recipe(args) -> int:
     for step in recipe.steps:
         st = rec["steps"].get(step.name, {})
         if st.get("status") in ("done", "from shipped"):
-            origin = f" ({st['from']})" if st.get("from") not in (None, "the shipped weights") else ""
+            origin = f" ({st['from']})" if "from" in st else ""
             print(f"recipe {recipe.name}: {step.name} {st['status']}{origin}, skipped", flush=True)
             continue
         settings = step_settings(step, rec.get("tiny", False))
