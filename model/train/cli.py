@@ -9,6 +9,7 @@
     python -m model.train recipe urbanlight-small --tiny                 (the same on tiny generated data)
     python -m model.train export --run R --out model/weights/urbanlight-small.pt
     python -m model.train calibrate --weights W --data DIR --out W2
+    python -m model.train progress save|restore --run R     (a run's progress kept in git: model/weights/progress)
 
 A run (``$URBANLIGHT_HOME/runs/R``, or a path) holds one ``model.pt`` (a SPEC §6 checkpoint): a new run builds the
 model preset ``--model`` (its architecture is fixed from then on) or starts from ``--from WEIGHTS``. Each stage
@@ -559,17 +560,18 @@ def _add_stage_args(p: argparse.ArgumentParser, stage: str) -> None:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from model.train import recipe
+    from model.train import progress as progress_cli, recipe
 
     ap = argparse.ArgumentParser(prog="python -m model.train", description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = ap.add_subparsers(dest="cmd", required=True, metavar="{" + ",".join([*STAGES, "recipe", "export",
-                                                                                 "calibrate"]) + "}")
+                                                                                 "calibrate", "progress"]) + "}")
     for stage in STAGES:
         p = sub.add_parser(stage, help=_STAGE_HELP[stage], description=_STAGE_HELP[stage],
                            epilog=_presets_text(stage), formatter_class=argparse.RawDescriptionHelpFormatter)
         _add_stage_args(p, stage)
     recipe.add_parser(sub)
+    progress_cli.add_parser(sub)
     p = sub.add_parser("export", help="write a run's model as a shipped checkpoint and its JSON card")
     p.add_argument("--run", "--name", dest="run", required=True, help="run name under $URBANLIGHT_HOME/runs, or a path")
     p.add_argument("--out", required=True)
@@ -611,6 +613,10 @@ def main(argv: list[str] | None = None) -> int:
         from model.train.recipe import cmd_recipe
 
         return cmd_recipe(args)
+    if args.cmd == "progress":
+        from model.train.progress import cmd_progress
+
+        return cmd_progress(args)
     run = run_path(args.run)
     if args.cmd == "export":
         cmd_export(args, run)

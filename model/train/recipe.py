@@ -11,7 +11,8 @@ A recipe builds its model preset (random weights and the ImageNet-pretrained tru
 then on) in one run directory (default ``$URBANLIGHT_HOME/runs/recipe-NAME``) and runs its steps there, each a
 stage preset of ``python -m model.train`` with the recipe's settings. The run's ``meta.recipe`` records every step
 (stage, preset, settings, data, status, wall time); a rerun skips the steps it finished and resumes the one it was
-in. ``--from-shipped STEP`` starts a new run from the shipped weights instead (or from ``--from-weights FILE``; the
+in; a run without ``model.pt`` that ``model/weights/progress`` holds (``python -m model.train progress save``) is
+restored from there first (``--fresh`` starts anew). ``--from-shipped STEP`` starts a new run from the shipped weights instead (or from ``--from-weights FILE``; the
 architecture must be the recipe's model) and runs STEP and the steps after it; the earlier steps are recorded as
 taken from those weights. A ``warm-start`` step (stage ``recipe``) copies the estimator networks it names from
 ``--warm-from FILE`` (default: the shipped weights), whose estimator must be built alike; the step records what it
@@ -266,6 +267,14 @@ def _start(run: Path, recipe: Recipe, args, names: list[str]) -> dict:
     from model.train.cli import same_architecture
 
     path = run / "model.pt"
+    if not path.exists() and not args.tiny and not args.from_shipped and not getattr(args, "fresh", False):
+        from model.train.progress import MANIFEST, progress_dir, restore_progress
+
+        saved = progress_dir(run)
+        if (saved / MANIFEST).is_file() and json.loads((saved / MANIFEST).read_text()).get("recipe") == recipe.name:
+            man = restore_progress(saved, run)
+            print(f"recipe {recipe.name}: {run} restored from {saved} (saved {man['saved_at']} on "
+                  f"{man['machine']}; --fresh starts anew)", flush=True)
     if path.exists():
         rec = LightingModel.load(path).meta.get("recipe")
         if not rec or rec.get("name") != recipe.name:
@@ -298,7 +307,7 @@ def _start(run: Path, recipe: Recipe, args, names: list[str]) -> dict:
     else:
         m = LightingModel.build(recipe.model, seed=args.seed)
         m.meta = {"name": recipe.name, "preset": recipe.model, "backbone": m.cfg.estimator.backbone, "stages": {},
-                  "random_weights": True}
+                  "random_weights": True, "seed": args.seed}
     m.meta["recipe"] = rec
     run.mkdir(parents=True, exist_ok=True)
     m.save(path)
@@ -483,4 +492,7 @@ def add_parser(sub) -> None:
     p.add_argument("--tiny", action="store_true",
                    help="tiny generated data, a few iterations per step, export, evaluation, one HTTP request")
     p.add_argument("--seed", type=int, default=0, help="seed of the built model's random weights")
+    p.add_argument("--fresh", action="store_true",
+                   help="a run without model.pt starts anew even where model/weights/progress holds it "
+                        "(python -m model.train progress)")
     p.add_argument("--threads", type=int, help="torch threads (default: all cores)")

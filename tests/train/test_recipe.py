@@ -23,9 +23,9 @@ def _commands() -> list[str]:
     return list(sub.choices)
 
 
-def test_help_lists_at_most_five_stages_and_recipe_export_calibrate(capsys):
+def test_help_lists_at_most_five_stages_and_recipe_export_calibrate_progress(capsys):
     cmds = _commands()
-    assert set(cmds) - set(STAGES) == {"recipe", "export", "calibrate"} and len(STAGES) <= 5
+    assert set(cmds) - set(STAGES) == {"recipe", "export", "calibrate", "progress"} and len(STAGES) <= 5
     with pytest.raises(SystemExit):
         train_main(["--help"])
     out = capsys.readouterr().out

@@ -1,0 +1,117 @@
+"""``python -m model.train progress``: a run's progress saved small enough for git and restored on a new machine,
+and the recipe restoring a saved run by itself."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+import torch
+
+from model import LightingModel
+from model.train import progress as P
+from model.train import recipe as R
+from model.train.cli import main as train_main
+from tests.train.fake_data import make_fake_dataset
+
+
+def _run(tmp_path, name="r", seed=0):
+    """A run of the tiny preset in which one network was trained and a stage is in progress."""
+    run = tmp_path / "runs" / name
+    run.mkdir(parents=True)
+    m = LightingModel.build("tiny", seed=seed)
+    m.meta = {"seed": seed, "stages": {"stage1": {"steps": 7, "best_val_log_mae": 0.5}},
+              "recipe": {"name": "urbanlight-small", "steps": {"stage1": {"status": "done"}},
+                         "finished_at": "2000-01-01T00:00:00Z"}}
+    with torch.no_grad():
+        for p in m.sky_decoder.parameters():
+            p.add_(0.25)
+    m.save(run / "model.pt")
+    torch.save({"step": 3, "opt": {"x": torch.ones(3)}}, run / "stage2p.state.pt")
+    (run / "stage2p.jsonl").write_text(json.dumps({"step": 3, "val": 0.2}) + "\n")
+    return run, m
+
+
+def test_save_keeps_only_the_trained_networks_and_restore_brings_the_run_back(tmp_path):
+    run, m = _run(tmp_path)
+    out = tmp_path / "progress" / run.name
+    man = P.save_progress(run, out)
+    assert man["networks"] == ["sky_decoder"]  # every other network equals a fresh build of the same seed
+    assert set(man["files"]) == {"networks.pt", "stage2p.state.pt", "stage2p.jsonl"}
+    assert (out / "networks.pt").stat().st_size < (run / "model.pt").stat().st_size / 10
+    new = tmp_path / "runs" / "new"
+    P.restore_progress(out, new)
+    back = LightingModel.load(new / "model.pt")
+    for name, sd in m.state_dicts().items():
+        for k, v in sd.items():
+            assert torch.equal(back.state_dicts()[name][k], v), (name, k)
+    assert back.meta["stages"]["stage1"]["steps"] == 7 and back.meta["recipe"]["name"] == "urbanlight-small"
+    assert torch.load(new / "stage2p.state.pt", weights_only=True)["step"] == 3
+    assert (new / "stage2p.jsonl").read_text() == (run / "stage2p.jsonl").read_text()
+
+
+def test_another_seed_is_rebuilt_from_its_own_seed(tmp_path):
+    run, m = _run(tmp_path, seed=3)
+    out = tmp_path / "p"
+    assert P.save_progress(run, out)["networks"] == ["sky_decoder"]
+    P.restore_progress(out, tmp_path / "back")
+    back = LightingModel.load(tmp_path / "back" / "model.pt")
+    assert torch.equal(back.sun_decoder.state_dict()[next(iter(m.sun_decoder.state_dict()))],
+                       m.sun_decoder.state_dict()[next(iter(m.sun_decoder.state_dict()))])
+
+
+def test_states_of_finished_steps_are_left_out(tmp_path):
+    run, _ = _run(tmp_path)
+    import os
+    import time
+
+    old = run / "stage1p.state.pt"
+    torch.save({"step": 9}, old)
+    t = time.mktime((1999, 1, 1, 0, 0, 0, 0, 0, 0))
+    os.utime(old, (t, t))  # written before the recipe's last finished step
+    assert "stage1p.state.pt" not in P.save_progress(run, tmp_path / "p")["files"]
+
+
+def test_save_refuses_files_over_the_limit_and_restore_refuses_changed_files(tmp_path, monkeypatch):
+    run, _ = _run(tmp_path)
+    monkeypatch.setattr(P, "MAX_FILE_MB", 0.0001)
+    with pytest.raises(SystemExit, match="over the"):
+        P.save_progress(run, tmp_path / "p")
+    assert not (tmp_path / "p").exists()
+    monkeypatch.setattr(P, "MAX_FILE_MB", 25.0)
+    P.save_progress(run, tmp_path / "p")
+    (tmp_path / "p" / "stage2p.jsonl").write_text("changed\n")
+    with pytest.raises(SystemExit, match="differs"):
+        P.restore_progress(tmp_path / "p", tmp_path / "new")
+    with pytest.raises(SystemExit, match="already has"):
+        P.restore_progress(tmp_path / "p", run)
+
+
+def test_recipe_restores_a_saved_run_and_fresh_starts_anew(tmp_path, monkeypatch, capsys):
+    steps = R.RECIPES["urbanlight-small"].steps
+    monkeypatch.setitem(R.RECIPES, "urbanlight-small", R.Recipe("urbanlight-small", "tiny", steps, "test"))
+    import model.train.cli as cli
+
+    ran: list[str] = []
+
+    def run_stage(args, run, m=None):
+        ran.append(args.record)
+        return args.record, m
+
+    monkeypatch.setattr(cli, "run_stage", run_stage)
+    run, _ = _run(tmp_path, name="recipe-x")
+    saved_root = tmp_path / "progress"
+    P.save_progress(run, saved_root / "recipe-x")
+    monkeypatch.setattr(P, "PROGRESS_DIR", saved_root)
+    full = make_fake_dataset(tmp_path / "full", scenes=1, lightings=1, probes=4)
+    (tmp_path / "domes").mkdir()
+    new = tmp_path / "machine2" / "recipe-x"  # same run name, a machine without the run
+    argv = ["recipe", "urbanlight-small", "--run", str(new), "--data", str(full), "--domes", str(tmp_path / "domes")]
+    assert train_main(argv) == 0
+    assert "restored from" in capsys.readouterr().out
+    assert "stage1" not in ran and ran[0] == "sun-energy"  # the saved run's finished step was not run again
+    assert (new / "stage2p.state.pt").is_file()
+    ran.clear()
+    other = tmp_path / "machine3" / "recipe-x"
+    assert train_main(argv[:3] + [str(other)] + argv[4:] + ["--fresh"]) == 0
+    assert ran[0] == "stage1" and not (other / "stage2p.state.pt").exists()
