@@ -6,7 +6,9 @@
 # 2. The renderer (scripts/render_queue.sh, ONLY=${ONLY:-full}, 1 thread, niced) in the background.
 # 3. The recipe urbanlight-small-v2 (1 thread) once the first full sample exists. On a machine without the run it
 #    restores model/weights/progress/recipe-urbanlight-small-v2 first (python -m model.train progress save).
-# Set NO_RENDER=1 to leave the renderer out, RUN to name another run, EXTRA for more recipe flags (e.g. --val DIR).
+#    The photo-only samples (train_photo_v4) and the validation samples (val_ood, val_v4) are passed where rendered
+#    (the steps after stage 2 read them: render them with ONLY=photo / the whole queue before those steps).
+# Set NO_RENDER=1 to leave the renderer out, RUN to name another run, EXTRA for more recipe flags.
 set -uo pipefail
 cd "$(dirname "$0")/.."
 PY=${PYTHON:-.venv/bin/python}
@@ -22,5 +24,9 @@ fi
   || exit 1
 "$PY" -m model.synth domes --out "$D/domes" --seeds 0:52000 --per-shard 1000 --threads 1 || exit 1
 until ls "$D"/train_full_v4/*/meta.json >/dev/null 2>&1; do sleep 30; done  # the recipe reads one full sample
+has() { ls "$1"/*/meta.json >/dev/null 2>&1; }
+more=()  # the photo-only samples and the validation samples of the later steps, where rendered
+if has "$D/train_photo_v4"; then more+=(--data "$D/train_photo_v4"); fi
+for v in val_ood val_v4; do if has "$D/$v"; then more+=(--val "$D/$v"); fi; done
 exec "$PY" -m model.train recipe urbanlight-small-v2 --run "$RUN" --data "$D/train_full_v4" --domes "$D/domes" \
-  --val-domes "$D/domes_val" --val-probes "$D/val_v4" --threads 1 ${EXTRA:-}
+  --val-domes "$D/domes_val" --val-probes "$D/val_v4" --threads 1 "${more[@]}" ${EXTRA:-}
