@@ -98,29 +98,33 @@ MEASURED: dict[str, dict] = {
         "speed": "python -m model.bench --no-accuracy, other processes 1.8 % of the CPU: bf16 autocast runs the "
                  "renderer 2.0x (shipped) / 2.7x (paper width) and the visibility map 1.6-1.8x faster than fp32; "
                  "best/paper 1 image + 4 px 679 ms vs the fp32 reference's 1,712 ms; fast's global estimate 34 ms",
-        "drift": "not measured on AMX; bf16 kernels of the AMD EPYC Zen 4 (avx512_bf16, below: fast 1.09 % / 2.54 %, "
-                 "balanced 0.33 % / 1.36 %, best 0.23 % / 0.14 % on sun E_ang / local RMSE, 40 held-out photos) and "
-                 "of the Intel Xeon model 207 (AVX-512-BF16, v4 weights, README: fast 1.29 % / 2.89 %, balanced "
-                 "0.46 % / 0.35 %, best 1.76 % / 0.12 %); the larger of the two per mode is kept",
+        "drift": "not measured on AMX; that of the bf16 kernels of the AVX-512-BF16 CPUs below (bf16 rounds the same "
+                 "operands): the largest per mode is kept, the AMD EPYC Zen 5's with the v12 weights on 150 held-out "
+                 "v2 photos (local RMSE fast 4.38 %, balanced 9.15 %, best 3.19 %)",
         "bf16_speedup": {"fast": None, "balanced": 2.0, "best": 2.0},
-        "drift_max": {"fast": 0.0289, "balanced": 0.0136, "best": 0.0176},
-        "modes": {"fast": "fp32", "balanced": "bf16", "best": "bf16"},
-        "why": "balanced and best: faster (bf16_speedup is the renderer's, ~90 % of their cost) and drift <= 2 %; "
-               "fast: local-RMSE drift 2.5-2.9 % over the limit (its SH path's speed-up was not measured there)",
+        "drift_max": {"fast": 0.0766, "balanced": 0.0915, "best": 0.0319},
+        "modes": {"fast": "fp32", "balanced": "fp32", "best": "fp32"},
+        "why": "bf16 is faster (2.0x on the renderer, ~90 % of balanced and best) but its drift is over the 2 % limit "
+               "in every mode (the local RMSE: the sun's HDR peaks in the panoramas); URBANLIGHT_PRECISION=bf16 "
+               "opts in",
     },
     "amd_avx512_bf16": {
-        "machine": "AMD EPYC (Zen 4, family 25 model 17, AVX-512 + avx512_bf16, no AMX), 2 cores",
-        "speed": "python -m model.bench --no-paper --both-precisions --threads 1 --repeats 7 --cases global,px4, "
-                 "shipped weights, twice on a shared machine (other processes 89 % / 83 % of the CPU; interleaved): "
-                 "bf16 / fp32 speed-up global 1.11x / 1.33x (fast), 1.11x / 1.36x (balanced), 1.07x / 1.84x (best); "
-                 "1 image + 4 px 1.18x / 1.47x, 1.60x / 1.41x, 1.28x / 1.35x (docs/benchmarks.md)",
-        "drift": "second run with --data (40 held-out photos, seeds 1000000-1000019 x 2 lightings): sun E_ang / local "
-                 "RMSE fast 1.09 % / 2.54 %, balanced 0.33 % / 1.36 %, best 0.23 % / 0.14 %",
-        "bf16_speedup": {"fast": 1.11, "balanced": 1.11, "best": 1.07},
-        "drift_max": {"fast": 0.0254, "balanced": 0.0136, "best": 0.0023},
-        "modes": {"fast": "fp32", "balanced": "bf16", "best": "bf16"},
-        "why": "balanced and best: bf16 faster in every timed case of both runs and drift <= 2 %; fast: faster too, "
-               "but its local-RMSE drift 2.54 % is over the limit",
+        "machine": "AMD EPYC (Zen 4, family 25 model 17; Zen 5, family 26 model 2), AVX-512 + avx512_bf16, no AMX, "
+                   "2 cores",
+        "speed": "python -m model.bench --no-paper --both-precisions --threads 1 --cases global,px4, shipped weights, "
+                 "on shared machines (interleaved): Zen 4 (v11, other processes 83-89 % of the CPU) bf16 / fp32 "
+                 "speed-up 1.07-1.84x; Zen 5 (v12, three runs, other processes 56-69 %) global 0.94-1.99x (fast), "
+                 "1.19-1.67x (balanced), 1.18-1.72x (best), 1 image + 4 px 1.21-1.59x, 1.28-1.71x, 1.36-1.54x "
+                 "(docs/benchmarks.md)",
+        "drift": "relative change of sun E_ang mean / local RMSE, fp32 -> bf16: Zen 4, v11 weights, 40 held-out v1 "
+                 "photos: fast 1.09 % / 2.54 %, balanced 0.33 % / 1.36 %, best 0.23 % / 0.14 %; Zen 5, v12 weights, "
+                 "40 held-out v2 photos: 7.66 % / 0.20 %, 5.65 % / 2.51 %, 2.69 % / 0.72 %; 150 held-out v2 photos: "
+                 "1.84 % / 4.38 %, 1.62 % / 9.15 %, 0.29 % / 3.19 % (on the 150: local log MAE and diffuse relighting <= 0.94 %)",
+        "bf16_speedup": {"fast": 0.94, "balanced": 1.11, "best": 1.07},
+        "drift_max": {"fast": 0.0766, "balanced": 0.0915, "best": 0.0319},
+        "modes": {"fast": "fp32", "balanced": "fp32", "best": "fp32"},
+        "why": "bf16 is faster in balanced and best, but with the shipped weights on held-out v2 its drift is over the "
+               "2 % limit in every mode (the local RMSE: the sun's HDR peaks); URBANLIGHT_PRECISION=bf16 opts in",
     },
     "intel_avx512_bf16": {
         "machine": "Intel Xeon (model 207), 2 cores, AVX-512 + AVX512-BF16, no AMX (README, v4 weights)",

@@ -312,15 +312,20 @@ def test_cuda_and_unknown_classes_are_fp32(monkeypatch):
 # ---------------------------------------------------------------- the service says what ran
 
 @pytest.mark.precision("auto")
-@pytest.mark.parametrize("cls", ["amx", "avx2"])
+@pytest.mark.parametrize("cls", ["amx", "avx2", "bf16-balanced"])
 def test_service_reports_the_precision_that_ran(monkeypatch, tmp_path, cls):
-    """GET /v1/model (before and after a mode loads) and each estimate name the precision the mode ran in."""
+    """GET /v1/model (before and after a mode loads) and each estimate name the precision the mode ran in
+    ("bf16-balanced": a class whose entry picks bf16 for balanced only, so both precisions are reported)."""
     from fastapi.testclient import TestClient
 
     from service.main import create_app
     from service.settings import Settings
     from tests.service.conftest import png_bytes
 
+    if cls == "bf16-balanced":
+        entry = {**MEASURED["amx"], "modes": {"fast": "fp32", "balanced": "bf16", "best": "fp32"}}
+        monkeypatch.setitem(MEASURED, "amx", entry)
+        cls = "amx"
     monkeypatch.setenv(runtime.CPU_CLASS_ENV, cls)
     path = tmp_path / "tiny.pt"
     LightingModel.build("tiny", seed=0).save(path, {"name": "urbanlight-tiny-test"})

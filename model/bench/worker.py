@@ -324,7 +324,7 @@ def savings(v: Variant, repeats: int, with_compile: bool = False, skip_bf16: str
     rend = lambda: m.appearance_renderer(z1, zs, zu, Mc)  # noqa: E731
     vis = lambda: fv.full(F_global)  # noqa: E731
     bf16_rows = (("bf16 autocast on this CPU (renderer, 4 pixels)", rend,
-                  "choose_precision uses bf16 only where it is faster (AMX, CUDA)"),
+                  "auto uses bf16 only where model.runtime.MEASURED chose it (faster, drift <= 2 %)"),
                  ("bf16 autocast on this CPU (visibility map)", vis, ""))
     for name, fn, note in bf16_rows:
         if skip_bf16:
