@@ -99,7 +99,7 @@ RECIPES: dict[str, Recipe] = {
                 "--warm-from (the shipped weights), the code heads and stage 3's local branch fitted to the new "
                 "codes, then the trunk's sun and the SH add-on",
         steps=(
-            Step("stage1", "stage1", "plateau", "domes", validated=True, val="domes"),
+            Step("stage1", "stage1", "plateau", "domes", {"eval_every": 600}, validated=True, val="domes"),
             Step("sun-energy", "stage1", "sun-energy", "domes+samples", {"steps": 1200, "energy_measure": "splat"}),
             Step("stage2", "stage2", "plateau", "samples", validated=True, val="probes"),
             Step("warm", "recipe", "warm-start", "weights",
