@@ -119,7 +119,8 @@ MEASURED: dict[str, dict] = {
         "drift": "relative change of sun E_ang mean / local RMSE, fp32 -> bf16: Zen 4, v11 weights, 40 held-out v1 "
                  "photos: fast 1.09 % / 2.54 %, balanced 0.33 % / 1.36 %, best 0.23 % / 0.14 %; Zen 5, v12 weights, "
                  "40 held-out v2 photos: 7.66 % / 0.20 %, 5.65 % / 2.51 %, 2.69 % / 0.72 %; 150 held-out v2 photos: "
-                 "1.84 % / 4.38 %, 1.62 % / 9.15 %, 0.29 % / 3.19 % (on the 150: local log MAE and diffuse relighting <= 0.94 %)",
+                 "1.84 % / 4.38 %, 1.62 % / 9.15 %, 0.29 % / 3.19 % (on the 150: local log MAE and diffuse "
+                 "relighting <= 0.94 %)",
         "bf16_speedup": {"fast": 0.94, "balanced": 1.11, "best": 1.07},
         "drift_max": {"fast": 0.0766, "balanced": 0.0915, "best": 0.0319},
         "modes": {"fast": "fp32", "balanced": "fp32", "best": "fp32"},

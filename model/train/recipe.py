@@ -12,9 +12,9 @@ then on) in one run directory (default ``$URBANLIGHT_HOME/runs/recipe-NAME``) an
 stage preset of ``python -m model.train`` with the recipe's settings. The run's ``meta.recipe`` records every step
 (stage, preset, settings, data, status, wall time); a rerun skips the steps it finished and resumes the one it was
 in; a run without ``model.pt`` that ``model/weights/progress`` holds (``python -m model.train progress save``) is
-restored from there first (``--fresh`` starts anew). ``--from-shipped STEP`` starts a new run from the shipped weights instead (or from ``--from-weights FILE``; the
-architecture must be the recipe's model) and runs STEP and the steps after it; the earlier steps are recorded as
-taken from those weights. A ``warm-start`` step (stage ``recipe``) copies the estimator networks it names from
+restored from there first (``--fresh`` starts anew). ``--from-shipped STEP`` starts a new run from the shipped
+weights instead (or from ``--from-weights FILE``; the architecture must be the recipe's model) and runs STEP and
+the steps after it; the earlier steps are recorded as taken from those weights. A ``warm-start`` step (stage ``recipe``) copies the estimator networks it names from
 ``--warm-from FILE`` (default: the shipped weights), whose estimator must be built alike; the step records what it
 copied. Validated steps choose on ``--val`` (samples), ``--val-domes`` (stage 1's plateau) or ``--val-probes``
 (stage 2's plateau). ``--out`` exports the result (the recipe goes into the checkpoint's meta and its card).
