@@ -88,6 +88,12 @@ def _in_progress_states(run: Path, meta: dict) -> list[Path]:
     return [p for p in states if p.stat().st_mtime > t_done]
 
 
+def _machine(ci: dict) -> str:
+    """The CPU in words: model, family and model number where known, cores."""
+    fam = f" (family {ci['family']} model {ci['model_number']})" if ci.get("family") is not None else ""
+    return f"{ci['model']}{fam}, {ci['cores']} cores"
+
+
 def save_progress(run: Path, out: Path | None = None) -> dict:
     """Write the run's progress (see the module doc) into ``out`` (default :func:`progress_dir`); returns the
     manifest. Raises SystemExit when the run has no model or a file would exceed :data:`MAX_FILE_MB`."""
@@ -124,7 +130,7 @@ def save_progress(run: Path, out: Path | None = None) -> dict:
     rec = m.meta.get("recipe") or {}
     manifest = {
         "run": run.name, "recipe": rec.get("name"), "preset": m.cfg.name, "seed": int(m.meta.get("seed", 0)),
-        "saved_at": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()), "machine": cpu_info()["model"],
+        "saved_at": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()), "machine": _machine(cpu_info()),
         "networks": parts,
         "steps": {n: s.get("status") for n, s in (rec.get("steps") or {}).items()},
         "stages": {k: {kk: v.get(kk) for kk in ("steps", "cpu_s", "best_val_log_mae") if kk in v}
@@ -180,15 +186,14 @@ def add_parser(sub) -> None:
 def cmd_progress(args) -> int:
     from model.train.cli import run_path
 
-    if args.action == "show":
-        root = Path(args.dir) if args.dir else PROGRESS_DIR
-        dirs = [progress_dir(run_path(args.run), root if not args.dir else root.parent)] if args.run else \
+    if args.action == "show":  # --dir: one progress directory, or a folder of them; else the run's, or all
+        root = Path(args.dir) if args.dir else (progress_dir(run_path(args.run)) if args.run else PROGRESS_DIR)
+        dirs = [root] if (root / MANIFEST).is_file() else \
             sorted(p for p in root.iterdir() if (p / MANIFEST).is_file()) if root.is_dir() else []
         for d in dirs:
-            if (d / MANIFEST).is_file():
-                print(json.dumps(json.loads((d / MANIFEST).read_text()), indent=1))
+            print(json.dumps(json.loads((d / MANIFEST).read_text()), indent=1))
         if not dirs:
-            print(f"no saved progress under {root}")
+            print(f"no saved progress in {root}")
         return 0
     if not args.run:
         raise SystemExit(f"progress {args.action}: give --run RUN")

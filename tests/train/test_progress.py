@@ -115,3 +115,22 @@ def test_recipe_restores_a_saved_run_and_fresh_starts_anew(tmp_path, monkeypatch
     other = tmp_path / "machine3" / "recipe-x"
     assert train_main(argv[:3] + [str(other)] + argv[4:] + ["--fresh"]) == 0
     assert ran[0] == "stage1" and not (other / "stage2p.state.pt").exists()
+
+
+def test_cli_saves_shows_and_restores(tmp_path, capsys):
+    run, _ = _run(tmp_path)
+    d = tmp_path / "p" / run.name
+    assert train_main(["progress", "save", "--run", str(run), "--dir", str(d)]) == 0
+    assert "networks sky_decoder" in capsys.readouterr().out
+    for where in (d.parent, d):  # a folder of progress directories, or one
+        assert train_main(["progress", "show", "--dir", str(where)]) == 0
+        shown = json.loads(capsys.readouterr().out)
+        assert shown["run"] == run.name and shown["networks"] == ["sky_decoder"]
+        assert shown["stages"]["stage1"]["steps"] == 7
+    assert train_main(["progress", "show", "--dir", str(tmp_path / "none")]) == 0
+    assert "no saved progress" in capsys.readouterr().out
+    new = tmp_path / "runs" / "again"
+    assert train_main(["progress", "restore", "--run", str(new), "--dir", str(d)]) == 0
+    assert LightingModel.load(new / "model.pt").meta["restored_from"]["networks"] == ["sky_decoder"]
+    with pytest.raises(SystemExit, match="give --run"):
+        train_main(["progress", "save"])
