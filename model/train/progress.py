@@ -14,10 +14,12 @@ A run directory lives under ``$URBANLIGHT_HOME/runs``, which a new machine does 
   what a stage resumes from), and every stage's ``*.jsonl`` log and ``*.precision.json`` probe;
 - ``progress.json``: what was saved, when, on which machine, each file's size and sha256.
 
-``restore`` rebuilds the model, loads the stored networks and meta into ``RUN/model.pt`` and copies the states and
-logs back: the next ``recipe`` (or stage) command resumes where the saved run was. ``recipe`` restores by itself
-when its run has no ``model.pt`` and ``model/weights/progress/`` holds that run (``--fresh`` starts anew). Every
-file must stay within :data:`MAX_FILE_MB`; datasets are never saved (regenerate them: the generator is seeded).
+The networks are split over ``networks.pt``, ``networks-1.pt``, ... where one file would pass the limit; a state
+file over it is left out (listed as ``skipped``: that stage starts again). ``restore`` rebuilds the model, loads
+the stored networks and meta into ``RUN/model.pt`` and copies the states and logs back: the next ``recipe`` (or
+stage) command resumes where the saved run was. ``recipe`` restores by itself
+when its run has no ``model.pt`` and ``model/weights/progress/`` holds that run (``--fresh`` starts anew). No
+file passes :data:`MAX_FILE_MB`; datasets are never saved (regenerate them: the generator is seeded).
 """
 
 from __future__ import annotations
@@ -25,6 +27,7 @@ from __future__ import annotations
 import calendar
 import hashlib
 import json
+import math
 import shutil
 import time
 from pathlib import Path
@@ -94,9 +97,34 @@ def _machine(ci: dict) -> str:
     return f"{ci['model']}{fam}, {ci['cores']} cores"
 
 
+def _shards(sds: dict[str, dict], parts: list[str], limit_bytes: float) -> list[list[str]]:
+    """The networks ``parts`` grouped, in order, into files of at most ``limit_bytes`` of tensors each."""
+    size = {n: sum(t.numel() * t.element_size() for t in sds[n].values()) for n in parts}
+    big = [f"{n} ({size[n] / 1e6:.1f} MB)" for n in parts if size[n] > limit_bytes]
+    if big:
+        raise SystemExit(f"progress save: a network over the {MAX_FILE_MB:g} MB limit: {', '.join(big)}")
+    out: list[list[str]] = []
+    total = math.inf
+    for n in parts:
+        if total + size[n] > limit_bytes:
+            out.append([])
+            total = 0
+        out[-1].append(n)
+        total += size[n]
+    return out or [[]]
+
+
+def _network_file(i: int) -> str:
+    return NETWORKS if i == 0 else NETWORKS.replace(".pt", f"-{i}.pt")
+
+
 def save_progress(run: Path, out: Path | None = None) -> dict:
     """Write the run's progress (see the module doc) into ``out`` (default :func:`progress_dir`); returns the
-    manifest. Raises SystemExit when the run has no model or a file would exceed :data:`MAX_FILE_MB`."""
+    manifest. The networks are split over as many files as the size limit needs; a state or log file over the
+    limit is left out (the manifest's ``skipped``; that stage starts again from its beginning after a restore).
+    Raises SystemExit when the run has no model or one network alone is over the limit."""
+    from model.checkpoint import save_checkpoint
+    from model.config import config_to_dict
     from model.facade import LightingModel
     from model.runtime import cpu_info
 
@@ -106,36 +134,37 @@ def save_progress(run: Path, out: Path | None = None) -> dict:
     out = Path(out) if out is not None else progress_dir(run)
     m = LightingModel.load(run / "model.pt")
     parts = changed_parts(m)
+    sds = m.state_dicts()
+    limit = MAX_FILE_MB * 1e6
+    groups = _shards(sds, parts, limit - 1e6)  # 1 MB for the config, the meta and the file format
     tmp = out.with_name(out.name + ".tmp")
     shutil.rmtree(tmp, ignore_errors=True)
     tmp.mkdir(parents=True)
-    from model.checkpoint import save_checkpoint
-    from model.config import config_to_dict
-
-    sds = m.state_dicts()
-    save_checkpoint(tmp / NETWORKS, config_to_dict(m.cfg), {n: sds[n] for n in parts},
-                    {**m.meta, "progress_parts": parts})
-    files = [tmp / NETWORKS]
-    for p in _in_progress_states(run, m.meta):
+    files = []
+    for i, group in enumerate(groups):
+        meta = {**m.meta, "progress_parts": parts} if i == 0 else {"progress_shard": i}
+        save_checkpoint(tmp / _network_file(i), config_to_dict(m.cfg), {n: sds[n] for n in group}, meta)
+        files.append(tmp / _network_file(i))
+    skipped = {}
+    extra = list(_in_progress_states(run, m.meta)) + [p for pat in _LOG_GLOBS for p in sorted(run.glob(pat))]
+    for p in extra:
+        if p.stat().st_size > limit:
+            skipped[p.name] = round(p.stat().st_size / 1e6, 1)
+            print(f"progress save: {p.name} ({skipped[p.name]} MB) is over the {MAX_FILE_MB:g} MB limit: left out",
+                  flush=True)
+            continue
         shutil.copy2(p, tmp / p.name)
         files.append(tmp / p.name)
-    for pat in _LOG_GLOBS:
-        for p in sorted(run.glob(pat)):
-            shutil.copy2(p, tmp / p.name)
-            files.append(tmp / p.name)
-    too_big = [f"{p.name} ({p.stat().st_size / 1e6:.1f} MB)" for p in files if p.stat().st_size > MAX_FILE_MB * 1e6]
-    if too_big:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise SystemExit(f"progress save: over the {MAX_FILE_MB:g} MB limit: {', '.join(too_big)}")
     rec = m.meta.get("recipe") or {}
     manifest = {
         "run": run.name, "recipe": rec.get("name"), "preset": m.cfg.name, "seed": int(m.meta.get("seed", 0)),
         "saved_at": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()), "machine": _machine(cpu_info()),
-        "networks": parts,
+        "networks": parts, "network_files": [_network_file(i) for i in range(len(groups))],
         "steps": {n: s.get("status") for n, s in (rec.get("steps") or {}).items()},
         "stages": {k: {kk: v.get(kk) for kk in ("steps", "cpu_s", "best_val_log_mae") if kk in v}
                    for k, v in (m.meta.get("stages") or {}).items() if isinstance(v, dict)},
         "files": {p.name: {"bytes": p.stat().st_size, "sha256": _sha256(p)} for p in files},
+        "skipped": skipped,
     }
     (tmp / MANIFEST).write_text(json.dumps(manifest, indent=1) + "\n")
     shutil.rmtree(out, ignore_errors=True)
@@ -160,16 +189,20 @@ def restore_progress(src: Path, run: Path) -> dict:
         p = src / name
         if not p.is_file() or _sha256(p) != f["sha256"]:
             raise SystemExit(f"progress restore: {p} is missing or differs from {MANIFEST}")
-    ck = load_checkpoint(src / NETWORKS, required=())
-    meta = dict(ck["meta"])
-    parts = meta.pop("progress_parts", list(ck["state_dicts"]))
+    net_files = manifest.get("network_files", [NETWORKS])
+    cks = [load_checkpoint(src / n, required=()) for n in net_files]
+    sds = {k: v for ck in cks for k, v in ck["state_dicts"].items()}
+    meta = dict(cks[0]["meta"])
+    parts = meta.pop("progress_parts", list(sds))
+    if sorted(sds) != sorted(parts):
+        raise SystemExit(f"progress restore: {src} holds networks {sorted(sds)}, its meta lists {sorted(parts)}")
     torch.manual_seed(int(meta.get("seed", 0)))
-    m = LightingModel(config_from_dict(ck["config"]), meta={})
-    m.load_state_dicts(ck["state_dicts"], source=str(src / NETWORKS))
+    m = LightingModel(config_from_dict(cks[0]["config"]), meta={})
+    m.load_state_dicts(sds, source=str(src / NETWORKS))
     m.meta = {**meta, "restored_from": {"dir": str(src), "saved_at": manifest["saved_at"], "networks": parts}}
     run.mkdir(parents=True, exist_ok=True)
     for name in manifest["files"]:
-        if name != NETWORKS:
+        if name not in net_files:
             shutil.copy2(src / name, run / name)
     m.save(run / "model.pt")
     return manifest

@@ -72,13 +72,36 @@ def test_states_of_finished_steps_are_left_out(tmp_path):
     assert "stage1p.state.pt" not in P.save_progress(run, tmp_path / "p")["files"]
 
 
-def test_save_refuses_files_over_the_limit_and_restore_refuses_changed_files(tmp_path, monkeypatch):
+def test_the_size_limit_splits_the_networks_and_leaves_out_a_large_state(tmp_path, monkeypatch):
+    run, m = _run(tmp_path)
+    with torch.no_grad():
+        for p in m.appearance_renderer.parameters():
+            p.mul_(1.5)
+    m.save(run / "model.pt")
+    sizes = {n: sum(t.numel() * t.element_size() for t in sd.values()) for n, sd in m.state_dicts().items()}
+    largest = max(sizes["sky_decoder"], sizes["appearance_renderer"])
+    limit_mb = (largest + 1e6) / 1e6 + 0.01  # room for either network alone, not for both
+    assert sizes["sky_decoder"] + sizes["appearance_renderer"] > (limit_mb - 1.0) * 1e6
+    torch.save({"big": torch.zeros(int(limit_mb * 1e6 / 4) + 1000)}, run / "stage3.state.pt")
+    monkeypatch.setattr(P, "MAX_FILE_MB", limit_mb)
+    man = P.save_progress(run, tmp_path / "p")
+    assert man["network_files"] == ["networks.pt", "networks-1.pt"]
+    assert man["skipped"] == {"stage3.state.pt": pytest.approx((run / "stage3.state.pt").stat().st_size / 1e6, abs=0.1)}
+    assert all(f["bytes"] <= limit_mb * 1e6 for f in man["files"].values())
+    P.restore_progress(tmp_path / "p", tmp_path / "back")
+    back = LightingModel.load(tmp_path / "back" / "model.pt")
+    for name in ("sky_decoder", "appearance_renderer"):
+        for k, v in m.state_dicts()[name].items():
+            assert torch.equal(back.state_dicts()[name][k], v), (name, k)
+    assert not (tmp_path / "back" / "stage3.state.pt").exists()
+    monkeypatch.setattr(P, "MAX_FILE_MB", 1.0 + (largest / 2) / 1e6)  # one network alone is over the limit
+    with pytest.raises(SystemExit, match="a network over"):
+        P.save_progress(run, tmp_path / "p2")
+    assert not (tmp_path / "p2").exists()
+
+
+def test_restore_refuses_changed_files_and_an_existing_run(tmp_path):
     run, _ = _run(tmp_path)
-    monkeypatch.setattr(P, "MAX_FILE_MB", 0.0001)
-    with pytest.raises(SystemExit, match="over the"):
-        P.save_progress(run, tmp_path / "p")
-    assert not (tmp_path / "p").exists()
-    monkeypatch.setattr(P, "MAX_FILE_MB", 25.0)
     P.save_progress(run, tmp_path / "p")
     (tmp_path / "p" / "stage2p.jsonl").write_text("changed\n")
     with pytest.raises(SystemExit, match="differs"):
