@@ -7,9 +7,9 @@
 A run directory lives under ``$URBANLIGHT_HOME/runs``, which a new machine does not have. ``save`` writes, under
 ``model/weights/progress/RUN/`` (or ``--dir``):
 
-- ``networks.pt``: a SPEC §6 checkpoint holding the run's meta (its recipe record and stage records) and only the
-  networks that differ from a freshly built model of the same preset and seed (random weights and the
-  ImageNet-pretrained trunk, which the code rebuilds exactly);
+- ``networks.pt``: a SPEC §6 checkpoint holding the run's meta (its recipe record and stage records, redacted like
+  a model card: no absolute paths) and only the networks that differ from a freshly built model of the same preset
+  and seed (random weights and the ImageNet-pretrained trunk, which the code rebuilds exactly);
 - the ``*.state.pt`` files of the stages still in progress (model, optimiser, schedule and random-generator state:
   what a stage resumes from), and every stage's ``*.jsonl`` log and ``*.precision.json`` probe;
 - ``progress.json``: what was saved, when, on which machine, each file's size and sha256.
@@ -126,6 +126,7 @@ def save_progress(run: Path, out: Path | None = None) -> dict:
     from model.checkpoint import save_checkpoint
     from model.config import config_to_dict
     from model.facade import LightingModel
+    from model.redact import redact_meta
     from model.runtime import cpu_info
 
     run = Path(run)
@@ -142,7 +143,7 @@ def save_progress(run: Path, out: Path | None = None) -> dict:
     tmp.mkdir(parents=True)
     files = []
     for i, group in enumerate(groups):
-        meta = {**m.meta, "progress_parts": parts} if i == 0 else {"progress_shard": i}
+        meta = {**redact_meta(m.meta), "progress_parts": parts} if i == 0 else {"progress_shard": i}
         save_checkpoint(tmp / _network_file(i), config_to_dict(m.cfg), {n: sds[n] for n in group}, meta)
         files.append(tmp / _network_file(i))
     skipped = {}

@@ -20,7 +20,8 @@ def _run(tmp_path, name="r", seed=0):
     run = tmp_path / "runs" / name
     run.mkdir(parents=True)
     m = LightingModel.build("tiny", seed=seed)
-    m.meta = {"seed": seed, "stages": {"stage1": {"steps": 7, "best_val_log_mae": 0.5}},
+    m.meta = {"seed": seed, "stages": {"stage1": {"steps": 7, "best_val_log_mae": 0.5,
+                                                  "dome_dir": "/root/.cache/urbanlight/data/domes"}},
               "recipe": {"name": "urbanlight-small", "steps": {"stage1": {"status": "done"}},
                          "finished_at": "2000-01-01T00:00:00Z"}}
     with torch.no_grad():
@@ -46,6 +47,7 @@ def test_save_keeps_only_the_trained_networks_and_restore_brings_the_run_back(tm
         for k, v in sd.items():
             assert torch.equal(back.state_dicts()[name][k], v), (name, k)
     assert back.meta["stages"]["stage1"]["steps"] == 7 and back.meta["recipe"]["name"] == "urbanlight-small"
+    assert back.meta["stages"]["stage1"]["dome_dir"] == "data/domes"  # committed without the machine's paths
     assert torch.load(new / "stage2p.state.pt", weights_only=True)["step"] == 3
     assert (new / "stage2p.jsonl").read_text() == (run / "stage2p.jsonl").read_text()
 
