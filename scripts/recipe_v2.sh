@@ -5,7 +5,8 @@
 #    (seeds 4,000,000-4,000,999), then 52,000 training domes.
 # 2. The renderer (scripts/render_queue.sh, ONLY=${ONLY:-full}, 1 thread, niced) in the background.
 # 3. The recipe urbanlight-small-v2 (1 thread) once the first full sample exists. On a machine without the run it
-#    restores model/weights/progress/recipe-urbanlight-small-v2 first (python -m model.train progress save).
+#    restores model/weights/progress/recipe-urbanlight-small-v2 first, and saves the run's progress there every 20
+#    minutes (commit model/weights/progress before the session ends).
 #    The photo-only samples (train_photo_v4) and the validation samples (val_ood, val_v4) are passed where rendered
 #    (the steps after stage 2 read them: render them with ONLY=photo / the whole queue before those steps).
 # Set NO_RENDER=1 to leave the renderer out, RUN to name another run, EXTRA for more recipe flags.
@@ -29,4 +30,4 @@ more=()  # the photo-only samples and the validation samples of the later steps,
 if has "$D/train_photo_v4"; then more+=(--data "$D/train_photo_v4"); fi
 for v in val_ood val_v4; do if has "$D/$v"; then more+=(--val "$D/$v"); fi; done
 exec "$PY" -m model.train recipe urbanlight-small-v2 --run "$RUN" --data "$D/train_full_v4" --domes "$D/domes" \
-  --val-domes "$D/domes_val" --val-probes "$D/val_v4" --threads 1 "${more[@]}" ${EXTRA:-}
+  --val-domes "$D/domes_val" --val-probes "$D/val_v4" --threads 1 --save-progress 20 "${more[@]}" ${EXTRA:-}

@@ -14,10 +14,12 @@ stage preset of ``python -m model.train`` with the recipe's settings. The run's 
 in; a run without ``model.pt`` that ``model/weights/progress`` holds (``python -m model.train progress save``) is
 restored from there first (``--fresh`` starts anew). ``--from-shipped STEP`` starts a new run from the shipped
 weights instead (or from ``--from-weights FILE``; the architecture must be the recipe's model) and runs STEP and
-the steps after it; the earlier steps are recorded as taken from those weights. A ``warm-start`` step (stage ``recipe``) copies the estimator networks it names from
-``--warm-from FILE`` (default: the shipped weights), whose estimator must be built alike; the step records what it
-copied. Validated steps choose on ``--val`` (samples), ``--val-domes`` (stage 1's plateau) or ``--val-probes``
-(stage 2's plateau). ``--out`` exports the result (the recipe goes into the checkpoint's meta and its card).
+the steps after it; the earlier steps are recorded as taken from those weights. A ``warm-start`` step (stage
+``recipe``) copies the estimator networks it names from ``--warm-from FILE`` (default: the shipped weights), whose
+estimator must be built alike; the step records what it copied. ``--save-progress MINUTES`` saves the run's
+progress into git's ``model/weights/progress`` that often and when the recipe ends. Validated steps choose on
+``--val`` (samples), ``--val-domes`` (stage 1's plateau) or ``--val-probes`` (stage 2's plateau). ``--out``
+exports the result (the recipe goes into the checkpoint's meta and its card).
 
 Data: ``--data`` is repeatable: one directory of full samples (probes; stage 2, stage 3, the SH head) and at most
 one of photo-only samples, which the photo steps read instead when given. ``--domes`` holds the dome shards.
@@ -39,7 +41,7 @@ import time
 from dataclasses import dataclass, field, fields
 from pathlib import Path
 
-__all__ = ["Step", "Recipe", "RECIPES", "TINY_SETTINGS", "add_parser", "cmd_recipe", "make_tiny_data"]
+__all__ = ["Step", "Recipe", "RECIPES", "TINY_SETTINGS", "ProgressSaver", "add_parser", "cmd_recipe", "make_tiny_data"]
 
 
 @dataclass(frozen=True)
@@ -322,6 +324,45 @@ def _from_label(args) -> str | None:
     return str(Path(w).expanduser().resolve()) if w else "the shipped weights"
 
 
+class ProgressSaver:
+    """Every ``minutes``, ``python -m model.train progress save --run RUN`` in a niced subprocess (a subprocess:
+    saving rebuilds a model, which reseeds torch's global generator, and must not touch the training process)."""
+
+    def __init__(self, run: Path, minutes: float) -> None:
+        import threading
+
+        if minutes <= 0:
+            raise SystemExit(f"--save-progress {minutes:g}: give minutes > 0")
+        self.run, self.period = Path(run), float(minutes) * 60.0
+        self.saves = 0
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._loop, name="progress-saver", daemon=True)
+        self._thread.start()
+
+    def command(self) -> list[str]:
+        return [sys.executable, "-m", "model.train", "progress", "save", "--run", str(self.run)]
+
+    def save(self) -> bool:
+        cmd = self.command()
+        if os.name == "posix":
+            cmd = ["nice", "-n", "10", *cmd]
+        r = subprocess.run(cmd, capture_output=True, text=True)
+        self.saves += 1
+        last = ((r.stdout if r.returncode == 0 else r.stderr) or "").strip().splitlines()[-1:]
+        print(f"recipe: progress save {'done' if r.returncode == 0 else 'failed'}: {''.join(last)}", flush=True)
+        return r.returncode == 0
+
+    def _loop(self) -> None:
+        while not self._stop.wait(self.period):
+            self.save()
+
+    def stop(self, final: bool = False) -> None:
+        self._stop.set()
+        self._thread.join()
+        if final:
+            self.save()
+
+
 def _free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
@@ -400,34 +441,39 @@ def cmd_recipe(args) -> int:
                              f"--val-{step.val} DIR")
     rec = _start(run, recipe, args, names)
     rec["data"] = {k: str(v) for k, v in ins.items()}
+    saver = ProgressSaver(run, args.save_progress) if getattr(args, "save_progress", None) else None
     m = LightingModel.load(run / "model.pt")  # held in memory from step to step
-    for step in recipe.steps:
-        st = rec["steps"].get(step.name, {})
-        if st.get("status") in ("done", "from shipped"):
-            origin = f" ({st['from']})" if "from" in st else ""
-            print(f"recipe {recipe.name}: {step.name} {st['status']}{origin}, skipped", flush=True)
-            continue
-        settings = step_settings(step, rec.get("tiny", False))
-        t0, c0 = time.perf_counter(), time.process_time()
-        if step.stage == RECIPE_STAGE:  # warm-start: networks copied from --warm-from
-            src = Path(args.warm_from).expanduser() if args.warm_from else None
-            if src is not None and not src.is_file():
-                raise SystemExit(f"--warm-from {src}: no such weights file")
-            label = str(src.resolve()) if src is not None else "the shipped weights"
-            print(f"recipe {recipe.name}: {step.name}: {', '.join(settings['parts'])} from {label}", flush=True)
-            m.meta.setdefault("stages", {})[step.name] = warm_start(m, LightingModel.load(src), settings["parts"],
-                                                                    label)
-        else:
-            argv = step_argv(step, run, ins, settings)
-            print(f"recipe {recipe.name}: {step.name}: python -m model.train {' '.join(argv)}", flush=True)
-            _, m = run_stage(build_parser().parse_args(argv), run, m)
-        rec["steps"][step.name] = {"stage": step.stage, "preset": step.preset, "reads": step.reads,
-                                   "settings": settings, "status": "done",
-                                   "wall_s": round(time.perf_counter() - t0, 1),
-                                   "cpu_s": round(time.process_time() - c0, 1)}
-        rec["finished_at"] = time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())
-        m.meta["recipe"] = rec
-        m.save(run / "model.pt")
+    try:
+        for step in recipe.steps:
+            st = rec["steps"].get(step.name, {})
+            if st.get("status") in ("done", "from shipped"):
+                origin = f" ({st['from']})" if "from" in st else ""
+                print(f"recipe {recipe.name}: {step.name} {st['status']}{origin}, skipped", flush=True)
+                continue
+            settings = step_settings(step, rec.get("tiny", False))
+            t0, c0 = time.perf_counter(), time.process_time()
+            if step.stage == RECIPE_STAGE:  # warm-start: networks copied from --warm-from
+                src = Path(args.warm_from).expanduser() if args.warm_from else None
+                if src is not None and not src.is_file():
+                    raise SystemExit(f"--warm-from {src}: no such weights file")
+                label = str(src.resolve()) if src is not None else "the shipped weights"
+                print(f"recipe {recipe.name}: {step.name}: {', '.join(settings['parts'])} from {label}", flush=True)
+                m.meta.setdefault("stages", {})[step.name] = warm_start(m, LightingModel.load(src),
+                                                                        settings["parts"], label)
+            else:
+                argv = step_argv(step, run, ins, settings)
+                print(f"recipe {recipe.name}: {step.name}: python -m model.train {' '.join(argv)}", flush=True)
+                _, m = run_stage(build_parser().parse_args(argv), run, m)
+            rec["steps"][step.name] = {"stage": step.stage, "preset": step.preset, "reads": step.reads,
+                                       "settings": settings, "status": "done",
+                                       "wall_s": round(time.perf_counter() - t0, 1),
+                                       "cpu_s": round(time.process_time() - c0, 1)}
+            rec["finished_at"] = time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())
+            m.meta["recipe"] = rec
+            m.save(run / "model.pt")
+    finally:  # the last state of the run, also when a step failed
+        if saver is not None:
+            saver.stop(final=True)
     out = Path(args.out) if args.out else (run / "export" / f"{recipe.name}.pt" if args.tiny else None)
     result = {"run": str(run), "steps": {n: rec["steps"][n].get("wall_s") for n in names},
               "steps_cpu_s": {n: rec["steps"][n].get("cpu_s") for n in names}}
@@ -492,6 +538,9 @@ def add_parser(sub) -> None:
     p.add_argument("--tiny", action="store_true",
                    help="tiny generated data, a few iterations per step, export, evaluation, one HTTP request")
     p.add_argument("--seed", type=int, default=0, help="seed of the built model's random weights")
+    p.add_argument("--save-progress", dest="save_progress", type=float, metavar="MINUTES",
+                   help="save the run's progress into model/weights/progress every MINUTES and when the recipe ends "
+                        "(python -m model.train progress save; commit it before the machine goes)")
     p.add_argument("--fresh", action="store_true",
                    help="a run without model.pt starts anew even where model/weights/progress holds it "
                         "(python -m model.train progress)")

@@ -159,3 +159,39 @@ def test_cli_saves_shows_and_restores(tmp_path, capsys):
     assert LightingModel.load(new / "model.pt").meta["restored_from"]["networks"] == ["sky_decoder"]
     with pytest.raises(SystemExit, match="give --run"):
         train_main(["progress", "save"])
+
+
+def test_recipe_saves_progress_periodically_and_at_the_end(tmp_path, monkeypatch):
+    """--save-progress: the saver runs its command every period and once when the recipe ends, also after a
+    failed step (the command replaced by one that appends a line: the real one is `progress save`)."""
+    steps = R.RECIPES["urbanlight-small"].steps
+    monkeypatch.setitem(R.RECIPES, "urbanlight-small", R.Recipe("urbanlight-small", "tiny", steps, "test"))
+    import sys
+    import time
+
+    import model.train.cli as cli
+
+    log = tmp_path / "saves.txt"
+    monkeypatch.setattr(R.ProgressSaver, "command",
+                        lambda self: [sys.executable, "-c", f"open({str(log)!r}, 'a').write('x\\n')"])
+    idle = R.ProgressSaver(tmp_path, 1.0)
+    assert idle.command()[0] == sys.executable
+    idle.stop()
+    assert idle.saves == 0  # stopped before its first period, without the final save
+
+    def run_stage(args, run, m=None):
+        if args.record == "heads":
+            time.sleep(1.5)  # long enough for periodic saves
+            raise RuntimeError("step failed")
+        return args.record, m
+
+    monkeypatch.setattr(cli, "run_stage", run_stage)
+    full = make_fake_dataset(tmp_path / "full", scenes=1, lightings=1, probes=4)
+    (tmp_path / "domes").mkdir()
+    with pytest.raises(RuntimeError, match="step failed"):
+        train_main(["recipe", "urbanlight-small", "--run", str(tmp_path / "r"), "--data", str(full), "--domes",
+                    str(tmp_path / "domes"), "--save-progress", "0.005"])  # every 0.3 s
+    n = len(log.read_text().splitlines())
+    assert n >= 2  # at least one periodic save during the 1.5 s step, and the final one
+    with pytest.raises(SystemExit, match="minutes > 0"):
+        R.ProgressSaver(tmp_path, 0)
