@@ -17,9 +17,9 @@ A run directory lives under ``$URBANLIGHT_HOME/runs``, which a new machine does 
 The networks are split over ``networks.pt``, ``networks-1.pt``, ... where one file would pass the limit; a state
 file over it is left out (listed as ``skipped``: that stage starts again). ``restore`` rebuilds the model, loads
 the stored networks and meta into ``RUN/model.pt`` and copies the states and logs back: the next ``recipe`` (or
-stage) command resumes where the saved run was. ``recipe`` restores by itself
-when its run has no ``model.pt`` and ``model/weights/progress/`` holds that run (``--fresh`` starts anew). No
-file passes :data:`MAX_FILE_MB`; datasets are never saved (regenerate them: the generator is seeded).
+stage) command resumes where the saved run was. ``recipe`` restores by itself when its run has no ``model.pt``
+and ``model/weights/progress/`` holds that run (``--fresh`` starts anew). No file passes :data:`MAX_FILE_MB`;
+datasets are never saved (regenerate them: the generator is seeded).
 """
 
 from __future__ import annotations
@@ -46,9 +46,9 @@ MANIFEST = "progress.json"
 _LOG_GLOBS = ("*.jsonl", "*.precision.json")
 
 
-def progress_dir(run: Path, root: Path | None = None) -> Path:
+def progress_dir(run: Path) -> Path:
     """The progress directory of a run (by its directory's name)."""
-    return Path(root or PROGRESS_DIR) / Path(run).name
+    return PROGRESS_DIR / Path(run).name
 
 
 def _sha256(path: Path) -> str:
@@ -59,18 +59,17 @@ def _sha256(path: Path) -> str:
     return h.hexdigest()
 
 
-def _fresh(m):
-    """A freshly built model like ``m``: the same config and build seed (random weights, pretrained trunk)."""
+def _build(cfg, seed: int):
+    """A freshly built model of ``cfg`` as a run builds it with ``seed`` (random weights, pretrained trunk)."""
     from model.facade import LightingModel
 
-    torch.manual_seed(int(m.meta.get("seed", 0)))
-    return LightingModel(m.cfg, meta={})
+    torch.manual_seed(int(seed))
+    return LightingModel(cfg, meta={})
 
 
-def changed_parts(m, fresh=None) -> list[str]:
+def changed_parts(m) -> list[str]:
     """The networks of ``m`` whose weights differ from a fresh build of its config and seed."""
-    fresh = fresh if fresh is not None else _fresh(m)
-    a, b = m.state_dicts(), fresh.state_dicts()
+    a, b = m.state_dicts(), _build(m.cfg, m.meta.get("seed", 0)).state_dicts()
     out = []
     for name, sd in a.items():
         ref = b[name]
@@ -80,8 +79,8 @@ def changed_parts(m, fresh=None) -> list[str]:
 
 
 def _in_progress_states(run: Path, meta: dict) -> list[Path]:
-    """State files of stages not finished: written after the recipe's last finished step (all, outside a recipe,
-    for stages whose record is not in ``meta.stages``)."""
+    """State files of stages not finished: written after the recipe's last finished step (every state file of a
+    run outside a recipe)."""
     states = sorted(run.glob("*.state.pt"))
     rec = meta.get("recipe") or {}
     done_at = rec.get("finished_at")
@@ -178,7 +177,6 @@ def restore_progress(src: Path, run: Path) -> dict:
     already has a ``model.pt`` and files whose sha256 does not match the manifest."""
     from model.checkpoint import load_checkpoint
     from model.config import config_from_dict
-    from model.facade import LightingModel
 
     src, run = Path(src), Path(run)
     if not (src / MANIFEST).is_file():
@@ -197,8 +195,7 @@ def restore_progress(src: Path, run: Path) -> dict:
     parts = meta.pop("progress_parts", list(sds))
     if sorted(sds) != sorted(parts):
         raise SystemExit(f"progress restore: {src} holds networks {sorted(sds)}, its meta lists {sorted(parts)}")
-    torch.manual_seed(int(meta.get("seed", 0)))
-    m = LightingModel(config_from_dict(cks[0]["config"]), meta={})
+    m = _build(config_from_dict(cks[0]["config"]), meta.get("seed", 0))
     m.load_state_dicts(sds, source=str(src / NETWORKS))
     m.meta = {**meta, "restored_from": {"dir": str(src), "saved_at": manifest["saved_at"], "networks": parts}}
     run.mkdir(parents=True, exist_ok=True)
