@@ -6,7 +6,9 @@ sub-pixel splat carrying the energy and colour of D_sun's patch) and as stage 1 
 (``model_patch``: ``H_hat = P_sky (1 - M_sun) + P_sun``, D_sun's patch drawn as decoded). Figures, per sky condition
 of the generator ("clear", "partly", "overcast") and over all domes (``autoencoders.global``):
 
-- ``log_mae``: mean over domes of the dome's mean |T(H_hat) - T(H)| (SPEC §2.5's ``T``, both sides clamped).
+- ``log_mae``: mean over domes of the dome's mean |T(H_hat) - T(H)| (SPEC §2.5's ``T``, both sides clamped);
+  ``log_mae_sky``: the same outside the true sun's ``M_sun`` patch (the whole dome of a sunless one), the part of
+  the dome SPEC §1 draws from ``z_sky`` alone.
 - ``colour_angle_deg``: median over domes of the per-dome median angle between the RGB vectors of H_hat and H.
 - ``sun_colour_deg`` (sunny domes): median angle between the RGB sun energies of H_hat and H, each measured as
   :func:`model.eval.metrics.sun_energy` (the 9×9 window's excess over the ring outside it, times the solid angle).
@@ -21,9 +23,10 @@ of the generator ("clear", "partly", "overcast") and over all domes (``autoencod
   larger; ``seam``: |mean |col0 - col127| - mean |col(j+1) - col(j)|| of T(H_hat): the jump across the seam beside the
   prediction's own jump between neighbouring columns elsewhere (0 when the seam is like any other column pair).
 
-Beside the model, two baselines go through the same figures: ``mean_lighting`` (the per-pixel mean linear dome of
-a set of training domes, the same for every input) and ``pca61`` (the 61-component PCA of T-space training domes,
-16 + 45 numbers like the codes; each dome projected on it).
+Beside the model, three baselines go through the same figures: ``mean_lighting`` (the per-pixel mean linear dome
+of a set of training domes, the same for every input), ``pca61`` (the 61-component PCA of T-space training domes,
+16 + 45 numbers like the codes; each dome projected on it) and ``pca16`` (16 components, as many as ``z_sky``: its
+``log_mae_sky`` is the linear bound for the sky the decoder draws outside ``M_sun``).
 
 ``autoencoders.local`` (:func:`evaluate_local`, a sample dataset with local panoramas): each probe's panorama is
 encoded (``E_local`` on ``T`` of the panorama with its local content clipped to ``local_clip``, stage 2's input) and
@@ -58,6 +61,9 @@ SUNLIT_FRAC = 0.05
 """A window pixel is sun-lit when its mean-RGB excess over the ring is at least this share of the window's peak."""
 RAINBOW_DEG = 20.0
 PCA_COMPONENTS = 61
+"""``pca61``: as many numbers as ``z_sky`` and ``z_sun`` together (16 + 45)."""
+PCA_SKY_COMPONENTS = 16
+"""``pca16``: as many numbers as ``z_sky``, the only code SPEC §1 lets draw the dome outside ``M_sun``."""
 
 
 # ------------------------------------------------------------------------------------------------ data
@@ -212,6 +218,8 @@ def global_figures(H_hat: Tensor, H: Tensor, sun_dir: Tensor, sunny: Tensor) -> 
     res = T_hat - T
     f: dict = {"n": int(len(H)), "n_sunny": int(sunny.sum())}
     f["log_mae"] = float(res.abs().flatten(1).mean(1).mean())
+    outside = 1.0 - sun_mask(sun_dir, present=sunny.bool())  # (B, 1, 32, 128): what D_sky alone draws
+    f["log_mae_sky"] = float(((res.abs() * outside).sum((1, 2, 3)) / (3.0 * outside.sum((1, 2, 3)))).mean())
     ang = _angle_deg(H_hat.clamp_min(0) + 1e-9, H.clamp_min(0) + 1e-9, 1).flatten(1)
     f["colour_angle_deg"] = float(ang.median(1).values.median())
     s = sunny.bool()
@@ -267,8 +275,9 @@ def evaluate_autoencoders(model, data: Path, baseline_domes: Path | None = None,
         train = load_domes(baseline_domes, baseline_limit)["dome"].clamp_min(0)
         fit_on = f"{baseline_domes} (first {len(train)} domes)"
     res["mean_lighting"] = by_condition(mean_dome(train).expand_as(H), H, sd, sunny, cond)
-    if len(train) > PCA_COMPONENTS:
-        res["pca61"] = by_condition(PCABaseline(train)(H), H, sd, sunny, cond)
+    for k in (PCA_SKY_COMPONENTS, PCA_COMPONENTS):
+        if len(train) > k:
+            res[f"pca{k}"] = by_condition(PCABaseline(train, k)(H), H, sd, sunny, cond)
     return {"global": res, "data": str(data), "n": int(len(H)), "sky_clip": sky_clip, "baselines_fit_on": fit_on,
             "composition": {"model": "decode_dome at the true sun: P_sky + the sun's splat (the service's)",
                             "model_patch": "P_sky (1 - M_sun) + P_sun at the true sun (stage 1's)"},
@@ -293,7 +302,7 @@ def write_dome_sheet(path: Path, H: Tensor, H_hat: Tensor, rows: int = 12) -> No
 
 def format_autoencoders(res: dict) -> str:
     """A table of the main figures: one row per predictor and condition."""
-    keys = ("log_mae", "colour_angle_deg", "sun_colour_deg", "rainbow", "fixed_pattern", "border_rows", "seam")
+    keys = ("log_mae", "log_mae_sky", "colour_angle_deg", "sun_colour_deg", "rainbow", "fixed_pattern", "border_rows", "seam")
     lines = [f"{'predictor':14s} {'condition':9s} {'n':>5s} " + " ".join(f"{k[:12]:>12s}" for k in keys)]
     for pred, by in res["global"].items():
         for cond, f in by.items():

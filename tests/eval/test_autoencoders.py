@@ -52,6 +52,18 @@ def test_colour_shift_and_lost_sun_are_seen():
     assert f["sun_drawn"] == 0.0
 
 
+def test_log_mae_sky_leaves_the_sun_patch_out():
+    H, sd, sunny = _domes(6)
+    M = sun_mask(sd)
+    f = global_figures(H * (1 - M) + 2.0 * H * M, H, sd, sunny)  # wrong inside the sun's patch only
+    assert f["log_mae"] > 0.001 and f["log_mae_sky"] == 0.0
+    f = global_figures(H * (1 - M) * 1.5 + H * M, H, sd, sunny)  # wrong outside it only
+    assert f["log_mae_sky"] > f["log_mae"] > 0.01
+    none = torch.zeros_like(sunny)  # sunless: the whole dome counts
+    f = global_figures(H * 1.5, H, sd, none)
+    assert f["log_mae_sky"] == pytest.approx(f["log_mae"], rel=1e-6)
+
+
 def test_seam_sees_a_discontinuity_at_the_wrap_only():
     x = (torch.arange(128) / 128).view(1, 1, 1, 128)
     smooth = inverse_tonemap((1 + 0.2 * torch.sin(2 * math.pi * x)).expand(4, 3, 32, 128))  # periodic
@@ -107,13 +119,25 @@ def test_cli_writes_per_condition_figures(tmp_path, weights, capsys):
                "--out", str(out), "--contact-sheet", str(sheet), "--sheet-rows", "3", "--no-progress"])
     assert rc == 0 and sheet.is_file()
     res = json.loads(out.read_text())["autoencoders"]["global"]
-    assert set(res) == {"model", "model_patch", "mean_lighting"}  # 10 training domes: too few for the 61-PCA
+    assert set(res) == {"model", "model_patch", "mean_lighting"}  # 10 training domes: too few for either PCA
     for pred in res.values():
         assert set(pred) == {"all", *CONDITIONS}
         for key in ("log_mae", "colour_angle_deg", "sun_colour_deg", "rainbow", "fixed_pattern"):
             assert isinstance(pred["all"][key], float) and math.isfinite(pred["all"][key]), key
     assert res["model"]["all"]["log_mae"] != res["mean_lighting"]["all"]["log_mae"]
     assert "log_mae" in capsys.readouterr().out
+
+
+def test_pca_baselines_with_enough_training_domes(tmp_path):
+    from model.eval.autoencoders import evaluate_autoencoders
+    from model.eval.run import resolve_model
+
+    data, base = _write(tmp_path / "val", 8, 0), _write(tmp_path / "train", 70, 1)
+    res = evaluate_autoencoders(resolve_model("random:tiny"), data, baseline_domes=base)["global"]
+    assert {"pca16", "pca61"} <= set(res)
+    for k in ("pca16", "pca61"):
+        f = res[k]["all"]
+        assert math.isfinite(f["log_mae_sky"]) and f["log_mae_sky"] < res["mean_lighting"]["all"]["log_mae_sky"]
 
 
 def test_cli_missing_data_is_a_clear_error(tmp_path, capsys):
