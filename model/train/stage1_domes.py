@@ -17,7 +17,9 @@ it does:
   validation figure is its ``log_mae``; ``ReduceLROnPlateau`` (factor ``lr_factor``, patience ``lr_patience``
   evaluations) follows it;
 - stop rule: the run stops when the best validation figure improved by less than ``stop_rel`` (1 %) over the last
-  ``stop_window`` (3) evaluations, or when the training time (summed over resumptions, in hours of the process's
+  ``stop_window`` (3) evaluations once a cut learning rate has run for ``lr_patience + 1`` evaluations (the
+  schedule's own measure of a rate that no longer helps; the first rate alone never stops the run, a rate at
+  ``lr_min`` counts as cut), or when the training time (summed over resumptions, in hours of the process's
   cores: CPU time / threads) reaches ``max_hours``;
 - the run's ``model.pt`` (a SPEC §6 checkpoint) holds the networks of the best validation evaluation, its
   ``meta.stages.stage1`` the record (steps, wall time, s/step, the validation curve, the stop reason);
@@ -48,19 +50,56 @@ from model.train.config import Stage1PlateauConfig, to_dict
 from model.train.loop import decide_precision
 from model.data.samples import DomeSource
 
-__all__ = ["STAGE", "plot_curve", "rotated_batch", "stop_rule", "train_stage1"]
+__all__ = ["STAGE", "LrCuts", "plot_curve", "rotated_batch", "stop_rule", "train_stage1"]
 
 STAGE = "stage1p"
 """File stem of the run's state, log and curve."""
 
 
-def stop_rule(history: list[float], window: int = 3, rel: float = 0.01) -> bool:
+def stop_rule(history: list[float], window: int = 3, rel: float = 0.01, since_cut: int | None = None,
+              settle: int = 0) -> bool:
     """True when the best of ``history`` (lower is better) is less than ``rel`` better than the best before the
-    last ``window`` evaluations (needs more than ``window`` of them)."""
+    last ``window`` evaluations (needs more than ``window`` of them).
+
+    With ``settle > 0`` the learning rate must have had its chance first: the rule holds only once the rate has been
+    cut (or sits at its floor) and the rate in force has run for at least ``settle`` evaluations. ``since_cut`` is
+    the number of evaluations since the latest cut took effect (for a rate at its floor, since the start), None
+    while the rate has not been cut."""
+    if settle > 0 and (since_cut is None or since_cut < settle):
+        return False
     if len(history) <= window:
         return False
     before, now = min(history[:-window]), min(history)
     return now > before * (1.0 - rel)
+
+
+class LrCuts:
+    """Where ``ReduceLROnPlateau`` cut the learning rate, for :func:`stop_rule`'s ``since_cut``.
+
+    ``cut_at`` is the length of the validation history when the latest cut took effect (None: never cut). A state
+    saved without it, whose rate is below the configured start, is taken as cut at its last evaluation."""
+
+    def __init__(self, cut_at: int | None = None) -> None:
+        self.cut_at = cut_at
+
+    @classmethod
+    def resumed(cls, st: dict, lr: float, lr_start: float, n_evals: int) -> "LrCuts":
+        if "lr_cut_at" in st:
+            return cls(st["lr_cut_at"])
+        return cls(n_evals if lr < lr_start else None)
+
+    def since(self, n_evals: int, lr: float, lr_min: float) -> int | None:
+        """Evaluations run at the rate in force: since the latest cut, since the start at the floor, else None."""
+        if self.cut_at is not None:
+            return n_evals - self.cut_at
+        return n_evals if lr <= lr_min else None
+
+    def step(self, sched, opt, value: float, n_evals: int) -> None:
+        """``sched.step(value)``, recording a cut of the first parameter group's rate."""
+        before = opt.param_groups[0]["lr"]
+        sched.step(value)
+        if opt.param_groups[0]["lr"] < before:
+            self.cut_at = n_evals
 
 
 def rotated_batch(domes: DomeSource, cfg: Stage1PlateauConfig, g: torch.Generator):
@@ -135,6 +174,7 @@ def train_stage1(m: LightingModel, run: Path, domes_dir: Path, val_dir: Path, cf
                                                        patience=cfg.lr_patience, min_lr=cfg.lr_min)
     g = torch.Generator().manual_seed(cfg.seed + seed)
     step, elapsed, cpu_s, history, best = 0, 0.0, 0.0, [], math.inf
+    cuts = LrCuts()
     threads = torch.get_num_threads()
     if st is not None:
         mod.load_state_dict(st["module"])
@@ -143,6 +183,7 @@ def train_stage1(m: LightingModel, run: Path, domes_dir: Path, val_dir: Path, cf
         g.set_state(st["gen"])
         step, elapsed, cpu_s = int(st["step"]), float(st["elapsed"]), float(st.get("cpu_s", 0.0))
         history, best = list(st["history"]), float(st["best"])
+        cuts = LrCuts.resumed(st, opt.param_groups[0]["lr"], cfg.lr, len(history))
         precision = st.get("precision", "fp32")  # a resumed run keeps its precision (fp32 before it was recorded)
         probe = {**json.loads(st.get("precision_probe") or "{}"), "resumed": True}
         if log_path.exists():  # drop rows logged after the checkpoint
@@ -168,7 +209,7 @@ def train_stage1(m: LightingModel, run: Path, domes_dir: Path, val_dir: Path, cf
     def checkpoint() -> None:
         _save_atomic({"step": step, "elapsed": elapsed, "cpu_s": cpu_s, "module": mod.state_dict(), "opt": opt.state_dict(),
                       "sched": sched.state_dict(), "gen": g.get_state(), "history": history, "best": best,
-                      "precision": precision, "precision_probe": json.dumps(probe)}, state_path)
+                      "lr_cut_at": cuts.cut_at, "precision": precision, "precision_probe": json.dumps(probe)}, state_path)
         rows = [json.loads(r) for r in log_path.read_text().splitlines() if r.strip()] if log_path.exists() else []
         plot_curve(rows, run / f"{STAGE}_curve.png", "stage 1 on domes", "loss/hdr", "train hdr L1 (T) / w", 0.1)
         save_model({"latest": True}, run / "latest.pt")
@@ -223,7 +264,9 @@ def train_stage1(m: LightingModel, run: Path, domes_dir: Path, val_dir: Path, cf
         if step % cfg.eval_every == 0:
             f = evaluate()
             history.append(f["log_mae"])
-            sched.step(f["log_mae"])
+            stop = stop_rule(history, cfg.stop_window, cfg.stop_rel, settle=cfg.lr_patience + 1,
+                             since_cut=cuts.since(len(history), opt.param_groups[0]["lr"], cfg.lr_min))
+            cuts.step(sched, opt, f["log_mae"], len(history))
             log({"step": step, "time": round(time.time(), 1), "elapsed_s": round(elapsed, 1), "val": f["log_mae"],
                  "val_figures": f, "lr": opt.param_groups[0]["lr"]})
             print(f"eval step {step}: validation log MAE {f['log_mae']:.4f}, colour {f['colour_angle_deg']:.2f} deg, "
@@ -231,8 +274,9 @@ def train_stage1(m: LightingModel, run: Path, domes_dir: Path, val_dir: Path, cf
             if f["log_mae"] < best:
                 best = f["log_mae"]
                 save_model({"best_step": step, "best_val_figures": f})
-            if stop_rule(history, cfg.stop_window, cfg.stop_rel):
-                reason = f"validation better by < {cfg.stop_rel:.0%} over {cfg.stop_window} evaluations"
+            if stop:
+                reason = (f"validation better by < {cfg.stop_rel:.0%} over {cfg.stop_window} evaluations, "
+                          "after a cut learning rate had run")
             new = len(list(Path(domes_dir).glob("*.npz")))
             if new != n_shards:
                 domes, n_shards = DomeSource(domes_dir), new

@@ -19,7 +19,8 @@ run (from ``{run}/stage2p.state.pt``, written atomically every ``ckpt_minutes``)
   ``silhouette_iou``, ``fixed_pattern`` and the ratio to the mean panorama of those probes; ``ReduceLROnPlateau``
   (factor ``lr_factor``, patience ``lr_patience`` evaluations) follows it;
 - stop rule: :func:`model.train.stage1_domes.stop_rule` (the best validation figure improved by less than
-  ``stop_rel`` over the last ``stop_window`` evaluations), or the time cap: training and evaluation CPU time (summed
+  ``stop_rel`` over the last ``stop_window`` evaluations, once a cut learning rate has run for ``lr_patience + 1``
+  evaluations), or the time cap: training and evaluation CPU time (summed
   over resumptions) divided by the torch thread count reaches ``max_hours``;
 - at an evaluation, when the training directory holds at least ``repack_frac`` more finished samples than when it
   was last packed, it is packed again and training goes on with the new pairs (a renderer may add scenes meanwhile);
@@ -50,7 +51,7 @@ from model.train import stages as S
 from model.train.cli import _data_seeds
 from model.train.config import Stage2PlateauConfig, to_dict
 from model.train.loop import decide_precision
-from model.train.stage1_domes import _save_atomic, plot_curve, stop_rule
+from model.train.stage1_domes import LrCuts, _save_atomic, plot_curve, stop_rule
 
 __all__ = ["STAGE", "load_training_data", "load_validation", "train_stage2"]
 
@@ -127,6 +128,7 @@ def train_stage2(m: LightingModel, run: Path, data_dir: Path, val_dir: Path, cfg
                                                        patience=cfg.lr_patience, min_lr=cfg.lr_min)
     g = torch.Generator().manual_seed(cfg.seed + seed)
     step, elapsed, cpu_s, eval_cpu_s, history, best, repacks = 0, 0.0, 0.0, 0.0, [], math.inf, []
+    cuts = LrCuts()
     threads = torch.get_num_threads()
     if st is not None:
         mod.load_state_dict(st["module"])
@@ -136,6 +138,7 @@ def train_stage2(m: LightingModel, run: Path, data_dir: Path, val_dir: Path, cfg
         step, elapsed, cpu_s = int(st["step"]), float(st["elapsed"]), float(st["cpu_s"])
         eval_cpu_s, history, best = float(st["eval_cpu_s"]), list(st["history"]), float(st["best"])
         repacks = list(st["repacks"])
+        cuts = LrCuts.resumed(st, opt.param_groups[0]["lr"], cfg.lr, len(history))
         precision = st.get("precision", "fp32")  # a resumed run keeps its precision (fp32 before it was recorded)
         probe = {**json.loads(st.get("precision_probe") or "{}"), "resumed": True}
         if log_path.exists():  # drop rows logged after the checkpoint
@@ -179,7 +182,7 @@ def train_stage2(m: LightingModel, run: Path, data_dir: Path, val_dir: Path, cfg
     def checkpoint() -> None:
         _save_atomic({"step": step, "elapsed": elapsed, "cpu_s": cpu_s, "eval_cpu_s": eval_cpu_s,
                       "module": mod.state_dict(), "opt": opt.state_dict(), "sched": sched.state_dict(),
-                      "gen": g.get_state(), "history": history, "best": best, "repacks": repacks,
+                      "gen": g.get_state(), "history": history, "best": best, "repacks": repacks, "lr_cut_at": cuts.cut_at,
                       "precision": precision, "precision_probe": json.dumps(probe)}, state_path)
         rows = [json.loads(r) for r in log_path.read_text().splitlines() if r.strip()] if log_path.exists() else []
         plot_curve(rows, run / f"{STAGE}_curve.png", "stage 2 on probes", "loss/app", "train appearance loss (T)",
@@ -227,7 +230,9 @@ def train_stage2(m: LightingModel, run: Path, data_dir: Path, val_dir: Path, cfg
             f = evaluate()
             eval_cpu_s += time.process_time() - c0
             history.append(f["log_mae"])
-            sched.step(f["log_mae"])
+            stop = stop_rule(history, cfg.stop_window, cfg.stop_rel, settle=cfg.lr_patience + 1,
+                             since_cut=cuts.since(len(history), opt.param_groups[0]["lr"], cfg.lr_min))
+            cuts.step(sched, opt, f["log_mae"], len(history))
             log({"step": step, "time": round(time.time(), 1), "elapsed_s": round(elapsed, 1),
                  "eval_s": round(time.time() - t0, 1), "val": f["log_mae"], "val_figures": f,
                  "lr": opt.param_groups[0]["lr"]})
@@ -237,8 +242,9 @@ def train_stage2(m: LightingModel, run: Path, data_dir: Path, val_dir: Path, cfg
             if f["log_mae"] < best:
                 best = f["log_mae"]
                 save_model({"best_step": step, "best_val_figures": f})
-            if stop_rule(history, cfg.stop_window, cfg.stop_rel):
-                reason = f"validation better by < {cfg.stop_rel:.0%} over {cfg.stop_window} evaluations"
+            if stop:
+                reason = (f"validation better by < {cfg.stop_rel:.0%} over {cfg.stop_window} evaluations, "
+                          "after a cut learning rate had run")
             now = len(list_samples(data_dir))
             if reason is None and now >= n_listed * (1 + cfg.repack_frac):
                 old = data

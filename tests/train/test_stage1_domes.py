@@ -14,7 +14,7 @@ from model.lighting.sun import sun_mask
 from model.data.samples import DomeSource
 from model.train.cli import main as train_main
 from model.train.config import Stage1PlateauConfig
-from model.train.stage1_domes import STAGE, rotated_batch, stop_rule
+from model.train.stage1_domes import STAGE, LrCuts, rotated_batch, stop_rule
 
 
 def _shards(d, n, seed, per=8):
@@ -41,6 +41,29 @@ def _shards(d, n, seed, per=8):
 ])
 def test_stop_rule(hist, stop):
     assert stop_rule(hist, 3, 0.01) is stop
+
+
+def test_stop_rule_waits_for_a_cut_rate_to_run():
+    stalled = [1.0, 0.9, 0.899, 0.898, 0.897]
+    assert stop_rule(stalled, 3, 0.01, since_cut=None, settle=2) is False  # the first rate alone never stops
+    assert stop_rule(stalled, 3, 0.01, since_cut=1, settle=2) is False  # the cut rate has run one evaluation
+    assert stop_rule(stalled, 3, 0.01, since_cut=2, settle=2) is True
+    assert stop_rule([1.0, 0.9, 0.95, 0.96, 0.89], 3, 0.01, since_cut=5, settle=2) is False  # still improving
+
+
+def test_lr_cuts_follow_the_scheduler():
+    p = torch.nn.Parameter(torch.zeros(1))
+    opt = torch.optim.SGD([p], lr=1.0)
+    sched = torch.optim.lr_scheduler.ReduceLROnPlateau(opt, factor=0.5, patience=1, min_lr=0.25)
+    cuts, hist = LrCuts(), []
+    for v in (1.0, 1.0, 1.0):  # two stalled evaluations after the first: cut at the third
+        hist.append(v)
+        cuts.step(sched, opt, v, len(hist))
+    assert cuts.cut_at == 3 and opt.param_groups[0]["lr"] == 0.5
+    assert cuts.since(5, 0.5, 0.25) == 2
+    assert LrCuts().since(4, 0.25, 0.25) == 4 and LrCuts().since(4, 0.5, 0.25) is None  # the floor counts as cut
+    assert LrCuts.resumed({}, 0.25, 0.5, 7).cut_at == 7 and LrCuts.resumed({}, 0.5, 0.5, 7).cut_at is None
+    assert LrCuts.resumed({"lr_cut_at": 3}, 0.25, 0.5, 7).cut_at == 3
 
 
 def test_rotated_batch_moves_the_sun_with_the_dome(tmp_path):
