@@ -101,6 +101,15 @@ class LrCuts:
         if opt.param_groups[0]["lr"] < before:
             self.cut_at = n_evals
 
+    def evaluated(self, history: list[float], sched, opt, cfg) -> str | None:
+        """After an evaluation appended to ``history``: the stop reason where :func:`stop_rule` holds (judged at
+        the rate that ran, ``settle = cfg.lr_patience + 1``), else None; then the scheduler steps on it."""
+        since = self.since(len(history), opt.param_groups[0]["lr"], cfg.lr_min)
+        stop = stop_rule(history, cfg.stop_window, cfg.stop_rel, since_cut=since, settle=cfg.lr_patience + 1)
+        self.step(sched, opt, history[-1], len(history))
+        return (f"validation better by < {cfg.stop_rel:.0%} over {cfg.stop_window} evaluations, after a cut learning "
+                "rate had run") if stop else None
+
 
 def rotated_batch(domes: DomeSource, cfg: Stage1PlateauConfig, g: torch.Generator):
     """``cfg.batch`` random domes, each rotated in azimuth (with probability ``rotate_p``) by a random whole number
@@ -264,9 +273,7 @@ def train_stage1(m: LightingModel, run: Path, domes_dir: Path, val_dir: Path, cf
         if step % cfg.eval_every == 0:
             f = evaluate()
             history.append(f["log_mae"])
-            stop = stop_rule(history, cfg.stop_window, cfg.stop_rel, settle=cfg.lr_patience + 1,
-                             since_cut=cuts.since(len(history), opt.param_groups[0]["lr"], cfg.lr_min))
-            cuts.step(sched, opt, f["log_mae"], len(history))
+            stop = cuts.evaluated(history, sched, opt, cfg)
             log({"step": step, "time": round(time.time(), 1), "elapsed_s": round(elapsed, 1), "val": f["log_mae"],
                  "val_figures": f, "lr": opt.param_groups[0]["lr"]})
             print(f"eval step {step}: validation log MAE {f['log_mae']:.4f}, colour {f['colour_angle_deg']:.2f} deg, "
@@ -275,8 +282,7 @@ def train_stage1(m: LightingModel, run: Path, domes_dir: Path, val_dir: Path, cf
                 best = f["log_mae"]
                 save_model({"best_step": step, "best_val_figures": f})
             if stop:
-                reason = (f"validation better by < {cfg.stop_rel:.0%} over {cfg.stop_window} evaluations, "
-                          "after a cut learning rate had run")
+                reason = stop
             new = len(list(Path(domes_dir).glob("*.npz")))
             if new != n_shards:
                 domes, n_shards = DomeSource(domes_dir), new

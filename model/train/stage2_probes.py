@@ -51,7 +51,7 @@ from model.train import stages as S
 from model.train.cli import _data_seeds
 from model.train.config import Stage2PlateauConfig, to_dict
 from model.train.loop import decide_precision
-from model.train.stage1_domes import LrCuts, _save_atomic, plot_curve, stop_rule
+from model.train.stage1_domes import LrCuts, _save_atomic, plot_curve
 
 __all__ = ["STAGE", "load_training_data", "load_validation", "train_stage2"]
 
@@ -230,9 +230,7 @@ def train_stage2(m: LightingModel, run: Path, data_dir: Path, val_dir: Path, cfg
             f = evaluate()
             eval_cpu_s += time.process_time() - c0
             history.append(f["log_mae"])
-            stop = stop_rule(history, cfg.stop_window, cfg.stop_rel, settle=cfg.lr_patience + 1,
-                             since_cut=cuts.since(len(history), opt.param_groups[0]["lr"], cfg.lr_min))
-            cuts.step(sched, opt, f["log_mae"], len(history))
+            stop = cuts.evaluated(history, sched, opt, cfg)
             log({"step": step, "time": round(time.time(), 1), "elapsed_s": round(elapsed, 1),
                  "eval_s": round(time.time() - t0, 1), "val": f["log_mae"], "val_figures": f,
                  "lr": opt.param_groups[0]["lr"]})
@@ -243,8 +241,7 @@ def train_stage2(m: LightingModel, run: Path, data_dir: Path, val_dir: Path, cfg
                 best = f["log_mae"]
                 save_model({"best_step": step, "best_val_figures": f})
             if stop:
-                reason = (f"validation better by < {cfg.stop_rel:.0%} over {cfg.stop_window} evaluations, "
-                          "after a cut learning rate had run")
+                reason = stop
             now = len(list_samples(data_dir))
             if reason is None and now >= n_listed * (1 + cfg.repack_frac):
                 old = data
