@@ -7,8 +7,8 @@
 # 3. The recipe urbanlight-small-v2 (1 thread) once the first full sample exists. On a machine without the run it
 #    restores model/weights/progress/recipe-urbanlight-small-v2 first, and saves the run's progress there every 20
 #    minutes (commit model/weights/progress before the session ends).
-#    The photo-only samples (train_photo_v4) and the validation samples (val_ood, val_v4) are passed where rendered
-#    (the steps after stage 2 read them: render them with ONLY=photo / the whole queue before those steps).
+#    The photo-only samples (train_photo_v4) and val_ood are passed where rendered, val_v4 always (the steps after
+#    stage 2 read them: render them with ONLY=photo / the whole queue before those steps, then restart this script).
 # Set NO_RENDER=1 to leave the renderer out, RUN to name another run, EXTRA for more recipe flags.
 set -uo pipefail
 cd "$(dirname "$0")/.."
@@ -28,6 +28,7 @@ until ls "$D"/train_full_v4/*/meta.json >/dev/null 2>&1; do sleep 30; done  # th
 has() { ls "$1"/*/meta.json >/dev/null 2>&1; }
 more=()  # the photo-only samples and the validation samples of the later steps, where rendered
 if has "$D/train_photo_v4"; then more+=(--data "$D/train_photo_v4"); fi
-for v in val_ood val_v4; do if has "$D/$v"; then more+=(--val "$D/$v"); fi; done
+if has "$D/val_ood"; then more+=(--val "$D/val_ood"); fi
+more+=(--val "$D/val_v4")  # trunk-sun's model choice; the queue renders val_v4 after the first full chunk
 exec "$PY" -m model.train recipe urbanlight-small-v2 --run "$RUN" --data "$D/train_full_v4" --domes "$D/domes" \
   --val-domes "$D/domes_val" --val-probes "$D/val_v4" --threads 1 --save-progress 20 "${more[@]}" ${EXTRA:-}

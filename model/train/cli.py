@@ -5,7 +5,7 @@
     python -m model.train stage2 --run R --data DIR [--preset plateau --val DIR]
     python -m model.train stage3 --run R --data DIR
     python -m model.train finetune --run R --preset NAME --data DIR      (NAME: see finetune --help)
-    python -m model.train recipe urbanlight-small --data DIR [--data DIR] --domes DIR   (every step, resumable)
+    python -m model.train recipe urbanlight-small --data DIR [--data DIR] --domes DIR --val DIR  (every step, resumable)
     python -m model.train recipe urbanlight-small --tiny                 (the same on tiny generated data)
     python -m model.train export --run R --out model/weights/urbanlight-small.pt
     python -m model.train calibrate --weights W --data DIR --out W2

@@ -2,10 +2,10 @@
 
     python -m model.train recipe urbanlight-small --data ~/.cache/urbanlight/data/train \\
         [--data ~/.cache/urbanlight/data/train_photo] --domes ~/.cache/urbanlight/data/domes \\
-        [--out model/weights/urbanlight-small.pt] [--from-shipped STEP]
+        --val ~/.cache/urbanlight/data/val_ood [--out model/weights/urbanlight-small.pt] [--from-shipped STEP]
     python -m model.train recipe urbanlight-small --tiny
     python -m model.train recipe urbanlight-small-v2 --data DIR [--data DIR] --domes DIR --val-domes DIR \
-        --val-probes DIR [--val DIR ...] [--warm-from FILE] [--from-shipped STEP --from-weights FILE]
+        --val-probes DIR --val DIR [--val DIR ...] [--warm-from FILE] [--from-shipped STEP --from-weights FILE]
 
 A recipe builds its model preset (random weights and the ImageNet-pretrained trunk; the architecture is fixed from
 then on) in one run directory (default ``$URBANLIGHT_HOME/runs/recipe-NAME``) and runs its steps there, each a
@@ -439,6 +439,9 @@ def cmd_recipe(args) -> int:
         if step.validated and step.val != "samples" and f"val_{step.val}" not in ins:
             raise SystemExit(f"recipe {recipe.name}: step {step.name} chooses on a validation set: give "
                              f"--val-{step.val} DIR")
+        if step.validated and step.val == "samples" and not ins.get("val"):
+            raise SystemExit(f"recipe {recipe.name}: step {step.name} chooses on validation samples: give --val DIR "
+                             f"(clean photos of other scenes; repeatable)")
     rec = _start(run, recipe, args, names)
     rec["data"] = {k: str(v) for k, v in ins.items()}
     saver = ProgressSaver(run, args.save_progress) if getattr(args, "save_progress", None) else None

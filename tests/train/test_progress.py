@@ -131,7 +131,8 @@ def test_recipe_restores_a_saved_run_and_fresh_starts_anew(tmp_path, monkeypatch
     full = make_fake_dataset(tmp_path / "full", scenes=1, lightings=1, probes=4)
     (tmp_path / "domes").mkdir()
     new = tmp_path / "machine2" / "recipe-x"  # same run name, a machine without the run
-    argv = ["recipe", "urbanlight-small", "--run", str(new), "--data", str(full), "--domes", str(tmp_path / "domes")]
+    argv = ["recipe", "urbanlight-small", "--run", str(new), "--data", str(full), "--domes", str(tmp_path / "domes"),
+            "--val", str(full)]
     assert train_main(argv) == 0
     assert "restored from" in capsys.readouterr().out
     assert "stage1" not in ran and ran[0] == "sun-energy"  # the saved run's finished step was not run again
@@ -190,7 +191,7 @@ def test_recipe_saves_progress_periodically_and_at_the_end(tmp_path, monkeypatch
     (tmp_path / "domes").mkdir()
     with pytest.raises(RuntimeError, match="step failed"):
         train_main(["recipe", "urbanlight-small", "--run", str(tmp_path / "r"), "--data", str(full), "--domes",
-                    str(tmp_path / "domes"), "--save-progress", "0.005"])  # every 0.3 s
+                    str(tmp_path / "domes"), "--val", str(full), "--save-progress", "0.005"])  # every 0.3 s
     n = len(log.read_text().splitlines())
     assert n >= 2  # at least one periodic save during the 1.5 s step, and the final one
     with pytest.raises(SystemExit, match="minutes > 0"):

@@ -79,7 +79,7 @@ def test_recipe_refuses_bad_inputs(tmp_path):
                     str(full), "--domes", str(tmp_path)])
     with pytest.raises(SystemExit, match="not a step"):
         train_main(["recipe", "urbanlight-small", "--run", str(tmp_path / "r"), "--data", str(full), "--domes",
-                    str(tmp_path), "--from-shipped", "stage3v"])
+                    str(tmp_path), "--val", str(full), "--from-shipped", "stage3v"])
 
 
 def test_trunk_sun_preset_calls_the_coordinators_function(tmp_path, monkeypatch, home):
@@ -157,7 +157,7 @@ def test_recipe_resumes_after_the_steps_it_finished(tmp_path, monkeypatch):
     full = make_fake_dataset(tmp_path / "full", scenes=1, lightings=1, probes=4)
     (tmp_path / "domes").mkdir()
     argv = ["recipe", "urbanlight-small", "--run", str(tmp_path / "r"), "--data", str(full), "--domes",
-            str(tmp_path / "domes")]
+            str(tmp_path / "domes"), "--val", str(full)]
     ran = _stub_steps(monkeypatch, fail_at="heads")
     with pytest.raises(_Interrupt):
         train_main(argv)
@@ -178,7 +178,7 @@ def test_recipe_from_shipped_starts_at_a_step(tmp_path, monkeypatch):
     (tmp_path / "domes").mkdir()
     ran = _stub_steps(monkeypatch)
     assert train_main(["recipe", "urbanlight-small", "--run", str(tmp_path / "r"), "--data", str(full), "--domes",
-                       str(tmp_path / "domes"), "--from-shipped", "visibility"]) == 0
+                       str(tmp_path / "domes"), "--val", str(full), "--from-shipped", "visibility"]) == 0
     assert ran == ["visibility", "trunk-sun", "sh-head"]
     m = LightingModel.load(tmp_path / "r" / "model.pt")
     rec = m.meta["recipe"]
@@ -186,7 +186,7 @@ def test_recipe_from_shipped_starts_at_a_step(tmp_path, monkeypatch):
     assert m.meta["started_from"] == "the shipped weights" and "stage3v" in m.meta["stages"]  # the shipped records
     with pytest.raises(SystemExit, match="new run only"):
         train_main(["recipe", "urbanlight-small", "--run", str(tmp_path / "r"), "--data", str(full), "--domes",
-                    str(tmp_path / "domes"), "--from-shipped", "heads"])
+                    str(tmp_path / "domes"), "--val", str(full), "--from-shipped", "heads"])
 
 
 def test_trunk_sun_step_reads_both_photo_sets_and_the_validation_sets(tmp_path):
@@ -228,6 +228,9 @@ def test_v2_recipe_needs_its_validation_sets(tmp_path):
     with pytest.raises(SystemExit, match="--val-domes"):
         train_main(["recipe", "urbanlight-small-v2", "--run", str(tmp_path / "r"), "--data", str(full), "--domes",
                     str(tmp_path / "domes"), "--val-probes", str(full)])
+    with pytest.raises(SystemExit, match="trunk-sun chooses on validation samples: give --val"):
+        train_main(["recipe", "urbanlight-small-v2", "--run", str(tmp_path / "r"), "--data", str(full), "--domes",
+                    str(tmp_path / "domes"), "--val-domes", str(tmp_path / "domes"), "--val-probes", str(full)])
     assert not (tmp_path / "r" / "model.pt").exists()  # refused before anything was built
 
 
@@ -257,7 +260,7 @@ def test_v2_recipe_from_weights_runs_the_warm_start_itself(tmp_path, monkeypatch
     ran = _stub_steps(monkeypatch)
     argv = ["recipe", "urbanlight-small-v2", "--run", str(tmp_path / "r"), "--data", str(full), "--domes",
             str(tmp_path / "domes"), "--val-domes", str(tmp_path / "domes"), "--val-probes", str(full),
-            "--from-shipped", "sun-energy", "--from-weights", str(tmp_path / "s1.pt")]
+            "--val", str(full), "--from-shipped", "sun-energy", "--from-weights", str(tmp_path / "s1.pt")]
     assert train_main(argv) == 0
     assert f"stage1 from shipped ({(tmp_path / 's1.pt').resolve()}), skipped" in capsys.readouterr().out
     names = [s.name for s in R.RECIPES["urbanlight-small-v2"].steps]
