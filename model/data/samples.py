@@ -3,7 +3,8 @@
 A dataset directory holds one sub-directory per sample (photo-only sets: no probes, packed with P = 0) (``image.png``, ``sky.exr``, ``local_{i}.exr``,
 ``local_{i}_mask.png``, ``visibility.png``, ``meta.json``). :func:`pack` converts the finished samples into a
 cache of flat arrays (float16 HDR clipped to H_MAX, uint8 images and masks) so that a training step reads
-memory, not files; it is rebuilt when the set of finished samples changes.
+memory, not files; it is rebuilt when the set of finished samples changes, copying the rows it shares with the
+earlier pack of the same directory, and a new pack removes the packs it supersedes.
 """
 
 from __future__ import annotations
@@ -11,6 +12,8 @@ from __future__ import annotations
 import hashlib
 import json
 import math
+import re
+import shutil
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -117,9 +120,59 @@ def _pack_key(names: list[str]) -> str:
     return hashlib.sha256("\n".join(names).encode()).hexdigest()[:16]
 
 
+_PACK_DIR = re.compile(r"[0-9a-f]{16}")
+
+
+def _complete_packs(cache_root: Path, probes: int) -> list[tuple[Path, list[str]]]:
+    """The finished packs under ``cache_root`` (16-hex directories with ``done.json``) with ``probes`` probes a
+    sample: (directory, sample names)."""
+    out = []
+    if not cache_root.is_dir():
+        return out
+    for d in sorted(cache_root.iterdir()):
+        if not (_PACK_DIR.fullmatch(d.name) and (d / "done.json").is_file()):
+            continue
+        try:
+            info = json.loads((d / "done.json").read_text())
+        except (OSError, ValueError):
+            continue
+        if int(info.get("probes", N_PROBES)) == probes and isinstance(info.get("names"), list):
+            out.append((d, info["names"]))
+    return out
+
+
+def _copy_rows(src: Path, src_names: list[str], names: list[str], arrs: dict, small: dict) -> np.ndarray:
+    """Copy into ``arrs``/``small`` the rows of the finished pack ``src`` whose sample names are in ``names``;
+    returns a bool mask over ``names`` of the rows copied."""
+    where = {n: j for j, n in enumerate(src_names)}
+    dst = np.array([i for i, n in enumerate(names) if n in where], dtype=np.int64)
+    got = np.zeros(len(names), bool)
+    if not len(dst):
+        return got
+    srcj = np.array([where[names[i]] for i in dst], dtype=np.int64)
+    try:
+        old_small = np.load(src / "small.npz")
+        old = {k: np.load(src / f"{k}.npy", mmap_mode="r") for k, a in arrs.items() if a.size}
+    except (OSError, ValueError):
+        return got
+    if set(small) - set(old_small.files) or any(old[k].shape[1:] != arrs[k].shape[1:] for k in old):
+        return got  # an older layout: read everything from the files
+    for k, o in old.items():
+        for c in range(0, len(dst), 256):  # bounded memory; both sides in sample order
+            arrs[k][dst[c:c + 256]] = o[srcj[c:c + 256]]
+    for k in small:
+        small[k][dst] = old_small[k][srcj]
+    got[dst] = True
+    return got
+
+
 def pack(root: Path, cache: Path | None = None, limit: int | None = None, progress: bool = True,
          allow_reserved: bool = False) -> PackedDataset:
     """Pack the finished samples of ``root`` into ``cache`` (default ``root/.packed``) and memory-map them.
+
+    A new pack copies the rows of the samples it shares with the finished pack under ``cache`` that holds most of
+    them (a tool that rewrites samples in place removes ``.packed``), reads the others from their files, and then
+    removes the finished packs whose samples it all holds (a process that has one memory-mapped keeps reading it).
 
     Samples of the scenes reserved for evaluation (:data:`HELDOUT_SCENES`, :data:`VALIDATION_SPLITS`) are left out
     with a warning, unless ``allow_reserved`` (a dataset that is not ours, whose names only look like seeds)."""
@@ -139,7 +192,8 @@ def pack(root: Path, cache: Path | None = None, limit: int | None = None, progre
     if not dirs:
         raise FileNotFoundError(f"{root}: no finished samples (no */meta.json)")
     names = [d.name for d in dirs]
-    cache = Path(cache or root / ".packed") / _pack_key(names)
+    cache_root = Path(cache or root / ".packed")
+    cache = cache_root / _pack_key(names)
     done = cache / "done.json"
     if done.exists():
         P = int(json.loads(done.read_text()).get("probes", N_PROBES))
@@ -160,12 +214,18 @@ def pack(root: Path, cache: Path | None = None, limit: int | None = None, progre
         small = {"pixels": np.zeros((N, P, 2), np.int64), "pixel_vis": np.zeros((N, P), bool),
                  "sun_dir": np.zeros((N, 3), np.float32), "sunny": np.zeros(N, bool),
                  "scene_id": np.zeros(N, np.int64), "exposure": np.zeros(N, np.float32)}
-        it = dirs
+        earlier = [(d, n) for d, n in _complete_packs(cache_root, P) if d != cache]
+        want = set(names)
+        src = max(earlier, key=lambda e: len(want.intersection(e[1])), default=None)
+        copied = _copy_rows(src[0], src[1], names, arrs, small) if src else np.zeros(N, bool)
+        todo = [(i, d) for i, d in enumerate(dirs) if not copied[i]]
+        it = todo
         if progress:
             from tqdm import tqdm
 
-            it = tqdm(dirs, desc=f"pack {root.name}", unit="sample")
-        for i, d in enumerate(it):
+            it = tqdm(todo, desc=f"pack {root.name}" + (f" ({int(copied.sum())} copied)" if copied.any() else ""),
+                      unit="sample")
+        for i, d in it:
             m = read_meta(d)
             arrs["image"][i] = np.asarray(Image.open(d / "image.png").convert("RGB"))
             arrs["sky"][i] = _f16(read_exr(d / "sky.exr"))
@@ -188,6 +248,9 @@ def pack(root: Path, cache: Path | None = None, limit: int | None = None, progre
                 np.save(cache / f"{k}.npy", a)
         np.savez(cache / "small.npz", **small)
         done.write_text(json.dumps({"root": str(root), "names": names, "probes": P}))
+        for d, old_names in earlier:  # superseded: every sample they hold is in this pack
+            if want.issuperset(old_names):
+                shutil.rmtree(d, ignore_errors=True)
     small = np.load(cache / "small.npz")
     mm = {k: np.load(cache / f"{k}.npy", mmap_mode="r" if np.prod(sh) else None) for k, (sh, _) in shapes.items()}
     return PackedDataset(root=root, names=names, **mm, **{k: small[k] for k in small.files})

@@ -36,13 +36,12 @@ from __future__ import annotations
 
 import json
 import math
-import shutil
 import time
 from pathlib import Path
 
 import torch
 
-from model.data.samples import PackedDataset, _pack_key, list_samples, pack
+from model.data.samples import PackedDataset, list_samples, pack
 from model.eval.autoencoders import load_local_probes, local_figures, mean_panorama_figures
 from model.facade import LightingModel
 from model.provenance import scene_ranges
@@ -79,14 +78,6 @@ def load_training_data(data_dir: Path, progress: bool = True) -> tuple[PackedDat
     if not groups:
         raise SystemExit(f"--data {data_dir}: no scene rendered under two lightings (pairs needed for stage 2)")
     return data, groups
-
-
-def _drop_pack(old: PackedDataset, new: PackedDataset) -> None:
-    """Remove the pack cache of ``old`` (under its data set's ``.packed``) once ``new`` replaces it: a run that
-    re-packs a growing set would otherwise keep every earlier copy of it on disk."""
-    path = Path(old.root) / ".packed" / _pack_key(old.names)
-    if path != Path(new.root) / ".packed" / _pack_key(new.names) and (path / "done.json").exists():
-        shutil.rmtree(path, ignore_errors=True)
 
 
 def load_validation(val_dir: Path, n: int) -> dict:
@@ -244,10 +235,7 @@ def train_stage2(m: LightingModel, run: Path, data_dir: Path, val_dir: Path, cfg
                 reason = stop
             now = len(list_samples(data_dir))
             if reason is None and now >= n_listed * (1 + cfg.repack_frac):
-                old = data
-                data, groups = load_training_data(data_dir, progress)
-                _drop_pack(old, data)
-                del old
+                data, groups = load_training_data(data_dir, progress)  # the new pack removes the old one
                 n_listed = now
                 repacks.append({"step": step, "samples": len(data), "pairs": len(groups)})
                 print(f"{STAGE}: packed again: {len(data)} training samples ({len(groups)} scenes with pairs)",
